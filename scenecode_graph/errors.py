@@ -1,0 +1,31 @@
+"""Error types that name what was wrong: the file (and line), the value, the factor."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Union
+
+
+class SceneCodeError(Exception):
+    """Base class of every error this project raises on purpose."""
+
+
+class DataError(SceneCodeError, ValueError):
+    """Bad input data; the message names the file and, for text files, the line."""
+
+    def __init__(self, message: str, path: Optional[Union[str, Path]] = None,
+                 line: Optional[int] = None):
+        self.path = None if path is None else str(path)
+        self.line = line
+        where = ""
+        if self.path is not None:
+            where = self.path if line is None else f"{self.path}:{line}"
+            where += ": "
+        super().__init__(where + message)
+
+
+class ModelError(SceneCodeError, ValueError):
+    """A checkpoint or model configuration that cannot be used."""
+
+
+class FactorError(SceneCodeError, ValueError):
+    """Bad input to a factor; the message names the factor and its keys."""
