@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import gtsam
 import numpy as np
@@ -238,3 +238,33 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> gtsam.Po
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return gtsam.Pose3(gtsam.Rot3(np.stack([x, y, z], 1)), eye)
+
+
+def correspondences(camera_a: PinholeCamera, depth_a: np.ndarray, T_ba: gtsam.Pose3,
+                    camera_b: PinholeCamera, depth_b: Optional[np.ndarray] = None,
+                    occlusion_tolerance: float = 0.05) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense correspondences of every pixel of A in B (paper eq. 5, w(u, D_A, T_BA)).
+
+    Returns (uv_b HxWx2, z_b HxW depth of the point in B, valid HxW) where valid means: finite
+    positive depth in A, in front of B, inside B's image and, when ``depth_b`` is given, not
+    occluded (z_b within ``occlusion_tolerance`` relative of the depth B sees there).
+    """
+    depth_a = np.asarray(depth_a, dtype=np.float64)
+    pts_b = transform_points(T_ba, camera_a.backproject_image(depth_a))
+    uv_b, z_b = camera_b.project(pts_b)
+    valid = np.isfinite(depth_a) & (depth_a > 0) & (z_b > 1e-6)
+    valid &= camera_b.in_image(np.where(valid[..., None], uv_b, -1.0))
+    if depth_b is not None:
+        idx = valid.ravel()
+        seen = np.zeros_like(z_b)
+        seen.ravel()[idx] = nearest_lookup(depth_b, uv_b.reshape(-1, 2)[idx])
+        valid &= (seen > 0) & (np.abs(z_b - seen) <= occlusion_tolerance * seen)
+    return uv_b, z_b, valid
+
+
+def nearest_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Nearest-pixel lookup at N x 2 coordinates inside the image (for depth tests)."""
+    h, w = image.shape[:2]
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    return image[v, u]

@@ -84,3 +84,17 @@ def test_look_at_points_optical_axis_at_target():
     target_cam = transform_points(T.inverse(), np.array([3.0, 2.0, 1.0]))
     assert target_cam[2] > 0
     np.testing.assert_allclose(target_cam[:2], 0, atol=1e-12)
+
+
+def test_correspondences_match_projection_and_occlusion():
+    from scenecode_graph.geometry import correspondences
+    cam = PinholeCamera.from_fov(32, 24, 60)
+    depth_a = np.full((24, 32), 2.0)
+    T_ba = gtsam.Pose3(gtsam.Rot3(), np.array([0.1, 0.0, 0.0]))  # B sees A's points shifted
+    uv, z, valid = correspondences(cam, depth_a, T_ba, cam)
+    np.testing.assert_allclose(z, 2.0)
+    np.testing.assert_allclose(uv[..., 0] - cam.pixel_grid()[0], cam.fx * 0.1 / 2.0)
+    assert valid[:, :20].all() and not valid[:, -1].any()
+    # B sees a closer surface everywhere: every correspondence is occluded
+    _, _, valid_occ = correspondences(cam, depth_a, T_ba, cam, depth_b=np.full((24, 32), 1.0))
+    assert not valid_occ.any()

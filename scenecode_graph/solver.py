@@ -1,0 +1,192 @@
+"""Solvers for the keyframe graph: Levenberg-Marquardt (batch) or iSAM2 (incremental).
+
+``solve(graph, values, config)`` runs one optimisation and records the graph error before the
+first and after every iteration. Faults are handled here, in one place, never as a crash:
+
+* an indeterminate system (gtsam raises RuntimeError "Indeterminate linear system ... Symbol: d3")
+  is retried once with every variable softly anchored at its current value (a weak prior per
+  variable, ``fallback_prior_sigma``); if that fails too the factors touching the named variable
+  are dropped; both are reported in ``SolveResult.faults``;
+* divergence (error not finite, or above ``divergence_factor`` x the initial error) returns the
+  last good estimate with a warning;
+* the estimate returned is never NaN: values that are not finite are replaced by the last good.
+"""
+from __future__ import annotations
+
+import math
+import re
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional
+
+import gtsam
+import numpy as np
+
+
+@dataclass
+class SolverConfig:
+    method: str = "lm"  # "lm" | "isam2"
+    max_iterations: int = 15
+    relative_tolerance: float = 1e-4
+    absolute_tolerance: float = 1e-9
+    lambda_initial: float = 1e-2
+    divergence_factor: float = 10.0
+    fallback_prior_sigma: float = 1.0
+
+    def __post_init__(self):
+        if self.method not in ("lm", "isam2"):
+            raise ValueError(f"solver method must be 'lm' or 'isam2', got {self.method!r}")
+
+
+@dataclass
+class SolveResult:
+    values: gtsam.Values
+    errors: List[float]  # errors[0] before, errors[k] after iteration k
+    faults: List[str] = field(default_factory=list)
+
+    @property
+    def iterations(self) -> int:
+        return len(self.errors) - 1
+
+
+IterationCallback = Callable[[int, gtsam.Values, float], None]
+
+
+def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+          config: SolverConfig = SolverConfig(),
+          callback: Optional[IterationCallback] = None) -> SolveResult:
+    """Optimise ``graph`` from ``values`` (only the keys the graph uses are optimised)."""
+    values = _restrict(values, graph)
+    faults: List[str] = []
+    for attempt in range(3):
+        try:
+            result = _run(graph, values, config, callback)
+            result.faults = faults + result.faults
+            return result
+        except RuntimeError as exc:
+            msg = str(exc)
+            if "Indeterminate" not in msg and "indeterminant" not in msg.lower():
+                raise
+            name = _offending_symbol(msg)
+            if attempt == 0:
+                faults.append(f"indeterminate system near {name}: retried with weak priors on "
+                              f"every variable (sigma {config.fallback_prior_sigma})")
+                graph = _with_anchor_priors(graph, values, config.fallback_prior_sigma)
+            else:
+                key = _symbol_key(name)
+                if key is None:
+                    break
+                faults.append(f"indeterminate system near {name}: dropped its factors")
+                graph = _without_key(graph, key)
+                values = _restrict(values, graph)
+    warnings.warn("scenecode_graph.solver: optimisation failed; returning the initial estimate")
+    faults.append("optimisation failed; initial estimate returned")
+    return SolveResult(values, [_error(graph, values)], faults)
+
+
+def _run(graph, values, config, callback) -> SolveResult:
+    e0 = _error(graph, values)
+    errors = [e0]
+    faults: List[str] = []
+    best = values
+    if config.method == "lm":
+        params = gtsam.LevenbergMarquardtParams()
+        params.setlambdaInitial(config.lambda_initial)
+        params.setMaxIterations(config.max_iterations)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        step = lambda: (opt.iterate(), opt.values())[1]  # noqa: E731
+    else:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.0)  # dense factors: relinearise every update
+        params.relinearizeSkip = 1
+        isam = gtsam.ISAM2(params)
+        isam.update(graph, values)
+        first = [True]
+
+        def step():
+            if not first[0]:
+                isam.update()
+            first[0] = False
+            return isam.calculateEstimate()
+
+    for it in range(1, config.max_iterations + 1):
+        current = step()
+        e = _error(graph, current)
+        if not math.isfinite(e) or e > config.divergence_factor * max(e0, 1e-12) or \
+                not _all_finite(current):
+            warnings.warn(f"scenecode_graph.solver: diverged at iteration {it} (error {e:.4g}, "
+                          f"initial {e0:.4g}); returning the last good estimate")
+            faults.append(f"diverged at iteration {it}")
+            break
+        errors.append(e)
+        if e <= errors[-2] or config.method == "isam2":
+            best = current
+        if callback is not None:
+            callback(it, current, e)
+        prev = errors[-2]
+        if abs(prev - e) <= config.relative_tolerance * max(prev, 1e-12) or \
+                e <= config.absolute_tolerance:
+            break
+    return SolveResult(gtsam.Values(best), errors, faults)
+
+
+def _error(graph, values) -> float:
+    return float(graph.error(values))
+
+
+def _all_finite(values: gtsam.Values) -> bool:
+    for key in values.keys():
+        try:
+            v = values.atVector(key)
+        except RuntimeError:
+            v = values.atPose3(key).matrix()
+        if not np.all(np.isfinite(v)):
+            return False
+    return True
+
+
+def _restrict(values: gtsam.Values, graph: gtsam.NonlinearFactorGraph) -> gtsam.Values:
+    used = set(graph.keyVector())
+    out = gtsam.Values()
+    for key in values.keys():
+        if key in used:
+            _copy(values, out, key)
+    return out
+
+
+def _copy(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
+    if chr(gtsam.Symbol(key).chr()) == "x":
+        dst.insert(key, src.atPose3(key))
+    else:
+        dst.insert(key, src.atVector(key))
+
+
+def _with_anchor_priors(graph, values, sigma) -> gtsam.NonlinearFactorGraph:
+    g = gtsam.NonlinearFactorGraph(graph)
+    for key in values.keys():
+        if chr(gtsam.Symbol(key).chr()) == "x":
+            g.add(gtsam.PriorFactorPose3(key, values.atPose3(key),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, sigma)))
+        else:
+            v = values.atVector(key)
+            g.add(gtsam.PriorFactorVector(key, v, gtsam.noiseModel.Isotropic.Sigma(len(v), sigma)))
+    return g
+
+
+def _without_key(graph, key) -> gtsam.NonlinearFactorGraph:
+    g = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is not None and key not in f.keys():
+            g.add(f)
+    return g
+
+
+def _offending_symbol(message: str) -> str:
+    m = re.search(r"Symbol:\s*([A-Za-z])(\d+)", message)
+    return f"{m.group(1)}{m.group(2)}" if m else "an unknown variable"
+
+
+def _symbol_key(name: str) -> Optional[int]:
+    m = re.fullmatch(r"([A-Za-z])(\d+)", name)
+    return gtsam.symbol(m.group(1), int(m.group(2))) if m else None
