@@ -1,0 +1,313 @@
+"""Evaluation metrics: semantic segmentation, depth, trajectories, motion statistics, entropy.
+
+Semantic (the standard protocol, as in SemanticFusion / the paper's Table 2):
+  * one confusion matrix, id-indexed (NUM_CLASSES + 1) x (NUM_CLASSES + 1), rows = ground
+    truth, columns = prediction; pixels whose ground truth is unknown (id 0) are not counted,
+    so row 0 is always zero. A prediction of 0 (no label, e.g. a pixel the network could not
+    decode) counts as wrong for its ground-truth class: it lands in column 0, which is part of
+    the row sums but never a class of its own.
+  * over many images the matrices are summed first (``SemanticAccumulator``), then
+    pixel accuracy = correct / counted pixels,
+    class accuracy = mean over classes present in ground truth of correct_c / gt_c,
+    IoU_c = TP_c / (gt_c + pred_c - TP_c), mIoU = mean IoU over classes present in ground
+    truth or prediction (a class nobody saw or predicted is left out, not counted as 0 or 1).
+  All scores are fractions in [0, 1]; multiply by 100 for the paper's percentages.
+
+Depth, over valid pixels (ground truth finite and > 0, prediction finite and > 0):
+  abs_rel = mean |d - d*| / d*, rmse = sqrt(mean (d - d*)^2) metres,
+  proximity_l1 = mean |p(d) - p(d*)|, p(d) = a / (a + d), a = PROXIMITY_A (the L1 of eq. 3).
+  Over many images: the mean of the per-image values (``DepthAccumulator``).
+
+Trajectory (the TUM RGB-D benchmark's ATE): positions associated by index (or by timestamp
+with ``associate``), aligned by least squares (Umeyama 1991) with a rigid SE(3) or a similarity
+Sim(3) transform, ATE RMSE = sqrt(mean ||s R p_est + t - p_gt||^2).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import gtsam
+import numpy as np
+
+from .classes import CLASS_NAMES, NUM_CLASSES, UNKNOWN
+from .errors import DataError
+from .linear_decoding import PROXIMITY_A, depth_to_proximity
+
+N_IDS = NUM_CLASSES + 1  # ids 0..13
+
+
+# ---------------------------------------------------------------------------------------
+# semantic segmentation
+# ---------------------------------------------------------------------------------------
+def confusion_matrix(gt: np.ndarray, pred: np.ndarray, valid: Optional[np.ndarray] = None
+                     ) -> np.ndarray:
+    """(14, 14) int64 id-indexed confusion matrix (rows gt, columns prediction), unknown gt masked."""
+    gt = np.asarray(gt)
+    pred = np.asarray(pred)
+    if gt.shape != pred.shape:
+        raise DataError(f"labels {gt.shape} and prediction {pred.shape} differ in shape")
+    for name, a in (("ground-truth labels", gt), ("predicted labels", pred)):
+        if a.size and (a.min() < 0 or a.max() > NUM_CLASSES):
+            raise DataError(f"{name} must be ids 0..{NUM_CLASSES}, got range "
+                            f"[{a.min()}, {a.max()}]")
+    keep = gt != UNKNOWN
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    idx = gt[keep].astype(np.int64) * N_IDS + pred[keep].astype(np.int64)
+    return np.bincount(idx, minlength=N_IDS * N_IDS).reshape(N_IDS, N_IDS)
+
+
+def _check_cm(cm: np.ndarray) -> np.ndarray:
+    cm = np.asarray(cm, dtype=np.float64)
+    if cm.shape != (N_IDS, N_IDS):
+        raise DataError(f"confusion matrix must be {N_IDS}x{N_IDS} (id-indexed), got {cm.shape}")
+    return cm
+
+
+def pixel_accuracy(cm: np.ndarray) -> float:
+    cm = _check_cm(cm)
+    total = cm.sum()
+    return float(np.trace(cm[1:, 1:]) / total) if total > 0 else float("nan")
+
+
+def class_accuracies(cm: np.ndarray) -> np.ndarray:
+    """Per-class recall for ids 1..13 (NaN for a class absent from the ground truth)."""
+    cm = _check_cm(cm)
+    gt = cm[1:].sum(1)
+    tp = np.diag(cm)[1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(gt > 0, tp / gt, np.nan)
+
+
+def class_accuracy(cm: np.ndarray) -> float:
+    acc = class_accuracies(cm)
+    return float(np.nanmean(acc)) if np.isfinite(acc).any() else float("nan")
+
+
+def iou_per_class(cm: np.ndarray) -> np.ndarray:
+    """IoU for ids 1..13 (NaN for a class neither in ground truth nor predicted)."""
+    cm = _check_cm(cm)
+    tp = np.diag(cm)[1:]
+    gt = cm[1:].sum(1)           # includes predictions of 0 (misses)
+    pr = cm[:, 1:].sum(0)        # row 0 is empty: unknown gt never counted
+    union = gt + pr - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp / union, np.nan)
+
+
+def mean_iou(cm: np.ndarray) -> float:
+    iou = iou_per_class(cm)
+    return float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
+
+
+def semantic_scores(cm: np.ndarray) -> Dict[str, object]:
+    """pixel_acc, class_acc, miou (fractions) and iou per class name."""
+    iou = iou_per_class(cm)
+    return {
+        "pixel_acc": pixel_accuracy(cm),
+        "class_acc": class_accuracy(cm),
+        "miou": mean_iou(cm),
+        "iou": {CLASS_NAMES[i + 1]: (None if np.isnan(v) else float(v)) for i, v in enumerate(iou)},
+    }
+
+
+@dataclass
+class SemanticAccumulator:
+    """Sums confusion matrices over many images; scores come from the sum."""
+
+    matrix: np.ndarray = field(default_factory=lambda: np.zeros((N_IDS, N_IDS), np.int64))
+
+    def update(self, gt: np.ndarray, pred: np.ndarray, valid: Optional[np.ndarray] = None
+               ) -> "SemanticAccumulator":
+        self.matrix += confusion_matrix(gt, pred, valid)
+        return self
+
+    def scores(self) -> Dict[str, object]:
+        return semantic_scores(self.matrix)
+
+
+# ---------------------------------------------------------------------------------------
+# depth
+# ---------------------------------------------------------------------------------------
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None,
+                  a: float = PROXIMITY_A) -> Dict[str, float]:
+    """abs_rel, rmse (m), proximity_l1 and the number of valid pixels of one depth map."""
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    if pred.shape != gt.shape:
+        raise DataError(f"depth prediction {pred.shape} and ground truth {gt.shape} differ in shape")
+    keep = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    n = int(keep.sum())
+    if n == 0:
+        return {"abs_rel": float("nan"), "rmse": float("nan"), "proximity_l1": float("nan"),
+                "valid_pixels": 0}
+    d, g = pred[keep], gt[keep]
+    return {
+        "abs_rel": float(np.mean(np.abs(d - g) / g)),
+        "rmse": float(np.sqrt(np.mean((d - g) ** 2))),
+        "proximity_l1": float(np.mean(np.abs(depth_to_proximity(d, a) - depth_to_proximity(g, a)))),
+        "valid_pixels": n,
+    }
+
+
+@dataclass
+class DepthAccumulator:
+    """Mean of per-image depth metrics (images without a valid pixel are left out)."""
+
+    per_image: List[Dict[str, float]] = field(default_factory=list)
+
+    def update(self, pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None
+               ) -> Dict[str, float]:
+        m = depth_metrics(pred, gt, valid)
+        if m["valid_pixels"] > 0:
+            self.per_image.append(m)
+        return m
+
+    def scores(self) -> Dict[str, float]:
+        keys = ("abs_rel", "rmse", "proximity_l1")
+        if not self.per_image:
+            return {k: float("nan") for k in keys} | {"images": 0}
+        return {k: float(np.mean([m[k] for m in self.per_image])) for k in keys} | {
+            "images": len(self.per_image)}
+
+
+# ---------------------------------------------------------------------------------------
+# trajectories
+# ---------------------------------------------------------------------------------------
+def positions(traj) -> np.ndarray:
+    """Nx3 positions of a sequence of gtsam.Pose3 (T_world_cam) or an Nx3 / Nx7 (TUM) array."""
+    if len(traj) and isinstance(traj[0], gtsam.Pose3):
+        return np.array([p.translation() for p in traj], dtype=np.float64)
+    a = np.asarray(traj, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] not in (3, 7):
+        raise DataError(f"a trajectory must be poses, Nx3 positions or Nx7 TUM rows, got {a.shape}")
+    return a[:, :3]
+
+
+def associate(t_est: Sequence[float], t_gt: Sequence[float], max_diff: float = 0.02
+              ) -> List[Tuple[int, int]]:
+    """TUM-style association: greedy closest-timestamp pairs within ``max_diff`` seconds."""
+    t_est = np.asarray(t_est, np.float64)
+    t_gt = np.asarray(t_gt, np.float64)
+    diff = np.abs(t_est[:, None] - t_gt[None, :])
+    cand = np.argwhere(diff <= max_diff)
+    cand = cand[np.argsort(diff[cand[:, 0], cand[:, 1]], kind="stable")]
+    used_e, used_g, pairs = set(), set(), []
+    for i, j in cand:
+        if i not in used_e and j not in used_g:
+            used_e.add(i)
+            used_g.add(j)
+            pairs.append((int(i), int(j)))
+    return sorted(pairs)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool
+            ) -> Tuple[np.ndarray, np.ndarray, float]:
+    """R, t, s minimising sum ||s R src_i + t - dst_i||^2 (Umeyama 1991); s = 1 unless with_scale."""
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    var_s = np.mean(np.sum(xs ** 2, 1))
+    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1  # a reflection is not a rotation
+    R = U @ S @ Vt
+    if with_scale:
+        if var_s <= 1e-18:
+            raise DataError("similarity alignment needs at least two distinct estimated positions")
+        s = float(np.trace(np.diag(D) @ S) / var_s)
+    else:
+        s = 1.0
+    return R, mu_d - s * R @ mu_s, s
+
+
+def ate(est, gt, sim3: bool = False) -> Dict[str, object]:
+    """Absolute trajectory error after SE(3) (or Sim(3) with ``sim3``) alignment of est onto gt.
+
+    ``est`` and ``gt`` are associated index by index (use ``associate`` for timestamps).
+    Returns rmse, mean, median, max (metres, in the ground truth's frame), and the alignment
+    (rotation, translation, scale).
+    """
+    pe, pg = positions(est), positions(gt)
+    if len(pe) != len(pg):
+        raise DataError(f"trajectories differ in length: {len(pe)} estimated, {len(pg)} ground truth")
+    if len(pe) == 0:
+        raise DataError("empty trajectory: nothing to evaluate")
+    if not (np.isfinite(pe).all() and np.isfinite(pg).all()):
+        raise DataError("trajectory contains NaN or infinite positions")
+    R, t, s = umeyama(pe, pg, with_scale=sim3)
+    err = np.linalg.norm((s * pe @ R.T + t) - pg, axis=1)
+    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()),
+            "median": float(np.median(err)), "max": float(err.max()),
+            "rotation": R, "translation": t, "scale": s, "errors": err}
+
+
+def ate_rmse(est, gt, sim3: bool = False) -> float:
+    return ate(est, gt, sim3)["rmse"]
+
+
+def trajectory_length(traj) -> float:
+    """Path length in metres (sum of distances between consecutive positions)."""
+    p = positions(traj)
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# relative motion statistics (paper Table 1)
+# ---------------------------------------------------------------------------------------
+def relative_motions(poses: Sequence[gtsam.Pose3],
+                     pairs: Optional[Sequence[Tuple[int, int]]] = None
+                     ) -> Tuple[np.ndarray, np.ndarray]:
+    """Rotation angles (degrees) and translation norms (m) of T_a^-1 T_b for each pair.
+
+    ``pairs`` defaults to consecutive poses (i, i + 1).
+    """
+    if pairs is None:
+        pairs = [(i, i + 1) for i in range(len(poses) - 1)]
+    rot, trans = [], []
+    for a, b in pairs:
+        rel = poses[a].between(poses[b])
+        rot.append(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation()))))
+        trans.append(np.linalg.norm(rel.translation()))
+    return np.asarray(rot, np.float64), np.asarray(trans, np.float64)
+
+
+def summarise(values: np.ndarray) -> Dict[str, float]:
+    """mean, std (population), max, min of a 1-D array; NaN for none."""
+    v = np.asarray(values, np.float64).ravel()
+    if v.size == 0:
+        return {k: float("nan") for k in ("mean", "std", "max", "min")}
+    return {"mean": float(v.mean()), "std": float(v.std()), "max": float(v.max()),
+            "min": float(v.min())}
+
+
+def motion_statistics(poses: Sequence[gtsam.Pose3],
+                      pairs: Optional[Sequence[Tuple[int, int]]] = None) -> Dict[str, Dict[str, float]]:
+    """{'rotation_deg': {mean, std, max, min}, 'translation_m': {...}} as the paper's Table 1."""
+    rot, trans = relative_motions(poses, pairs)
+    return {"rotation_deg": summarise(rot), "translation_m": summarise(trans)}
+
+
+# ---------------------------------------------------------------------------------------
+# entropy
+# ---------------------------------------------------------------------------------------
+def entropy(probs: np.ndarray, axis: int = -1, normalise: bool = False) -> np.ndarray:
+    """Shannon entropy (nats) of probabilities along ``axis``; / log C with ``normalise``."""
+    p = np.asarray(probs, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -np.sum(np.where(p > 0, p * np.log(p), 0.0), axis=axis)
+    return h / np.log(p.shape[axis]) if normalise else h
+
+
+def entropy_from_logits(logits: np.ndarray, axis: int = -1, normalise: bool = False) -> np.ndarray:
+    """Entropy of softmax(logits), computed stably from log-softmax."""
+    z = np.asarray(logits, np.float64)
+    z = z - z.max(axis=axis, keepdims=True)
+    logp = z - np.log(np.sum(np.exp(z), axis=axis, keepdims=True))
+    h = -np.sum(np.exp(logp) * logp, axis=axis)
+    return h / np.log(z.shape[axis]) if normalise else h

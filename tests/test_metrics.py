@@ -1,0 +1,148 @@
+import gtsam
+import numpy as np
+import pytest
+
+from scenecode_graph import metrics as M
+from scenecode_graph.errors import DataError
+
+
+def test_confusion_hand_case():
+    # gt: 4 pixels of bed (1), 2 of books (2), 2 unknown (ignored); pred as below
+    gt = np.array([1, 1, 1, 1, 2, 2, 0, 0])
+    pred = np.array([1, 1, 1, 2, 2, 0, 5, 1])
+    cm = M.confusion_matrix(gt, pred)
+    assert cm.sum() == 6 and cm[0].sum() == 0
+    assert cm[1, 1] == 3 and cm[1, 2] == 1 and cm[2, 2] == 1 and cm[2, 0] == 1
+    assert M.pixel_accuracy(cm) == pytest.approx(4 / 6)
+    assert M.class_accuracy(cm) == pytest.approx((3 / 4 + 1 / 2) / 2)
+    iou = M.iou_per_class(cm)
+    # bed: tp 3, gt 4, pred 3 -> 3/4; books: tp 1, gt 2, pred 2 -> 1/3; class 5 never seen
+    # (the unknown-gt pixel predicted 5 is masked), so it is left out of the mean
+    assert iou[0] == pytest.approx(3 / 4) and iou[1] == pytest.approx(1 / 3)
+    assert np.isnan(iou[4])
+    assert M.mean_iou(cm) == pytest.approx((3 / 4 + 1 / 3) / 2)
+
+
+def test_miou_counts_classes_only_predicted():
+    gt = np.array([1, 1])
+    pred = np.array([1, 3])  # ceiling predicted, never in gt: IoU 0, counted in the mean
+    cm = M.confusion_matrix(gt, pred)
+    assert M.mean_iou(cm) == pytest.approx((1 / 2 + 0) / 2)
+    assert M.class_accuracy(cm) == pytest.approx(1 / 2)  # class acc over gt classes only
+
+
+def test_accumulator_sums_matrices_not_means():
+    acc = M.SemanticAccumulator()
+    acc.update(np.ones((2, 2), int), np.ones((2, 2), int))  # 4 correct bed pixels
+    acc.update(np.array([[1, 2]]), np.array([[2, 2]]))       # one wrong bed, one right books
+    s = acc.scores()
+    assert s["pixel_acc"] == pytest.approx(5 / 6)
+    # summed: bed tp 4 gt 5 pred 4 -> 4/5; books tp 1 gt 1 pred 2 -> 1/2
+    assert s["miou"] == pytest.approx((4 / 5 + 1 / 2) / 2)
+    assert s["iou"]["bed"] == pytest.approx(0.8) and s["iou"]["tv"] is None
+
+
+def test_confusion_rejects_bad_ids():
+    with pytest.raises(DataError, match="ids 0..13"):
+        M.confusion_matrix(np.array([1, 14]), np.array([1, 1]))
+    with pytest.raises(DataError, match="shape"):
+        M.confusion_matrix(np.zeros(3, int), np.zeros(4, int))
+
+
+def test_depth_metrics_known_values():
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]])       # last pixel invalid
+    pred = np.array([[1.1, 1.8], [4.0, 9.0]])
+    m = M.depth_metrics(pred, gt)
+    assert m["valid_pixels"] == 3
+    assert m["abs_rel"] == pytest.approx((0.1 + 0.1 + 0) / 3)
+    assert m["rmse"] == pytest.approx(np.sqrt((0.01 + 0.04) / 3))
+    p = lambda d: 2.0 / (2.0 + d)
+    assert m["proximity_l1"] == pytest.approx((abs(p(1.1) - p(1)) + abs(p(1.8) - p(2))) / 3)
+    acc = M.DepthAccumulator()
+    acc.update(pred, gt)
+    acc.update(gt, gt)
+    assert acc.scores()["abs_rel"] == pytest.approx(m["abs_rel"] / 2)
+
+
+def _random_traj(rng, n=20):
+    return [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3))
+            for _ in range(n)]
+
+
+def test_ate_sim3_recovers_similarity_and_se3_does_not():
+    rng = np.random.default_rng(0)
+    gt = M.positions(_random_traj(rng))
+    R = gtsam.Rot3.Expmap(np.array([0.3, -0.5, 1.0])).matrix()
+    t = np.array([1.0, -2.0, 0.5])
+    s = 0.5
+    est = (gt - t) @ R / s  # est such that s R est + t = gt
+    res = M.ate(est, gt, sim3=True)
+    assert res["rmse"] < 1e-9 and res["scale"] == pytest.approx(s)
+    assert np.allclose(res["rotation"], R) and np.allclose(res["translation"], t)
+    # rigid alignment only: the error is that of the best rigid fit of a scaled trajectory,
+    # i.e. |1 - 1/s| times the spread of the centred positions (rotation is still exact)
+    centred = gt - gt.mean(0)
+    expected = abs(1 / s - 1) * np.sqrt(np.mean(np.sum(centred ** 2, 1)))
+    assert M.ate_rmse(est, gt) == pytest.approx(expected, rel=1e-9)
+
+
+def test_ate_rigid_exact_and_offset():
+    rng = np.random.default_rng(1)
+    traj = _random_traj(rng, 10)
+    T = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([0.1, 0.2, -0.3])), np.array([3.0, 0, 1]))
+    moved = [T.compose(p) for p in traj]
+    assert M.ate_rmse(moved, traj) < 1e-9
+    # two points at the wrong distance: rigid alignment centres them (0.5 m off each), a
+    # similarity alignment scales the error away
+    gt = np.array([[0.0, 0, 0], [2.0, 0, 0]])
+    est = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    assert M.ate_rmse(est, gt) == pytest.approx(0.5)
+    assert M.ate_rmse(est, gt, sim3=True) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ate_bad_input():
+    with pytest.raises(DataError, match="differ in length"):
+        M.ate(np.zeros((3, 3)), np.zeros((4, 3)))
+    with pytest.raises(DataError, match="distinct"):
+        M.ate(np.zeros((3, 3)), np.eye(3), sim3=True)
+    with pytest.raises(DataError, match="NaN"):
+        M.ate(np.full((2, 3), np.nan), np.zeros((2, 3)))
+
+
+def test_associate_timestamps():
+    pairs = M.associate([0.0, 0.1, 0.2, 0.5], [0.005, 0.11, 0.3, 0.49])
+    assert pairs == [(0, 0), (1, 1), (3, 3)]
+
+
+def test_motion_statistics_known_trajectory():
+    # steps of 0.1 m along x, rotating 2, 4, 6 degrees about z
+    poses = [gtsam.Pose3()]
+    for k, deg in enumerate([2.0, 4.0, 6.0]):
+        step = gtsam.Pose3(gtsam.Rot3.Rz(np.deg2rad(deg)), np.array([0.1 * (k + 1), 0, 0]))
+        poses.append(poses[-1].compose(step))
+    st = M.motion_statistics(poses)
+    assert st["rotation_deg"]["mean"] == pytest.approx(4.0)
+    assert st["rotation_deg"]["std"] == pytest.approx(np.std([2, 4, 6]))
+    assert st["rotation_deg"]["max"] == pytest.approx(6.0)
+    assert st["rotation_deg"]["min"] == pytest.approx(2.0)
+    assert st["translation_m"]["mean"] == pytest.approx(0.2)
+    assert st["translation_m"]["max"] == pytest.approx(0.3)
+    rot, trans = M.relative_motions(poses, pairs=[(0, 2)])
+    assert rot[0] == pytest.approx(6.0) and trans[0] == pytest.approx(
+        np.linalg.norm(poses[0].between(poses[2]).translation()))
+    assert M.trajectory_length(poses) == pytest.approx(
+        sum(np.linalg.norm(poses[i + 1].translation() - poses[i].translation()) for i in range(3)))
+
+
+def test_entropy():
+    uniform = np.full((2, 3, 13), 1 / 13)
+    assert np.allclose(M.entropy(uniform), np.log(13))
+    assert np.allclose(M.entropy(uniform, normalise=True), 1.0)
+    onehot = np.zeros(13)
+    onehot[4] = 1
+    assert M.entropy(onehot) == pytest.approx(0.0)
+    logits = np.random.default_rng(0).normal(size=(4, 5, 13)) * 50  # large: must stay finite
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    assert np.allclose(M.entropy_from_logits(logits), M.entropy(p), atol=1e-9)
+    assert np.allclose(M.entropy(p.transpose(2, 0, 1), axis=0), M.entropy(p))
