@@ -1,0 +1,238 @@
+"""Result files, all written atomically: trajectories, depth / label / entropy PNGs, metrics.json.
+
+Every writer goes through ``atomic_open``: the data goes to a temp file in the target's folder,
+is flushed to disk, and only then replaces the target with ``os.replace``. An exception or a
+kill mid-write leaves the previous file (or none) in place, never half a file; the temp file is
+removed on an exception (a killed process can leave a hidden ``.NAME.*.tmp`` beside it).
+
+Formats
+  * trajectory: TUM RGB-D, one line per pose ``timestamp tx ty tz qx qy qz qw`` (T_world_cam,
+    metres, Hamilton unit quaternion), ``#`` comment header.
+  * depth PNG: uint16, ``value = round(metres * 5000)`` (the TUM / dataset-folder depth factor:
+    0.2 mm steps); 0 = invalid (also for NaN / non-positive input); depths beyond 13.107 m are
+    clipped to 65535 so far predictions never abort a run.
+  * labels: ``NAME.png`` uint8 raw ids 0..13 (0 = unknown) and ``NAME_colour.png`` coloured with
+    ``classes.colourise``.
+  * entropy / uncertainty PNGs: 8-bit RGB through a matplotlib colour map; entropy on the fixed
+    range [0, log 13] nats so maps are comparable across keyframes and runs, depth standard
+    deviation on [0, vmax] metres (default: the 99th percentile of the map).
+  * metrics.json: exactly ``METRIC_KEYS``; null where unknown (or NaN).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+
+import gtsam
+import numpy as np
+
+from .classes import NUM_CLASSES, colourise
+from .data import image_io
+from .data.folder_format import DEPTH_FACTOR
+from .errors import DataError
+from .geometry import pose_from_tum, pose_to_tum
+
+PathLike = Union[str, Path]
+
+METRIC_KEYS = (
+    "ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
+    "miou_zero_code", "miou_fused", "frames_per_second",
+)
+MAX_ENTROPY = math.log(NUM_CLASSES)
+
+
+# -- atomic writing ------------------------------------------------------------------------
+@contextmanager
+def atomic_open(path: PathLike, mode: str = "w") -> Iterator:
+    """Open a temp file beside ``path`` for writing; it replaces ``path`` only on success."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open writes whole files: mode 'w' or 'wb', not {mode!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+    return Path(path)
+
+
+def atomic_write_text(path: PathLike, text: str) -> Path:
+    with atomic_open(path, "w") as f:
+        f.write(text)
+    return Path(path)
+
+
+def to_jsonable(obj):
+    """numpy scalars/arrays to Python, NaN/inf to None, Paths to str (recursively)."""
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def atomic_write_json(path: PathLike, obj, indent: int = 2) -> Path:
+    """JSON of ``obj`` (through ``to_jsonable``: strict JSON, NaN becomes null)."""
+    text = json.dumps(to_jsonable(obj), indent=indent, allow_nan=False, sort_keys=False)
+    return atomic_write_text(path, text + "\n")
+
+
+def _png_bytes(img: np.ndarray, path: PathLike) -> bytes:
+    import cv2
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    if not ok:
+        raise DataError("cannot encode PNG", path)
+    return buf.tobytes()
+
+
+# -- trajectories --------------------------------------------------------------------------
+def write_tum_trajectory(path: PathLike, timestamps: Sequence[float],
+                         poses: Sequence[gtsam.Pose3]) -> Path:
+    """TUM trajectory file of T_world_cam poses (see the module docstring)."""
+    if len(timestamps) != len(poses):
+        raise DataError(f"{len(timestamps)} timestamps for {len(poses)} poses", path)
+    lines = ["# timestamp tx ty tz qx qy qz qw (T_world_cam, metres)"]
+    for t, pose in zip(timestamps, poses):
+        row = pose_to_tum(pose)
+        if not (np.isfinite(row).all() and math.isfinite(float(t))):
+            raise DataError(f"pose at timestamp {t} is not finite", path)
+        lines.append(f"{float(t):.6f} " + " ".join(f"{v:.9f}" for v in row))
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def read_tum_trajectory(path: PathLike) -> Tuple[np.ndarray, List[gtsam.Pose3]]:
+    """Timestamps and poses of a TUM trajectory file; errors name the file and line."""
+    stamps, poses = [], []
+    for n, line in enumerate(image_io.read_text_lines(path), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        vals = image_io.parse_floats(fields, path, n, count=8)
+        stamps.append(vals[0])
+        poses.append(pose_from_tum(vals[1:], str(path), n))
+    return np.asarray(stamps, np.float64), poses
+
+
+# -- images --------------------------------------------------------------------------------
+def write_depth_png(path: PathLike, depth: np.ndarray, depth_factor: float = DEPTH_FACTOR) -> Path:
+    """uint16 depth PNG, metres * depth_factor; invalid (NaN, <= 0) -> 0, far -> clipped."""
+    d = np.asarray(depth, np.float64)
+    if d.ndim != 2:
+        raise DataError(f"depth must be HxW, got shape {d.shape}", path)
+    q = np.where(np.isfinite(d) & (d > 0), np.rint(np.clip(d, 0, None) * depth_factor), 0)
+    q = np.clip(np.nan_to_num(q, posinf=65535), 0, 65535).astype(np.uint16)
+    return atomic_write_bytes(path, _png_bytes(q, path))
+
+
+def write_label_pngs(path: PathLike, labels: np.ndarray) -> Tuple[Path, Path]:
+    """Raw ids to ``path`` and their colours to ``<stem>_colour.png`` beside it."""
+    path = Path(path)
+    lab = np.asarray(labels)
+    if lab.ndim != 2:
+        raise DataError(f"labels must be HxW, got shape {lab.shape}", path)
+    if lab.size and (lab.min() < 0 or lab.max() > NUM_CLASSES):
+        raise DataError(f"label ids outside 0..{NUM_CLASSES} (found {lab.min()}..{lab.max()})",
+                        path)
+    colour_path = path.with_name(path.stem + "_colour.png")
+    atomic_write_bytes(path, _png_bytes(lab.astype(np.uint8), path))
+    atomic_write_bytes(colour_path, _png_bytes(colourise(lab)[..., ::-1], colour_path))
+    return path, colour_path
+
+
+def colour_map(values: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis") -> np.ndarray:
+    """HxW values to HxWx3 uint8 RGB on [vmin, vmax]; non-finite values are black."""
+    import matplotlib
+    v = np.asarray(values, np.float64)
+    span = vmax - vmin if vmax > vmin else 1.0
+    x = np.clip((np.nan_to_num(v, nan=vmin) - vmin) / span, 0, 1)
+    rgb = (matplotlib.colormaps[cmap](x)[..., :3] * 255 + 0.5).astype(np.uint8)
+    rgb[~np.isfinite(v)] = 0
+    return rgb
+
+
+def write_colour_mapped_png(path: PathLike, values: np.ndarray, vmin: float, vmax: float,
+                            cmap: str = "viridis") -> Path:
+    v = np.asarray(values)
+    if v.ndim != 2:
+        raise DataError(f"map must be HxW, got shape {v.shape}", path)
+    return atomic_write_bytes(path, _png_bytes(colour_map(v, vmin, vmax, cmap)[..., ::-1], path))
+
+
+def write_entropy_png(path: PathLike, entropy: np.ndarray, vmax: float = MAX_ENTROPY) -> Path:
+    """Entropy in nats on [0, log 13] (pass vmax=1 for normalised entropy)."""
+    return write_colour_mapped_png(path, entropy, 0.0, vmax, "magma")
+
+
+def write_uncertainty_png(path: PathLike, depth_std: np.ndarray,
+                          vmax: Optional[float] = None) -> Path:
+    """Depth standard deviation (m) on [0, vmax]; vmax defaults to the 99th percentile."""
+    s = np.asarray(depth_std, np.float64)
+    if vmax is None:
+        fin = s[np.isfinite(s)]
+        vmax = float(np.percentile(fin, 99)) if fin.size else 1.0
+    return write_colour_mapped_png(path, s, 0.0, vmax, "inferno")
+
+
+def write_keyframe_pngs(out_dir: PathLike, kf_id: int, depth: Optional[np.ndarray] = None,
+                        labels: Optional[np.ndarray] = None,
+                        entropy: Optional[np.ndarray] = None,
+                        depth_std: Optional[np.ndarray] = None) -> Dict[str, Path]:
+    """A keyframe's maps as ``kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``."""
+    out = Path(out_dir)
+    stem = f"kf_{int(kf_id):06d}"
+    written: Dict[str, Path] = {}
+    if depth is not None:
+        written["depth"] = write_depth_png(out / f"{stem}_depth.png", depth)
+    if labels is not None:
+        written["labels"], written["labels_colour"] = write_label_pngs(
+            out / f"{stem}_labels.png", labels)
+    if entropy is not None:
+        written["entropy"] = write_entropy_png(out / f"{stem}_entropy.png", entropy)
+    if depth_std is not None:
+        written["depth_std"] = write_uncertainty_png(out / f"{stem}_depth_std.png", depth_std)
+    return written
+
+
+# -- metrics -------------------------------------------------------------------------------
+def metrics_record(**values) -> Dict[str, Optional[float]]:
+    """The metrics.json record: every key of METRIC_KEYS, null where not given or NaN."""
+    unknown = sorted(set(values) - set(METRIC_KEYS))
+    if unknown:
+        raise DataError(f"unknown metrics {unknown}; metrics.json holds exactly {list(METRIC_KEYS)}")
+    rec = {}
+    for k in METRIC_KEYS:
+        v = values.get(k)
+        rec[k] = None if v is None or not math.isfinite(float(v)) else float(v)
+    return rec
+
+
+def write_metrics_json(path: PathLike, metrics: Mapping[str, Optional[float]]) -> Path:
+    """metrics.json with exactly METRIC_KEYS (missing ones null, unknown ones refused)."""
+    return atomic_write_json(path, metrics_record(**dict(metrics)))
