@@ -35,6 +35,13 @@ def depth_derivative(prox: np.ndarray, a: float = PROXIMITY_A) -> np.ndarray:
     return -a / prox ** 2
 
 
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis (the class channels)."""
+    z = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
 @dataclass
 class LinearDecoding:
     """A keyframe's precomputed linear decoders at one resolution (see module docstring)."""
