@@ -1,0 +1,52 @@
+"""Training losses of section 3.1, each per image averaged over valid pixels.
+
+* eq. 3: L1 on proximity with per-pixel uncertainty b: |p~ - p| / b + log b
+* eq. 4: cross-entropy of the softmax logits against one-hot labels, unknown pixels masked
+* KL(q(c | x) || N(0, I)) of each code, divided by the pixel count so that recon + KL is the
+  negative ELBO per pixel (recon terms are per-pixel means)
+* Kendall et al. 2018 task weighting: exp(-s) CE + s with a learnt s for the semantic task;
+  depth's task uncertainty is b itself (eq. 3 is that form, per pixel).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def proximity_l1_uncertainty(pred, target, b, valid):
+    """Mean over valid pixels of eq. 3. pred/target/b BxHxW, valid BxHxW bool."""
+    term = (pred - target).abs() / b + torch.log(b)
+    return _masked_mean(term, valid)
+
+
+def masked_cross_entropy(logits, labels):
+    """Eq. 4 over pixels whose label channel is >= 0. logits BxCxHxW, labels BxHxW int64."""
+    valid = labels >= 0
+    ce = F.cross_entropy(logits, labels.clamp(min=0), reduction="none")
+    return _masked_mean(ce, valid)
+
+
+def kl_standard_normal(mu, logvar):
+    """KL(N(mu, exp(logvar)) || N(0, I)), summed over code dimensions, mean over the batch."""
+    return (-0.5 * (1 + logvar - mu ** 2 - logvar.exp()).sum(1)).mean()
+
+
+def _masked_mean(term, valid):
+    valid = valid.to(term.dtype)
+    return (term * valid).sum() / valid.sum().clamp(min=1.0)
+
+
+def total_loss(out, prox, valid, labels, semantic_log_var, kl_beta: float):
+    """(loss, dict of float parts) for one batch of ``SceneCodeNet.forward_train`` output."""
+    l_d = proximity_l1_uncertainty(out["proximity"], prox, out["uncertainty"], valid)
+    l_s = masked_cross_entropy(out["logits"], labels)
+    loss = l_d + torch.exp(-semantic_log_var) * l_s + semantic_log_var
+    parts = {"depth": l_d.detach(), "semantic": l_s.detach()}
+    if "mu_d" in out:
+        npix = float(prox.shape[-1] * prox.shape[-2])
+        kl = (kl_standard_normal(out["mu_d"], out["logvar_d"])
+              + kl_standard_normal(out["mu_s"], out["logvar_s"])) / npix
+        loss = loss + kl_beta * kl
+        parts["kl"] = kl.detach()
+    parts["loss"] = loss.detach()
+    return loss, {k: float(v) for k, v in parts.items()}
