@@ -1,0 +1,108 @@
+"""The project folder format: round trip, optional modalities, atomic and refused writes."""
+import json
+
+import numpy as np
+import pytest
+
+from scenecode_graph.data.folder_format import FolderDataset, FolderSource, FolderWriter
+from scenecode_graph.data.frame import Frame
+from scenecode_graph.errors import DataError
+from scenecode_graph.geometry import PinholeCamera, look_at
+
+CAM = PinholeCamera(40.0, 41.0, 15.5, 11.5, 32, 24)
+
+
+def make_frames(n, seed=0, cam=CAM, depth=True, labels=True, instances=True, pose=True):
+    rng = np.random.default_rng(seed)
+    h, w = cam.shape
+    out = []
+    for i in range(n):
+        d = rng.uniform(0.3, 8.0, (h, w)).astype(np.float32)
+        d[0, :3] = 0.0  # invalid pixels survive as 0
+        out.append(Frame(
+            rgb=rng.random((h, w, 3)).astype(np.float32), camera=cam,
+            depth=d if depth else None,
+            labels=rng.integers(0, 14, (h, w)).astype(np.uint8) if labels else None,
+            instances=rng.integers(0, 3000, (h, w)).astype(np.int32) if instances else None,
+            pose=look_at([0.1 * i, 0.2, 1.0], [1.0, 3.0, 0.5]) if pose else None,
+            timestamp=0.25 * i, source=f"mem{i}"))
+    return out
+
+
+def test_round_trip_two_sequences(tmp_path):
+    frames_a, frames_b = make_frames(3, 0), make_frames(2, 1)
+    w = FolderWriter(tmp_path)
+    assert w.write_sequence("a", frames_a) == tmp_path / "a"
+    w.write_sequence("b", frames_b)
+    meta = json.loads((tmp_path / "dataset.json").read_text())
+    assert meta == {"format": "scenecode-folder", "version": 1, "sequences": ["a", "b"]}
+    ds = FolderDataset(tmp_path)
+    assert ds.sequences == ["a", "b"]
+    assert len(list(ds)) == 5
+    src = ds.sequence("a")
+    assert len(src) == 3 and src.camera == CAM
+    for orig, got in zip(frames_a, src):
+        assert np.abs(got.rgb - orig.rgb).max() <= 0.5 / 255 + 1e-6
+        assert np.abs(got.depth - orig.depth).max() <= 0.5 / 5000 + 1e-6
+        assert np.all(got.depth[0, :3] == 0)
+        np.testing.assert_array_equal(got.labels, orig.labels)
+        np.testing.assert_array_equal(got.instances, orig.instances)
+        assert got.pose.equals(orig.pose, 1e-6)
+        assert got.timestamp == pytest.approx(orig.timestamp)
+    assert len(list((tmp_path).glob(".*partial"))) == 0
+
+
+def test_optional_modalities_absent(tmp_path):
+    frames = make_frames(2, depth=False, labels=False, instances=False, pose=False)
+    FolderWriter(tmp_path).write_sequence("rgb_only", frames)
+    seq = tmp_path / "rgb_only"
+    assert not (seq / "depth").exists() and not (seq / "poses.txt").exists()
+    f = FolderSource(seq)[1]
+    assert f.depth is None and f.labels is None and f.instances is None and f.pose is None
+    assert f.rgb.shape == (24, 32, 3)
+
+
+def test_changing_frame_size_is_refused_and_leaves_nothing(tmp_path):
+    w = FolderWriter(tmp_path)
+    w.write_sequence("good", make_frames(1))
+    big = make_frames(1, cam=PinholeCamera(40.0, 41.0, 15.5, 11.5, 40, 30))
+    with pytest.raises(DataError, match="frame 1 .*size 40x30 differs .* 32x24"):
+        w.write_sequence("bad", make_frames(1) + big)
+    assert not (tmp_path / "bad").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".") and
+            p.name != ".dataset.lock"] == []
+    assert FolderDataset(tmp_path).sequences == ["good"]
+
+
+def test_interrupted_write_leaves_no_half_sequence(tmp_path):
+    def frames():
+        yield from make_frames(2)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        FolderWriter(tmp_path).write_sequence("s", frames())
+    assert not (tmp_path / "s").exists() and not (tmp_path / "dataset.json").exists()
+    assert [p for p in tmp_path.iterdir() if p.name.endswith(".partial")] == []
+
+
+def test_existing_sequence_is_kept_unless_overwrite(tmp_path):
+    w = FolderWriter(tmp_path)
+    w.write_sequence("s", make_frames(3))
+    with pytest.raises(DataError, match="already exists"):
+        w.write_sequence("s", make_frames(1))
+    w.write_sequence("s", make_frames(1), overwrite=True)
+    assert len(FolderDataset(tmp_path).sequence("s")) == 1
+    assert FolderDataset(tmp_path).sequences == ["s"]
+
+
+def test_modality_in_some_frames_only_is_refused(tmp_path):
+    frames = make_frames(1) + make_frames(1, depth=False)
+    with pytest.raises(DataError, match=r"frame 1 .*\['depth'\]"):
+        FolderWriter(tmp_path).write_sequence("s", frames)
+
+
+def test_depth_beyond_uint16_range_is_refused(tmp_path):
+    frames = make_frames(1)
+    frames[0].depth[5, 5] = 14.0
+    with pytest.raises(DataError, match="exceeds the uint16 range"):
+        FolderWriter(tmp_path).write_sequence("s", frames)
