@@ -46,21 +46,37 @@ METRIC_KEYS = (
 MAX_ENTROPY = math.log(NUM_CLASSES)
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp makes 0600 files; results get the mode an ordinary open() would give them
+FILE_MODE = 0o666 & ~_read_umask()
+
+
+def make_temp_beside(path: Path) -> Tuple[int, str]:
+    """A temp file (fd, name) in ``path``'s folder, hidden, with the usual file mode."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    os.chmod(tmp, FILE_MODE)
+    return fd, tmp
+
+
 # -- atomic writing ------------------------------------------------------------------------
 @contextmanager
 def atomic_open(path: PathLike, mode: str = "w") -> Iterator:
     """Open a temp file beside ``path`` for writing; it replaces ``path`` only on success."""
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open writes whole files: mode 'w' or 'wb', not {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    fd, tmp = make_temp_beside(Path(path))
     try:
         with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, Path(path))
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -119,3 +119,8 @@ def test_atomic_write_json_is_strict(tmp_path):
     p = O.atomic_write_json(tmp_path / "r.json", {"a": np.arange(3), "b": {"c": np.inf},
                                                   "d": np.bool_(True)})
     assert json.loads(p.read_text()) == {"a": [0, 1, 2], "b": {"c": None}, "d": True}
+
+
+def test_written_files_get_the_ordinary_mode(tmp_path):
+    p = O.atomic_write_text(tmp_path / "sub" / "a.txt", "x")  # parent folders are made
+    assert (p.stat().st_mode & 0o777) == O.FILE_MODE

@@ -1,0 +1,341 @@
+"""Logging a run to rerun (rerun-sdk 0.41): frames, keyframes, point cloud, the factor graph.
+
+``RerunLogger(target)`` with target
+  * ``'save:FILE.rrd'``: record to a file. The stream goes to a hidden temp file beside it that
+    replaces FILE.rrd on ``close()``, so an interrupted run never leaves half an .rrd there;
+  * ``'spawn'``: start a viewer and stream to it;
+  * ``'connect'`` or ``'connect:URL'``: stream to a running viewer (default
+    ``rerun+http://127.0.0.1:9876/proxy``);
+  * ``None``: every method does nothing (the API can always be called).
+
+Entities (world is right-handed, z up; cameras x right, y down, z forward)::
+
+  /                                   AnnotationContext: the 13 classes' names and colours (static)
+  world/camera                        Transform3D T_world_cam of the current frame    [frame]
+  world/camera/image                  Pinhole, with .../rgb Image
+  world/keyframes/kf_N                Transform3D of keyframe N (re-logged when optimised)
+  world/keyframes/kf_N/image          Pinhole, with .../rgb Image, .../depth DepthImage (metres,
+                                      back-projects in 3-D), .../labels SegmentationImage
+  maps/kf_N/entropy, maps/kf_N/depth_std   colour-mapped 2-D images
+  world/trajectory/{frames,keyframes,ground_truth}   LineStrips3D of camera centres
+  world/points/rgb, world/points/class     the fused point cloud by image colour / by class
+  factor_graph                        GraphNodes + GraphEdges (see ``log_graph``)
+  factor_errors/NAME                  Scalars, one series per factor  [optimiser_iteration]
+  scalars/NAME                        Scalars (tracking quality, timings, ...)
+
+Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only
+for the factor errors, then disabled again so frame data does not carry a stale iteration).
+
+The factor graph is drawn as a bipartite graph, the usual factor-graph picture: rerun's
+GraphEdges join exactly two nodes while a factor may join several variables, so each factor is
+a node of its own (small, coloured and labelled by its type, e.g. 'photometric') with an edge to
+each of its variables. Variables are the larger nodes 'x3', 'd3', 's3' (pose, depth code,
+semantic code of keyframe 3), placed in rows by kind and in columns by keyframe index.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+from pathlib import Path
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import gtsam
+import numpy as np
+import rerun as rr
+
+from .classes import CLASS_COLOURS, CLASS_NAMES
+from .errors import DataError
+from .geometry import PinholeCamera
+from .keys import describe
+from .outputs import MAX_ENTROPY, colour_map, make_temp_beside
+
+FRAME = "frame"
+ITERATION = "optimiser_iteration"
+_VAR_ROWS = {"x": 0, "d": 1, "s": 2}
+_VAR_COLOURS = {"x": (66, 133, 244), "d": (52, 168, 83), "s": (251, 188, 5)}
+_FACTOR_COLOURS = [(219, 68, 55), (171, 71, 188), (0, 172, 193), (255, 112, 67),
+                   (124, 179, 66), (92, 107, 192), (141, 110, 99), (120, 144, 156)]
+
+Node = Union[str, Tuple[str, str]]
+Factor = Tuple[str, str, Sequence[str]]  # (factor id, factor type, variable ids)
+
+
+def _split_symbol(node_id: str) -> Tuple[str, int]:
+    """'x3' -> ('x', 3); anything else -> ('?', -1)."""
+    if len(node_id) > 1 and node_id[0].isalpha() and node_id[1:].isdigit():
+        return node_id[0], int(node_id[1:])
+    return "?", -1
+
+
+def graph_elements(graph: gtsam.NonlinearFactorGraph,
+                   factor_types: Optional[Sequence[str]] = None
+                   ) -> Tuple[List[str], List[Factor]]:
+    """Variables and factors of a gtsam graph in ``log_graph``'s form.
+
+    ``factor_types[i]`` names factor i's type (CustomFactors all share one C++ class, so the
+    builder that made them knows their type best); default: the factor's class name.
+    """
+    nodes: Dict[str, None] = {}
+    factors: List[Factor] = []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:  # removed factors leave a null slot
+            continue
+        names = [describe(k) for k in f.keys()]
+        for n in names:
+            nodes.setdefault(n)
+        kind = factor_types[i] if factor_types is not None else type(f).__name__
+        factors.append((f"f{i}", kind, names))
+    return list(nodes), factors
+
+
+def read_rrd_entities(path: Union[str, Path]) -> Dict[str, set]:
+    """Entity path -> component column names in a saved .rrd (for checks and tests)."""
+    from rerun.chunk import RrdReader
+    if not Path(path).is_file():
+        raise DataError("file not found", path)
+    out: Dict[str, set] = {}
+    for chunk in RrdReader(str(path)).stream():
+        cols = set(chunk.to_record_batch().schema.names)
+        out.setdefault(chunk.entity_path, set()).update(cols)
+    return out
+
+
+class RerunLogger:
+    """See the module docstring. All methods are no-ops when the target is None."""
+
+    def __init__(self, target: Optional[str], app_id: str = "scenecode_graph",
+                 recording_id: Optional[str] = None):
+        self.target = target
+        self.rec: Optional[rr.RecordingStream] = None
+        self._final: Optional[Path] = None
+        self._tmp: Optional[str] = None
+        self._iteration = -1
+        self._traj: Dict[str, List[np.ndarray]] = {"frames": [], "ground_truth": []}
+        self._kf_pos: Dict[int, np.ndarray] = {}
+        self._factor_colour: Dict[str, Tuple[int, int, int]] = {}
+        if target is None:
+            return
+        rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        if target.startswith("save:"):
+            final = Path(target[5:])
+            if not target[5:]:
+                raise DataError(f"rerun target {target!r}: give a file, e.g. save:run.rrd")
+            fd, self._tmp = make_temp_beside(final)
+            os.close(fd)
+            self._final = final
+            rec.save(self._tmp)
+        elif target == "spawn":
+            rec.spawn()
+        elif target == "connect" or target.startswith("connect:"):
+            rec.connect_grpc(target[8:] or None)
+        else:
+            raise DataError(f"unknown rerun target {target!r}: use save:FILE.rrd, spawn, "
+                            f"connect or connect:URL")
+        self.rec = rec
+        rec.log("/", rr.AnnotationContext(
+            [rr.AnnotationInfo(id=i, label=name, color=tuple(int(c) for c in CLASS_COLOURS[i]))
+             for i, name in enumerate(CLASS_NAMES)]), static=True)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        atexit.register(self.close)
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None
+
+    # -- time --------------------------------------------------------------------------------
+    def set_frame(self, index: int) -> None:
+        if self.rec is not None:
+            self.rec.set_time(FRAME, sequence=int(index))
+
+    # -- cameras and images -----------------------------------------------------------------
+    def _log_pose(self, path: str, pose: gtsam.Pose3) -> None:
+        self.rec.log(path, rr.Transform3D(translation=np.asarray(pose.translation(), float),
+                                          mat3x3=pose.rotation().matrix()))
+
+    def _log_pinhole(self, path: str, camera: PinholeCamera) -> None:
+        self.rec.log(path, rr.Pinhole(image_from_camera=camera.K, width=int(camera.width),
+                                      height=int(camera.height)))
+
+    @staticmethod
+    def _rgb8(rgb: np.ndarray) -> np.ndarray:
+        rgb = np.asarray(rgb)
+        if rgb.dtype == np.uint8:
+            return rgb
+        return (np.clip(np.nan_to_num(rgb), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+    def _log_strip(self, name: str, points: List[np.ndarray], colour) -> None:
+        if len(points) >= 2:
+            self.rec.log(f"world/trajectory/{name}",
+                         rr.LineStrips3D([np.asarray(points)], colors=[colour], radii=[0.005]))
+
+    def log_frame(self, index: int, frame, pose: Optional[gtsam.Pose3]) -> None:
+        """A tracked frame: image, estimated pose T_world_cam, ground-truth trajectory if known."""
+        if self.rec is None:
+            return
+        self.set_frame(index)
+        if pose is not None:
+            self._log_pose("world/camera", pose)
+            self._traj["frames"].append(np.asarray(pose.translation(), float))
+            self._log_strip("frames", self._traj["frames"], (255, 255, 255))
+        self._log_pinhole("world/camera/image", frame.camera)
+        self.rec.log("world/camera/image/rgb", rr.Image(self._rgb8(frame.rgb)))
+        if getattr(frame, "pose", None) is not None:
+            self._traj["ground_truth"].append(np.asarray(frame.pose.translation(), float))
+            self._log_strip("ground_truth", self._traj["ground_truth"], (128, 128, 128))
+
+    def log_keyframe(self, kf_id: int, rgb: np.ndarray, camera: PinholeCamera,
+                     pose: gtsam.Pose3, depth: Optional[np.ndarray] = None,
+                     labels: Optional[np.ndarray] = None, entropy: Optional[np.ndarray] = None,
+                     depth_std: Optional[np.ndarray] = None) -> None:
+        """A keyframe's image, pose and maps (call again after optimisation to update them)."""
+        if self.rec is None:
+            return
+        base = f"world/keyframes/kf_{int(kf_id)}"
+        self.log_keyframe_pose(kf_id, pose)
+        self._log_pinhole(f"{base}/image", camera)
+        self.rec.log(f"{base}/image/rgb", rr.Image(self._rgb8(rgb)))
+        if depth is not None:
+            d = np.asarray(depth, np.float32)
+            d = np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
+            self.rec.log(f"{base}/image/depth", rr.DepthImage(d, meter=1.0))
+        if labels is not None:
+            self.rec.log(f"{base}/image/labels",
+                         rr.SegmentationImage(np.asarray(labels, np.uint8), opacity=0.5))
+        if entropy is not None:
+            self.rec.log(f"maps/kf_{int(kf_id)}/entropy",
+                         rr.Image(colour_map(entropy, 0.0, MAX_ENTROPY, "magma")))
+        if depth_std is not None:
+            s = np.asarray(depth_std, np.float64)
+            fin = s[np.isfinite(s)]
+            vmax = float(np.percentile(fin, 99)) if fin.size else 1.0
+            self.rec.log(f"maps/kf_{int(kf_id)}/depth_std",
+                         rr.Image(colour_map(s, 0.0, vmax, "inferno")))
+
+    def log_keyframe_pose(self, kf_id: int, pose: gtsam.Pose3) -> None:
+        """Update a keyframe's pose (and the keyframe trajectory), e.g. after mapping."""
+        if self.rec is None:
+            return
+        self._log_pose(f"world/keyframes/kf_{int(kf_id)}", pose)
+        self._kf_pos[int(kf_id)] = np.asarray(pose.translation(), float)
+        self._log_strip("keyframes", [self._kf_pos[k] for k in sorted(self._kf_pos)],
+                        (255, 200, 0))
+
+    # -- 3-D map -----------------------------------------------------------------------------
+    def log_point_cloud(self, points: np.ndarray, colours: Optional[np.ndarray] = None,
+                        class_ids: Optional[np.ndarray] = None) -> None:
+        """Nx3 world points, coloured by image (Nx3 float [0,1] or uint8) and by class id."""
+        if self.rec is None:
+            return
+        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        keep = np.isfinite(pts).all(1)
+        pts = pts[keep]
+        if colours is not None:
+            col = np.asarray(colours).reshape(-1, 3)[keep]
+            self.rec.log("world/points/rgb", rr.Points3D(pts, colors=self._rgb8(col),
+                                                         radii=[0.01]))
+        if class_ids is not None:
+            ids = np.asarray(class_ids).reshape(-1)[keep].astype(np.uint16)
+            self.rec.log("world/points/class", rr.Points3D(pts, class_ids=ids, radii=[0.01]))
+        if colours is None and class_ids is None:
+            self.rec.log("world/points/rgb", rr.Points3D(pts, radii=[0.01]))
+
+    # -- factor graph ------------------------------------------------------------------------
+    def _type_colour(self, kind: str) -> Tuple[int, int, int]:
+        if kind not in self._factor_colour:
+            self._factor_colour[kind] = _FACTOR_COLOURS[len(self._factor_colour)
+                                                        % len(_FACTOR_COLOURS)]
+        return self._factor_colour[kind]
+
+    def log_graph(self, nodes: Iterable[Node], edges: Iterable[Factor]) -> None:
+        """Variables ('x3' or ('x3', label)) and factors ((id, type, [variable ids])).
+
+        Variables that factors name but ``nodes`` does not are added. See the module docstring
+        for the drawing (one node per factor, edges to its variables).
+        """
+        if self.rec is None:
+            return
+        var_ids: List[str] = []
+        var_labels: Dict[str, str] = {}
+        for n in nodes:
+            nid, label = (n, n) if isinstance(n, str) else (str(n[0]), str(n[1]))
+            if nid not in var_labels:
+                var_ids.append(nid)
+            var_labels[nid] = label
+        factors = [(str(fid), str(kind), [str(v) for v in vs]) for fid, kind, vs in edges]
+        for _, _, vs in factors:
+            for v in vs:
+                if v not in var_labels:
+                    var_ids.append(v)
+                    var_labels[v] = v
+        pos: Dict[str, np.ndarray] = {}
+        for v in var_ids:
+            ch, idx = _split_symbol(v)
+            pos[v] = np.array([120.0 * max(idx, 0), 150.0 * _VAR_ROWS.get(ch, 3)])
+        ids, labels, colours, radii, positions, links = [], [], [], [], [], []
+        for v in var_ids:
+            ids.append(v)
+            labels.append(var_labels[v])
+            colours.append(_VAR_COLOURS.get(_split_symbol(v)[0], (200, 200, 200)))
+            radii.append(14.0)
+            positions.append(pos[v])
+        # factors sharing the same variables are fanned out so they do not sit on each other
+        seen: Dict[Tuple[str, ...], int] = {}
+        for fid, kind, vs in factors:
+            if fid in var_labels:
+                raise DataError(f"factor id {fid!r} is also a variable id")
+            sig = tuple(sorted(vs))
+            k = seen.get(sig, 0)
+            seen[sig] = k + 1
+            centre = np.mean([pos[v] for v in vs], axis=0) if vs else np.zeros(2)
+            offset = np.array([18.0 * k, 55.0 + 18.0 * k]) if len(vs) == 1 else \
+                np.array([0.0, 30.0 + 18.0 * k])
+            ids.append(fid)
+            labels.append(kind)
+            colours.append(self._type_colour(kind))
+            radii.append(6.0)
+            positions.append(centre + offset)
+            links.extend((fid, v) for v in vs)
+        self.rec.log("factor_graph",
+                     rr.GraphNodes(ids, labels=labels, colors=colours, radii=radii,
+                                   positions=np.asarray(positions, np.float32), show_labels=True),
+                     rr.GraphEdges(links, graph_type="undirected"))
+
+    def log_factor_errors(self, iteration: Optional[int], errors: Mapping[str, float]) -> None:
+        """Each factor's error at an optimiser iteration (None: the next of a global counter)."""
+        if self.rec is None:
+            return
+        self._iteration = self._iteration + 1 if iteration is None else int(iteration)
+        self.rec.set_time(ITERATION, sequence=self._iteration)
+        for name, err in errors.items():
+            self.rec.log(f"factor_errors/{rr.escape_entity_path_part(str(name))}",
+                         rr.Scalars(float(err)))
+        self.rec.disable_timeline(ITERATION)
+
+    def log_scalar(self, name: str, value: float) -> None:
+        """A scalar series at the current time; '/' in ``name`` makes a hierarchy."""
+        if self.rec is None:
+            return
+        path = "/".join(rr.escape_entity_path_part(p) for p in str(name).split("/") if p)
+        self.rec.log(f"scalars/{path}", rr.Scalars(float(value)))
+
+    # -- end ---------------------------------------------------------------------------------
+    def close(self) -> Optional[Path]:
+        """Flush and finish; for save: targets, move the complete .rrd into place."""
+        if self.rec is None:
+            return None
+        rec, self.rec = self.rec, None
+        atexit.unregister(self.close)
+        rec.flush()
+        rec.disconnect()
+        if self._tmp is not None:
+            os.replace(self._tmp, self._final)
+            self._tmp = None
+            return self._final
+        return None
+
+    def __enter__(self) -> "RerunLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

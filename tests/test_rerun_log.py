@@ -1,0 +1,100 @@
+import gtsam
+import numpy as np
+import pytest
+
+from scenecode_graph.data.frame import Frame
+from scenecode_graph.errors import DataError
+from scenecode_graph.geometry import PinholeCamera
+from scenecode_graph.keys import D, S, X
+from scenecode_graph.rerun_log import RerunLogger, graph_elements, read_rrd_entities
+
+
+def _tiny_scene(log: RerunLogger):
+    cam = PinholeCamera.from_fov(8, 6, 60.0)
+    rng = np.random.default_rng(0)
+    poses = [gtsam.Pose3(gtsam.Rot3.Rz(0.05 * i), np.array([0.1 * i, 0, 0])) for i in range(3)]
+    for i, pose in enumerate(poses):
+        frame = Frame(rgb=rng.random((6, 8, 3), dtype=np.float32), camera=cam, pose=pose, index=i)
+        log.log_frame(i, frame, pose)
+        log.log_scalar("tracking/inlier_ratio", 0.9)
+    depth = np.full((6, 8), 2.0)
+    depth[0, 0] = np.nan  # must not break the DepthImage
+    labels = rng.integers(0, 14, size=(6, 8))
+    log.log_keyframe(0, frame.rgb, cam, poses[0], depth=depth, labels=labels,
+                     entropy=rng.random((6, 8)), depth_std=rng.random((6, 8)) * 0.1)
+    pts = cam.backproject_image(np.full((6, 8), 2.0)).reshape(-1, 3)
+    log.log_point_cloud(pts, colours=frame.rgb.reshape(-1, 3), class_ids=labels.reshape(-1))
+    log.log_graph(["x0", ("x1", "pose 1"), "d0", "s0"],
+                  [("f0", "prior", ["x0"]), ("f1", "photometric", ["x0", "x1", "d0"]),
+                   ("f2", "zero_code", ["d0"]), ("f3", "semantic", ["x0", "x1", "s0", "s1"])])
+    for it in range(3):
+        log.log_factor_errors(it, {"f1 photometric": 10.0 / (it + 1), "f0 prior": 0.1})
+    log.log_keyframe_pose(0, poses[0])
+
+
+def test_saved_rrd_contains_the_entities(tmp_path):
+    target = tmp_path / "run.rrd"
+    with RerunLogger(f"save:{target}") as log:
+        _tiny_scene(log)
+        assert not target.exists()  # streamed to a temp file until complete
+    ents = read_rrd_entities(target)
+    want = {
+        "/": "AnnotationContext:context",
+        "/world/camera": "Transform3D:translation",
+        "/world/camera/image": "Pinhole:image_from_camera",
+        "/world/camera/image/rgb": "Image:buffer",
+        "/world/keyframes/kf_0": "Transform3D:mat3x3",
+        "/world/keyframes/kf_0/image/depth": "DepthImage:buffer",
+        "/world/keyframes/kf_0/image/labels": "SegmentationImage:buffer",
+        "/maps/kf_0/entropy": "Image:buffer",
+        "/maps/kf_0/depth_std": "Image:buffer",
+        "/world/points/rgb": "Points3D:colors",
+        "/world/points/class": "Points3D:class_ids",
+        "/world/trajectory/frames": "LineStrips3D:strips",
+        "/world/trajectory/ground_truth": "LineStrips3D:strips",
+        "/factor_graph": "GraphEdges:edges",
+        "/scalars/tracking/inlier_ratio": "Scalars:scalars",
+    }
+    for path, column in want.items():
+        assert path in ents, f"{path} missing from the .rrd ({sorted(ents)})"
+        assert column in ents[path], f"{path} lacks {column}: {sorted(ents[path])}"
+    assert "GraphNodes:node_ids" in ents["/factor_graph"]
+    errs = [p for p in ents if p.startswith("/factor_errors/")]
+    assert len(errs) == 2 and all("optimiser_iteration" in ents[p] for p in errs)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_graph_nodes_and_edges_are_bipartite(tmp_path):
+    from rerun.chunk import RrdReader
+    target = tmp_path / "g.rrd"
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1)))
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), gtsam.Pose3(),
+                                       gtsam.noiseModel.Isotropic.Sigma(6, 1)))
+    graph.add(gtsam.PriorFactorVector(D(1), np.zeros(4), gtsam.noiseModel.Isotropic.Sigma(4, 1)))
+    nodes, factors = graph_elements(graph, ["prior", "between", "zero_code"])
+    assert nodes == ["x0", "x1", "d1"]
+    assert factors[1] == ("f1", "between", ["x0", "x1"])
+    log = RerunLogger(f"save:{target}")
+    log.log_graph(nodes + [str("s1")], factors)
+    assert log.close() == target
+    batch = [c for c in RrdReader(str(target)).stream() if c.entity_path == "/factor_graph"]
+    rb = batch[0].to_record_batch()
+    node_ids = rb.column("GraphNodes:node_ids").to_pylist()[0]
+    labels = rb.column("GraphNodes:labels").to_pylist()[0]
+    edges = rb.column("GraphEdges:edges").to_pylist()[0]
+    assert node_ids == ["x0", "x1", "d1", "s1", "f0", "f1", "f2"]
+    assert labels[4:] == ["prior", "between", "zero_code"]
+    pairs = {(e["first"], e["second"]) for e in edges}
+    assert pairs == {("f0", "x0"), ("f1", "x0"), ("f1", "x1"), ("f2", "d1")}
+
+
+def test_disabled_and_bad_targets(tmp_path):
+    off = RerunLogger(None)
+    assert not off.enabled
+    _tiny_scene(off)  # every call is a no-op
+    assert off.close() is None
+    with pytest.raises(DataError, match="unknown rerun target"):
+        RerunLogger("bogus")
+    with pytest.raises(DataError, match="give a file"):
+        RerunLogger("save:")
