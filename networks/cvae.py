@@ -106,8 +106,15 @@ class SceneCodeNet(nn.Module):
         return ref.new_zeros(batch, self.code_size)
 
     def forward(self, rgb, code_d: Optional[torch.Tensor] = None,
-                code_s: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
-        """Predictions for given codes (zero codes where None)."""
+                code_s: Optional[torch.Tensor] = None, *targets,
+                train: bool = False) -> Dict[str, torch.Tensor]:
+        """Predictions for given codes (zero codes where None).
+
+        ``train=True`` is ``forward_train(rgb, code_d, code_s, *targets)`` (prox, labels,
+        noise_d, noise_s): DistributedDataParallel only synchronises gradients through forward.
+        """
+        if train:
+            return self.forward_train(rgb, code_d, code_s, *targets)
         fd, fs, b = self.features(rgb)
         zero = self.zero_code(rgb.shape[0], rgb)
         prox, logits = self.decode(fd, fs, zero if code_d is None else code_d,

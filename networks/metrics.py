@@ -1,0 +1,84 @@
+"""Evaluation metrics of the paper's Figure 4, on a set of frames with ground truth.
+
+Modes: 'discriminative' (a code-size-0 model), 'zero_code' (c = 0, the prior mean) and
+'encoded' (c = the recognition models' mean for the ground truth: the code's capacity).
+Depth: mean |p - p_gt| (proximity) and abs-rel |d - d_gt| / d_gt over valid pixels; semantics:
+pixel accuracy and mean IoU over the classes present (union > 0), unknown pixels ignored.
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional, Sequence
+
+import torch
+
+from scenecode_graph.errors import ModelError
+from scenecode_graph.linear_decoding import MIN_PROXIMITY
+
+from .data import TensorData
+
+
+def default_modes(model):
+    return ("discriminative",) if model.config.code_size == 0 else ("zero_code", "encoded")
+
+
+@torch.no_grad()
+def evaluate(model, data, modes: Optional[Sequence[str]] = None,
+             batch_size: int = 8) -> Dict[str, Dict[str, float]]:
+    """{mode: {proximity_l1, depth_abs_rel, pixel_acc, miou}} on ``data`` (a list of Frames
+    with depth and labels, or a TensorData)."""
+    module = getattr(model, "module", model)
+    cfg = module.config
+    if not isinstance(data, TensorData):
+        data = TensorData.from_frames(list(data), cfg.width, cfg.height)
+    modes = tuple(modes or default_modes(module))
+    for m in modes:
+        if m not in ("discriminative", "zero_code", "encoded"):
+            raise ModelError(f"unknown evaluation mode {m!r}")
+        if (m == "discriminative") != (cfg.code_size == 0):
+            raise ModelError(f"mode {m!r} does not apply to a model of code size {cfg.code_size}")
+    device = next(module.parameters()).device
+    was_training = module.training
+    module.eval()
+    c = cfg.num_classes
+    acc = {m: dict(l1=0.0, absrel=0.0, nd=0, correct=0, ns=0,
+                   inter=torch.zeros(c, dtype=torch.float64),
+                   union=torch.zeros(c, dtype=torch.float64)) for m in modes}
+    try:
+        for i in range(0, len(data), batch_size):
+            rgb, prox, valid, labels = (t.to(device) for t in data.batch(
+                torch.arange(i, min(i + batch_size, len(data)))))
+            fd, fs, _ = module.features(rgb)
+            for m in modes:
+                zero = rgb.new_zeros(rgb.shape[0], cfg.code_size)
+                cd = cs = zero
+                if m == "encoded":
+                    cd, _, cs, _ = module.encode(prox, labels)
+                p, logits = module.decode(fd, fs, cd, cs, rgb.shape[-2:])
+                _accumulate(acc[m], p, logits, prox, valid, labels, cfg.proximity_a, c)
+    finally:
+        module.train(was_training)
+    out = {}
+    for m, a in acc.items():
+        present = a["union"] > 0
+        out[m] = {"proximity_l1": a["l1"] / max(a["nd"], 1),
+                  "depth_abs_rel": a["absrel"] / max(a["nd"], 1),
+                  "pixel_acc": a["correct"] / max(a["ns"], 1),
+                  "miou": float((a["inter"][present] / a["union"][present]).mean())
+                  if present.any() else 0.0}
+    return out
+
+
+def _accumulate(a, p, logits, prox, valid, labels, prox_a, c):
+    pv, gv = p[valid].double(), prox[valid].double()
+    a["l1"] += float((pv - gv).abs().sum())
+    pc = pv.clamp(MIN_PROXIMITY, 1.0)
+    d, dg = prox_a * (1 - pc) / pc, prox_a * (1 - gv) / gv
+    a["absrel"] += float(((d - dg).abs() / dg).sum())
+    a["nd"] += int(valid.sum())
+    known = labels >= 0
+    pred, gt = logits.argmax(1)[known], labels[known]
+    a["correct"] += int((pred == gt).sum())
+    a["ns"] += int(known.sum())
+    a["inter"] += torch.bincount(gt[pred == gt], minlength=c).double().cpu()
+    a["union"] += (torch.bincount(pred, minlength=c) + torch.bincount(gt, minlength=c)).double().cpu()
+    a["union"] -= torch.bincount(gt[pred == gt], minlength=c).double().cpu()

@@ -1,0 +1,179 @@
+"""Train the multitask CVAE: ``python -m scenecode_graph.train --out runs/x [options]``.
+
+Data: ``--data synthetic`` (generated on the fly, a held-out sequence for validation),
+``--data folder --path DIR`` (the project's dataset folder format; the last sequences, or the
+last frames, by ``--val-fraction``, are held out) or ``--data toy`` (a tiny procedural set for
+smoke tests). Writes to --out: checkpoint.pt (every --checkpoint-every steps and each epoch),
+model.pt + model.json (weights and config, what ``networks.load_model`` reads), history.json,
+curves.png and train.log. ``--resume`` continues from --out/checkpoint.pt exactly.
+Under ``torchrun --nproc_per_node N`` it trains with DistributedDataParallel.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+import torch
+
+from networks.checkpoint import save_checkpoint
+from networks.config import NetworkConfig, TrainConfig
+from networks.data import TensorData
+from networks.plot import plot_history
+from networks.training import Trainer
+
+from .errors import SceneCodeError
+
+log = logging.getLogger("scenecode_graph.train")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m scenecode_graph.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", choices=("synthetic", "folder", "toy"), default="synthetic")
+    p.add_argument("--path", help="dataset root for --data folder")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--num-frames", type=int, default=2000, help="synthetic/toy training frames")
+    p.add_argument("--val-frames", type=int, default=100, help="synthetic/toy validation frames")
+    p.add_argument("--sequence-length", type=int, default=100,
+                   help="synthetic frames per generated sequence (more sequences = more rooms)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held out of --data folder")
+    d, t = NetworkConfig(), TrainConfig()
+    p.add_argument("--backbone", default=d.backbone)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--code-size", type=int, default=d.code_size)
+    p.add_argument("--decoder-width", type=int, default=d.decoder_width)
+    p.add_argument("--epochs", type=int, default=t.epochs)
+    p.add_argument("--batch-size", type=int, default=t.batch_size, help="per process")
+    p.add_argument("--lr", type=float, default=t.lr)
+    p.add_argument("--weight-decay", type=float, default=t.weight_decay)
+    p.add_argument("--kl-start-epoch", type=float, default=t.kl_start_epoch)
+    p.add_argument("--kl-ramp-epochs", type=float, default=t.kl_ramp_epochs)
+    p.add_argument("--kl-weight", type=float, default=t.kl_weight)
+    p.add_argument("--jitter", type=float, default=t.jitter)
+    p.add_argument("--no-flip", action="store_true")
+    p.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every, help="steps")
+    p.add_argument("--seed", type=int, default=t.seed)
+    p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--abort-after-step", type=int, default=None,
+                   help="testing: SIGKILL itself after the first checkpoint at or past this step")
+    return p.parse_args(argv)
+
+
+def load_data(args, width, height):
+    """(train frames, val frames)."""
+    if args.data == "toy":
+        from networks.toy_data import toy_frames
+        return (toy_frames(args.num_frames, width, height, args.seed),
+                toy_frames(args.val_frames, width, height, args.seed + 10_000))
+    if args.data == "synthetic":
+        from .data.synthetic import SyntheticSequence
+
+        def frames(n, base):
+            out, s = [], 0
+            while len(out) < n:
+                m = min(args.sequence_length, n - len(out))
+                out.extend(SyntheticSequence(seed=base + s, num_frames=m, width=width,
+                                             height=height))
+                s += 1
+            return out
+        return frames(args.num_frames, args.seed * 1000), frames(args.val_frames,
+                                                                 args.seed * 1000 + 500)
+    from .data.folder_format import FolderDataset
+    from .errors import DataError
+    if not args.path:
+        raise DataError("--data folder needs --path DIR")
+    ds = FolderDataset(args.path)
+    seqs = ds.sequences
+    if len(seqs) >= 2:
+        nval = max(1, round(args.val_fraction * len(seqs)))
+        train = [f for s in seqs[:-nval] for f in ds.sequence(s)]
+        val = [f for s in seqs[-nval:] for f in ds.sequence(s)]
+        return train, val
+    allf = list(ds.sequence(seqs[0]))
+    nval = max(1, round(args.val_fraction * len(allf))) if args.val_fraction > 0 else 0
+    return allf[:len(allf) - nval], allf[len(allf) - nval:]
+
+
+def setup_distributed(device_arg):
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = torch.cuda.is_available() and device_arg != "cpu"
+    if world > 1:
+        import torch.distributed as dist
+        dist.init_process_group("nccl" if cuda else "gloo")
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if cuda:
+            torch.cuda.set_device(local)
+            return f"cuda:{local}", dist.get_rank()
+        return "cpu", dist.get_rank()
+    return ("cuda" if cuda else "cpu"), 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        return run(args)
+    except SceneCodeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device, rank = setup_distributed(args.device)
+    out = Path(args.out)
+    net_cfg = NetworkConfig(backbone=args.backbone, width=args.width, height=args.height,
+                            code_size=args.code_size, decoder_width=args.decoder_width)
+    train_cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                            weight_decay=args.weight_decay, kl_start_epoch=args.kl_start_epoch,
+                            kl_ramp_epochs=args.kl_ramp_epochs, kl_weight=args.kl_weight,
+                            flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
+                            checkpoint_every=args.checkpoint_every)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
+                            handlers=[logging.FileHandler(out / "train.log"),
+                                      logging.StreamHandler(sys.stderr)])
+        log.info("command: %s", " ".join(sys.argv))
+        log.info("network %s", net_cfg.to_dict())
+        log.info("training %s", train_cfg.to_dict())
+    train_frames, val_frames = load_data(args, net_cfg.width, net_cfg.height)
+    train = TensorData.from_frames(train_frames, net_cfg.width, net_cfg.height,
+                                   net_cfg.proximity_a)
+    val = (TensorData.from_frames(val_frames, net_cfg.width, net_cfg.height, net_cfg.proximity_a)
+           if val_frames else None)
+    del train_frames, val_frames
+    trainer = Trainer(net_cfg, train_cfg, train, val, out, device,
+                      progress=not args.no_progress)
+    ckpt = out / "checkpoint.pt"
+    if args.resume:
+        trainer.resume(ckpt)
+        if rank == 0:
+            log.info("resumed from %s at epoch %d, step %d", ckpt, trainer.epoch, trainer.step)
+    if rank == 0:
+        log.info("%d training images, %d validation, %d steps per epoch, device %s",
+                 len(train), 0 if val is None else len(val), trainer.steps_per_epoch, device)
+
+    def on_epoch(_record):
+        plot_history(trainer.history, out / "curves.png")
+    trainer.run(args.abort_after_step, on_epoch)
+    if rank == 0:
+        save_checkpoint(out / "model.pt", trainer.model)
+        net_cfg.save(out / "model.json")
+        log.info("wrote %s and %s", out / "model.pt", out / "model.json")
+    if trainer.distributed:
+        import torch.distributed as dist
+        dist.barrier()
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
