@@ -1,0 +1,104 @@
+"""One entry point for every data source: ``open_source(kind, path, **options) -> FrameSource``.
+
+kinds and their options:
+  synthetic  path ignored (may be None); options go to ``synthetic.SyntheticSource``
+  folder     a dataset root (``dataset.json``; ``sequence=NAME`` picks one, else all sequences
+             chained) or one sequence folder (``camera.json``)
+  tum        a TUM RGB-D sequence folder; ``max_dt=0.02``, ``camera=None``
+  7scenes    a 7-Scenes sequence folder (``seq-XX``); ``camera=None``
+  nyuv2      ``nyu_depth_v2_labeled.mat``; ``indices=None``, ``crop=VALID_CROP``, ``label_map=None``
+  scenenet   a SceneNet RGB-D trajectory folder; ``side_file=None``, ``camera=None``
+"""
+from __future__ import annotations
+
+import bisect
+from pathlib import Path
+from typing import Callable, Dict, Sequence
+
+from ..errors import DataError
+from .frame import Frame, FrameSource
+
+
+class ConcatSource(FrameSource):
+    """Several sources one after another (e.g. all sequences of a dataset)."""
+
+    def __init__(self, sources: Sequence[FrameSource], name: str = "concat"):
+        self.sources = list(sources)
+        self.name = name
+        if not self.sources:
+            raise DataError("empty sequence: no sources", name)
+        self.starts = [0]
+        for s in self.sources:
+            self.starts.append(self.starts[-1] + len(s))
+
+    def __len__(self):
+        return self.starts[-1]
+
+    def _load(self, i: int) -> Frame:
+        k = bisect.bisect_right(self.starts, i) - 1
+        return self.sources[k][i - self.starts[k]]
+
+
+def _folder(path, sequence=None):
+    from .folder_format import FolderDataset, FolderSource
+    path = Path(path)
+    if (path / "dataset.json").is_file():
+        ds = FolderDataset(path)
+        if sequence is not None:
+            return ds.sequence(sequence)
+        return ConcatSource([ds.sequence(s) for s in ds.sequences], name=str(path))
+    if (path / "camera.json").is_file():
+        if sequence is not None:
+            raise DataError("sequence= needs a dataset root, this is a sequence folder", path)
+        return FolderSource(path)
+    raise DataError("neither a dataset root (dataset.json) nor a sequence folder "
+                    "(camera.json)", path)
+
+
+def _tum(path, **options):
+    from .tum import TUMSource
+    return TUMSource(path, **options)
+
+
+def _seven_scenes(path, **options):
+    from .seven_scenes import SevenScenesSource
+    return SevenScenesSource(path, **options)
+
+
+def _nyuv2(path, **options):
+    from .nyuv2 import NYUv2Source
+    return NYUv2Source(path, **options)
+
+
+def _scenenet(path, **options):
+    from .scenenet import SceneNetSource
+    return SceneNetSource(path, **options)
+
+
+def _synthetic(path=None, **options):
+    from . import synthetic
+    factory = getattr(synthetic, "SyntheticSource", None)
+    if factory is None:
+        raise DataError("the synthetic world does not provide SyntheticSource")
+    return factory(**options)
+
+
+LOADERS: Dict[str, Callable[..., FrameSource]] = {
+    "synthetic": _synthetic, "folder": _folder, "tum": _tum, "7scenes": _seven_scenes,
+    "nyuv2": _nyuv2, "scenenet": _scenenet,
+}
+
+
+def open_source(kind: str, path=None, **options) -> FrameSource:
+    """The FrameSource of ``kind`` at ``path`` (see the module docstring for the options)."""
+    if kind not in LOADERS:
+        raise DataError(f"unknown source kind {kind!r}; known: {', '.join(sorted(LOADERS))}")
+    if kind != "synthetic" and path is None:
+        raise DataError(f"source kind {kind!r} needs a path")
+    try:
+        return LOADERS[kind](path, **options)
+    except TypeError as e:
+        # A misspelt option should name the loader, not surface as a bare TypeError.
+        if "unexpected keyword" in str(e):
+            raise DataError(f"{kind}: {e}", path) from None
+        raise

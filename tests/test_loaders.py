@@ -1,0 +1,240 @@
+"""Each real-dataset loader reads small files written here in that dataset's exact format."""
+import json
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from scenecode_graph.data.folder_format import FolderWriter
+from scenecode_graph.data.frame import Frame
+from scenecode_graph.data.nyuv2 import NYUv2Source
+from scenecode_graph.data.scenenet import SceneNetSource, scenenet_camera
+from scenecode_graph.data.seven_scenes import SevenScenesSource
+from scenecode_graph.data.sources import ConcatSource, open_source
+from scenecode_graph.data.tum import TUMSource, associate
+from scenecode_graph.errors import DataError
+from scenecode_graph.geometry import PinholeCamera, look_at, pose_to_tum
+
+SMALL = PinholeCamera(30.0, 30.0, 7.5, 5.5, 16, 12)
+
+
+def rgb_u8(rng, h, w):
+    return rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def write_tum(root, n=4, cam=SMALL, seed=0):
+    """A TUM folder: colour at 30 Hz, depth 5 ms later, ground truth at 100 Hz."""
+    rng = np.random.default_rng(seed)
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    h, w = cam.shape
+    rgb_lines, depth_lines, imgs, depths = ["# color images"], ["# depth maps"], [], []
+    for i in range(n):
+        t = 1305031100.0 + i / 30.0
+        img = rgb_u8(rng, h, w)
+        d = rng.integers(1000, 20000, (h, w)).astype(np.uint16)
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), img[..., ::-1])
+        cv2.imwrite(str(root / "depth" / f"{t + 0.005:.6f}.png"), d)
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth_lines.append(f"{t + 0.005:.6f} depth/{t + 0.005:.6f}.png")
+        imgs.append(img)
+        depths.append(d)
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    gt = ["# timestamp tx ty tz qx qy qz qw"]
+    poses = []
+    for k in range(int(n / 30.0 * 100) + 5):
+        t = 1305031100.0 - 0.02 + k / 100.0
+        p = look_at([0.01 * k, 0.0, 1.0], [0.5, 3.0, 1.0])
+        poses.append((t, p))
+        gt.append(f"{t:.4f} " + " ".join(f"{v:.9f}" for v in pose_to_tum(p)))
+    (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    return imgs, depths, poses
+
+
+def test_tum_reads_and_associates(tmp_path):
+    imgs, depths, poses = write_tum(tmp_path, n=4)
+    # A colour frame far from any depth map is dropped, as TUM's associate.py does.
+    with open(tmp_path / "rgb.txt", "a") as f:
+        t = 1305031100.0 + 3 / 30.0 + 0.05
+        cv2.imwrite(str(tmp_path / "rgb" / "extra.png"), imgs[0])
+        f.write(f"{t:.6f} rgb/extra.png\n")
+    src = TUMSource(tmp_path, camera=SMALL)
+    assert len(src) == 4
+    for i, fr in enumerate(src):
+        np.testing.assert_allclose(fr.rgb, imgs[i] / 255.0, atol=1e-6)
+        np.testing.assert_allclose(fr.depth, depths[i] / 5000.0, rtol=1e-6)
+        t = 1305031100.0 + i / 30.0
+        assert fr.timestamp == pytest.approx(t)
+        t_near, p_near = min(poses, key=lambda tp: abs(tp[0] - t))
+        assert fr.pose.equals(p_near, 1e-6)
+
+
+def test_tum_association_is_one_to_one_within_max_dt():
+    a = np.array([0.0, 0.1, 0.2])
+    b = np.array([0.005, 0.011, 0.3])
+    assert associate(a, b, 0.02) == {0: 0}
+    assert associate(a, b, 0.1) == {0: 0, 1: 1, 2: 2}
+
+
+def test_tum_default_intrinsics_follow_folder_name(tmp_path):
+    seq = tmp_path / "rgbd_dataset_freiburg3_long_office_household"
+    write_tum(seq, n=1, cam=PinholeCamera(535.4, 539.2, 320.1, 247.6, 640, 480))
+    src = TUMSource(seq)
+    assert (src.camera.fx, src.camera.cx) == (535.4, 320.1)
+    assert src[0].depth.shape == (480, 640)
+
+
+def write_7scenes(root, n=3, ext="color.png", seed=0):
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    imgs, depths, poses = [], [], []
+    for i in range(n):
+        img = np.empty((480, 640, 3), np.uint8)  # smooth, so JPEG's chroma subsampling is mild
+        img[..., 0] = (np.arange(640) * 255 // 639)[None, :]
+        img[..., 1] = (np.arange(480) * 255 // 479)[:, None]
+        img[..., 2] = 40 + 20 * i
+        d = rng.integers(400, 4000, (480, 640)).astype(np.uint16)
+        d[0, 0], d[0, 1] = 0, 65535
+        p = look_at([0.1 * i, 0.3, 1.2], [1.0, 2.0, 0.0])
+        cv2.imwrite(str(root / f"frame-{i:06d}.{ext}"), img[..., ::-1],
+                    [cv2.IMWRITE_JPEG_QUALITY, 100])
+        cv2.imwrite(str(root / f"frame-{i:06d}.depth.png"), d)
+        M = p.matrix()
+        (root / f"frame-{i:06d}.pose.txt").write_text(
+            "\n".join("\t".join(f"{v:.8e}" for v in row) for row in M) + "\n")
+        imgs.append(img)
+        depths.append(d)
+        poses.append(p)
+    return imgs, depths, poses
+
+
+@pytest.mark.parametrize("ext", ["color.png", "color.jpg"])
+def test_seven_scenes(tmp_path, ext):
+    imgs, depths, poses = write_7scenes(tmp_path / "seq-01", n=2, ext=ext)
+    src = SevenScenesSource(tmp_path / "seq-01")
+    assert len(src) == 2 and src.camera.fx == 585.0 and src.camera.cx == 320.0
+    for i, fr in enumerate(src):
+        tol = 1e-6 if ext == "color.png" else 0.01  # JPEG is lossy
+        assert np.abs(fr.rgb - imgs[i] / 255.0).mean() <= tol
+        assert fr.depth[0, 0] == 0 and fr.depth[0, 1] == 0  # 0 and 65535 are invalid
+        np.testing.assert_allclose(fr.depth[1:], depths[i][1:] / 1000.0, rtol=1e-6)
+        assert fr.pose.equals(poses[i], 1e-6)
+
+
+def write_nyu(path, n=2, names=("wall", "floor", "book", "lamp", "stool"), seed=0,
+              labels=None, depth_fill=None):
+    """A labelled-NYUv2-like .mat (HDF5) with MATLAB's reversed axis order."""
+    rng = np.random.default_rng(seed)
+    imgs = rgb_u8(rng, 480, 640)[None].repeat(n, 0)
+    imgs[:, :, :, 0] = np.arange(640)[None, None, :] % 256  # position-coded red channel
+    imgs[:, :, :, 1] = np.arange(480)[None, :, None] % 256  # and green channel
+    depths = rng.uniform(0.5, 9.0, (n, 480, 640)).astype(np.float32)
+    if depth_fill is not None:
+        depths[0, 100, 100] = depth_fill
+    if labels is None:
+        labels = rng.integers(0, len(names) + 1, (n, 480, 640)).astype(np.uint16)
+    with h5py.File(path, "w") as f:
+        f.create_dataset("images", data=imgs.transpose(0, 3, 2, 1))
+        f.create_dataset("depths", data=depths.transpose(0, 2, 1))
+        f.create_dataset("labels", data=labels.transpose(0, 2, 1))
+        refs = []
+        grp = f.create_group("#refs#")
+        for k, name in enumerate(names):
+            d = grp.create_dataset(f"n{k}", data=np.array([[ord(c)] for c in name], np.uint16))
+            refs.append(d.ref)
+        f.create_dataset("names", data=np.array([refs], dtype=h5py.ref_dtype))
+    return imgs, depths, labels
+
+
+def test_nyuv2_crop_transpose_and_13_classes(tmp_path):
+    imgs, depths, labels = write_nyu(tmp_path / "nyu.mat")
+    src = NYUv2Source(tmp_path / "nyu.mat")
+    assert len(src) == 2
+    fr = src[1]
+    assert fr.rgb.shape == (425, 560, 3) and fr.camera.shape == (425, 560)
+    assert fr.camera.cx == pytest.approx(325.58 - 41) and fr.camera.cy == pytest.approx(253.74 - 45)
+    np.testing.assert_allclose(fr.rgb * 255, imgs[1, 45:470, 41:601], atol=1e-3)
+    np.testing.assert_array_equal(fr.depth, depths[1, 45:470, 41:601])
+    # wall, floor, book, lamp, stool -> wall 12, floor 5, books 2, objects 7, furniture 6
+    table = np.array([0, 12, 5, 2, 7, 6])
+    np.testing.assert_array_equal(fr.labels, table[labels[1, 45:470, 41:601]])
+    assert fr.pose is None
+
+
+def test_nyuv2_label_map_file_and_no_crop(tmp_path):
+    write_nyu(tmp_path / "nyu.mat", n=1)
+    (tmp_path / "map.txt").write_text("# raw nyu13\n0 0\n1 3\n2 3\n3 3\n4 3\n5 3\n")
+    fr = NYUv2Source(tmp_path / "nyu.mat", crop=None, label_map=tmp_path / "map.txt")[0]
+    assert fr.rgb.shape == (480, 640, 3)
+    assert set(np.unique(fr.labels)) <= {0, 3}
+
+
+def write_scenenet(root, n=2, seed=0):
+    """A SceneNet trajectory: ray-length depth in mm, instance ids, and the JSON side file."""
+    rng = np.random.default_rng(seed)
+    cam = scenenet_camera()
+    for d in ("photo", "depth", "instance"):
+        (root / d).mkdir(parents=True)
+    z = 2.0 + 0.5 * np.linspace(0, 1, 320)[None, :].repeat(240, 0)
+    ray = z * np.linalg.norm(cam.rays(), axis=-1)
+    inst = np.zeros((240, 320), np.uint16)
+    inst[:, 100:] = 7
+    inst[150:, :] = 3
+    frames = []
+    for i in range(n):
+        cv2.imwrite(str(root / "photo" / f"{25 * i}.jpg"), rgb_u8(rng, 240, 320))
+        cv2.imwrite(str(root / "depth" / f"{25 * i}.png"), np.rint(ray * 1000).astype(np.uint16))
+        cv2.imwrite(str(root / "instance" / f"{25 * i}.png"), inst)
+        frames.append({"index": 25 * i,
+                       "shutter_open": {"camera": [1.0 + 0.1 * i, 1.5, 2.0],
+                                        "lookat": [1.0 + 0.1 * i, 1.5, 5.0], "timestamp": i},
+                       "shutter_close": {"camera": [1.2 + 0.1 * i, 1.5, 2.0],
+                                         "lookat": [1.2 + 0.1 * i, 1.5, 5.0], "timestamp": i + 0.5}})
+    side = {"frames": frames, "instance_to_class": {"0": 0, "3": 5, "7": 12}}
+    (root / "scenenet.json").write_text(json.dumps(side))
+    return z, inst
+
+
+def test_scenenet_pose_depth_and_labels(tmp_path):
+    z, inst = write_scenenet(tmp_path / "traj")
+    src = SceneNetSource(tmp_path / "traj")
+    assert len(src) == 2
+    fr = src[1]
+    cam = fr.camera
+    assert cam.fx == pytest.approx(160 / np.tan(np.pi / 6))
+    assert cam.fy == pytest.approx(120 / np.tan(np.pi / 8))
+    assert np.abs(fr.depth - z).max() < 1e-3  # ray length converted to z (mm rounding)
+    np.testing.assert_array_equal(fr.labels, np.array([0, 0, 0, 5, 0, 0, 0, 12])[inst])
+    M = fr.pose.matrix()
+    np.testing.assert_allclose(M[:3, 3], [1.2, 1.5, 2.0], atol=1e-9)  # shutter midpoint
+    np.testing.assert_allclose(M[:3, 2], [0, 0, 1], atol=1e-9)       # looks along +z
+    np.testing.assert_allclose(M[:3, 1], [0, -1, 0], atol=1e-9)      # image y is world down
+    assert fr.timestamp == pytest.approx(1.25)
+
+
+def test_open_source_every_kind(tmp_path):
+    write_tum(tmp_path / "tum", n=2)
+    write_7scenes(tmp_path / "7s", n=1)
+    write_nyu(tmp_path / "nyu.mat", n=1)
+    write_scenenet(tmp_path / "sn", n=1)
+    cam = SMALL
+    rng = np.random.default_rng(0)
+    frames = [Frame(rgb=rng.random((12, 16, 3)).astype(np.float32), camera=cam)
+              for _ in range(2)]
+    w = FolderWriter(tmp_path / "ds")
+    w.write_sequence("a", frames)
+    w.write_sequence("b", frames[:1])
+    assert len(open_source("tum", tmp_path / "tum", camera=SMALL)) == 2
+    assert len(open_source("7scenes", tmp_path / "7s")) == 1
+    assert len(open_source("nyuv2", tmp_path / "nyu.mat")) == 1
+    assert len(open_source("scenenet", tmp_path / "sn")) == 1
+    both = open_source("folder", tmp_path / "ds")
+    assert isinstance(both, ConcatSource) and len(both) == 3 and both[2].rgb.shape == (12, 16, 3)
+    assert len(open_source("folder", tmp_path / "ds", sequence="b")) == 1
+    assert len(open_source("folder", tmp_path / "ds" / "a")) == 2
+    with pytest.raises(DataError, match="unknown source kind 'kitti'"):
+        open_source("kitti", tmp_path)
+    with pytest.raises(DataError, match="7scenes: .*unexpected keyword.*max_dt"):
+        open_source("7scenes", tmp_path / "7s", max_dt=0.1)
