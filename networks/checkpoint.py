@@ -54,7 +54,8 @@ def read_checkpoint(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for damaged zip/pickle data
-        raise ModelError(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
+        raise ModelError(f"{path}: corrupt or truncated checkpoint, or one that would need "
+                         f"unpickling code ({type(e).__name__}: "
                          f"{str(e).splitlines()[0] if str(e) else ''})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ModelError(f"{path}: not a scenecode-graph checkpoint (format "

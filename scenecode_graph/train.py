@@ -118,13 +118,15 @@ def setup_distributed(device_arg):
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        return run(args)
+        run(args)
+        return 0
     except SceneCodeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
 
-def run(args) -> int:
+def run(args) -> Trainer:
+    """Train as the options say; returns the Trainer (model, history)."""
     if args.threads:
         torch.set_num_threads(args.threads)
     device, rank = setup_distributed(args.device)
@@ -136,11 +138,25 @@ def run(args) -> int:
                             kl_ramp_epochs=args.kl_ramp_epochs, kl_weight=args.kl_weight,
                             flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
                             checkpoint_every=args.checkpoint_every)
+    handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
-                            handlers=[logging.FileHandler(out / "train.log"),
-                                      logging.StreamHandler(sys.stderr)])
+        fmt = logging.Formatter("%(asctime)s %(message)s")
+        handlers = [logging.FileHandler(out / "train.log"), logging.StreamHandler(sys.stderr)]
+        for h in handlers:
+            h.setFormatter(fmt)
+            log.addHandler(h)
+        log.setLevel(logging.INFO)
+    try:
+        return _train(args, out, device, rank, net_cfg, train_cfg)
+    finally:
+        for h in handlers:
+            log.removeHandler(h)
+            h.close()
+
+
+def _train(args, out, device, rank, net_cfg, train_cfg):
+    if rank == 0:
         log.info("command: %s", " ".join(sys.argv))
         log.info("network %s", net_cfg.to_dict())
         log.info("training %s", train_cfg.to_dict())
@@ -172,7 +188,7 @@ def run(args) -> int:
         import torch.distributed as dist
         dist.barrier()
         dist.destroy_process_group()
-    return 0
+    return trainer
 
 
 if __name__ == "__main__":

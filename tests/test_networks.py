@@ -1,0 +1,187 @@
+"""The multitask CVAE: exact linear decoders, precompute shapes, configs, checkpoints, losses."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from networks import NetworkConfig, SceneCodeNet, load_model, precompute
+from networks.checkpoint import load_checkpoint, save_checkpoint
+from networks.losses import kl_standard_normal, masked_cross_entropy, proximity_l1_uncertainty
+from networks.metrics import evaluate
+from networks.resnet import ResNet
+from networks.toy_data import toy_frames
+from scenecode_graph.errors import ModelError
+from scenecode_graph.geometry import image_pyramid
+
+W, H = 64, 32
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    m = SceneCodeNet(NetworkConfig(width=W, height=H, code_size=8, decoder_width=16,
+                                   recognition_width=8))
+    # perturb BN statistics so eval mode is not the identity normalisation
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.1, 0.1)
+            mod.running_var.uniform_(0.5, 1.5)
+    return m.eval()
+
+
+def test_decoders_are_exactly_linear_in_the_codes(model):
+    frames = toy_frames(3, W, H, seed=1)
+    dec = precompute(model, frames, levels=1)
+    rgb = torch.from_numpy(np.stack([f.rgb.transpose(2, 0, 1) for f in frames]))
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        cd, cs = (3 * torch.randn(3, 8, generator=gen) for _ in range(2))
+        with torch.no_grad():
+            out = model(rgb, cd, cs)
+        for i in range(3):
+            p = out["proximity"][i].double().numpy()
+            s = out["logits"][i].double().numpy().transpose(1, 2, 0)
+            lin_p = dec[i][0].proximity(cd[i].double().numpy())
+            lin_s = dec[i][0].logits(cs[i].double().numpy())
+            assert np.abs(p - lin_p).max() <= 1e-5 * (1 + np.abs(p).max())
+            assert np.abs(s - lin_s).max() <= 1e-5 * (1 + np.abs(s).max())
+            # and not trivially: the code changes the prediction
+            assert np.abs(lin_p - dec[i][0].prox0).max() > 1e-3
+    # b does not depend on the code
+    with torch.no_grad():
+        b0 = model(rgb)["uncertainty"]
+    assert torch.equal(b0, out["uncertainty"]) and (b0 > 0).all()
+
+
+def test_precompute_shapes_cameras_and_intensity_at_every_level(model):
+    frames = toy_frames(2, W, H, seed=2)
+    dec = precompute(model, frames, levels=3)
+    assert len(dec) == 2 and all(len(d) == 3 for d in dec)
+    for f, levels in zip(frames, dec):
+        grey = image_pyramid(f.gray, 3)
+        for lvl, d in enumerate(levels):
+            h, w = H >> lvl, W >> lvl
+            assert d.level == lvl and d.camera == f.camera.level(lvl)
+            assert d.prox0.shape == (h, w) and d.prox_jacobian.shape == (h, w, 8)
+            assert d.logits0.shape == (h, w, 13) and d.logits_jacobian.shape == (h, w, 13, 8)
+            assert d.uncertainty.shape == (h, w) and (d.uncertainty > 0).all()
+            assert d.prox0.dtype == np.float64 and d.logits_jacobian.dtype == np.float64
+            np.testing.assert_allclose(d.intensity, grey[lvl], atol=1e-6)
+    # level 1 is the 2x2 average of level 0 (exact for linear decoders)
+    c = np.linspace(-1, 1, 8)
+    p0 = dec[0][0].proximity(c)
+    np.testing.assert_allclose(dec[0][1].proximity(c),
+                               p0.reshape(H // 2, 2, W // 2, 2).mean((1, 3)), atol=1e-12)
+
+
+def test_precompute_resizes_other_sizes_or_refuses(model):
+    big = toy_frames(1, 2 * W, 2 * H, seed=3)[0]
+    dec = precompute(model, [big], levels=2)[0]
+    assert dec[0].camera == big.camera.resized(W, H)
+    with pytest.raises(ModelError, match=r"128x64 but the model takes 64x32"):
+        precompute(model, [big], resize=False)
+    with pytest.raises(ModelError, match="cameras="):
+        precompute(model, torch.rand(1, 3, H, W))
+    with pytest.raises(ModelError, match="model takes 64x32"):
+        model(torch.rand(1, 3, 2 * H, W))
+
+
+def test_discriminative_model_has_empty_jacobians():
+    m = SceneCodeNet(NetworkConfig(width=W, height=H, code_size=0, decoder_width=8)).eval()
+    d = precompute(m, toy_frames(1, W, H), levels=2)[0]
+    assert d[0].prox_jacobian.shape == (H, W, 0) and d[1].logits_jacobian.shape == (H // 2, W // 2, 13, 0)
+    assert not hasattr(m, "depth_encoder")
+    assert set(evaluate(m, toy_frames(2, W, H))) == {"discriminative"}
+
+
+@pytest.mark.parametrize("name,channels", [("resnet_tiny", [16, 32, 64, 128]),
+                                           ("resnet18", [64, 128, 256, 512]),
+                                           ("resnet50", [256, 512, 1024, 2048])])
+def test_backbones_give_strides_4_to_32(name, channels):
+    net = ResNet(name).eval()
+    with torch.no_grad():
+        feats = net(torch.rand(1, 3, 64, 96))
+    assert net.channels == channels
+    assert [tuple(f.shape[1:]) for f in feats] == [(c, 64 // s, 96 // s)
+                                                  for c, s in zip(channels, (4, 8, 16, 32))]
+
+
+def test_config_json_round_trip_and_bad_values(tmp_path):
+    cfg = NetworkConfig(backbone="resnet18", width=256, height=192, code_size=16)
+    cfg.save(tmp_path / "c.json")
+    assert NetworkConfig.load(tmp_path / "c.json") == cfg
+    with pytest.raises(ModelError, match="multiples of 32"):
+        NetworkConfig(width=100)
+    with pytest.raises(ModelError, match="backbone 'vgg'"):
+        NetworkConfig(backbone="vgg")
+    (tmp_path / "bad.json").write_text('{"width": 64,\n "colour": 1}')
+    with pytest.raises(ModelError, match=r"unknown NetworkConfig field\(s\) \['colour'\]"):
+        NetworkConfig.load(tmp_path / "bad.json")
+    (tmp_path / "broken.json").write_text('{"width": 64,\n "height": }')
+    with pytest.raises(ModelError, match=r"broken.json:2: invalid JSON"):
+        NetworkConfig.load(tmp_path / "broken.json")
+
+
+def test_checkpoint_round_trip_mismatch_corrupt_and_truncated(model, tmp_path):
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model)
+    loaded, _ = load_checkpoint(path, model.config)
+    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), k
+    other = NetworkConfig(width=W, height=H, code_size=16, decoder_width=16, recognition_width=8)
+    with pytest.raises(ModelError, match=r"code_size=8 but the config asks for code_size=16"):
+        load_checkpoint(path, other)
+    # the config JSON beside a model file is checked too
+    other.save(tmp_path / "m.json")
+    with pytest.raises(ModelError, match="code_size"):
+        load_model(path)
+    model.config.save(tmp_path / "m.json")
+    assert not load_model(path).training
+    raw = path.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[:len(raw) // 2])
+    with pytest.raises(ModelError, match=r"trunc.pt: corrupt or truncated"):
+        load_checkpoint(tmp_path / "trunc.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all" * 10)
+    with pytest.raises(ModelError, match=r"junk.pt: corrupt or truncated"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(ModelError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+    # a state dict whose shapes disagree with its own config names the parameter
+    data = torch.load(path, weights_only=True)
+    data["model"]["depth_head.conv.weight"] = torch.zeros(1, 2, 3, 3)
+    torch.save(data, tmp_path / "shape.pt")
+    with pytest.raises(ModelError, match="depth_head.conv.weight"):
+        load_checkpoint(tmp_path / "shape.pt")
+
+
+def test_checkpoints_never_unpickle_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+    torch.save({"format": "scenecode-graph/1", "config": {}, "model": {}, "x": Evil()},
+               tmp_path / "evil.pt")
+    with pytest.raises(ModelError, match="corrupt or truncated"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def test_losses_match_the_paper_formulas():
+    pred = torch.tensor([[[0.5, 0.2]]])
+    target = torch.tensor([[[0.3, 0.9]]])
+    b = torch.tensor([[[0.1, 0.5]]])
+    valid = torch.tensor([[[True, False]]])
+    assert proximity_l1_uncertainty(pred, target, b, valid).item() == pytest.approx(
+        0.2 / 0.1 + np.log(0.1), rel=1e-6)
+    logits = torch.tensor([[[[2.0, 0.0]], [[0.0, 5.0]]]])  # B=1, C=2, H=1, W=2
+    labels = torch.tensor([[[0, -1]]])
+    assert masked_cross_entropy(logits, labels).item() == pytest.approx(
+        np.log(1 + np.exp(-2.0)), rel=1e-6)
+    assert kl_standard_normal(torch.zeros(2, 4), torch.zeros(2, 4)).item() == 0.0
+    assert kl_standard_normal(torch.ones(1, 4), torch.zeros(1, 4)).item() == pytest.approx(2.0)
+
+
+def test_load_model_default_missing_gives_model_error(monkeypatch, tmp_path):
+    import networks
+    monkeypatch.setattr(networks, "DEFAULT_MODEL", tmp_path / "default.pt")
+    with pytest.raises(ModelError, match="default.pt: model file not found"):
+        networks.load_model()
