@@ -1,0 +1,435 @@
+"""The extension base: turns "a residual and its analytic Jacobians over numpy arrays" into a
+GTSAM factor with per-pixel robust weighting, whitening, exact compression and caching.
+
+A factor type is two small classes (see docs/adding_a_factor.md):
+
+* a :class:`DenseResidual` subclass, the numpy core: it declares its keys and variable kinds,
+  ``prepare(variables, jacobians)`` does the whole-image work once per evaluation, and
+  ``rows(state, sl, jacobians)`` returns the raw residuals, Jacobian blocks and static weights of
+  the points ``sl`` (the base walks the points in chunks, so no N x n matrix is ever formed);
+* a :class:`DenseFactor` subclass (a ``gtsam.CustomFactor``) that builds the core.
+
+The core, not the factor, is what GTSAM's callback holds: the Python factor object may die
+after ``graph.add(f)`` without harm, and no reference cycle keeps a removed factor alive.
+
+Cost and linearisation (per point i with whitened residual block r_i = raw_i / sigma, static
+weight s_i (validity, slant, occlusion) and Huber rho, IRLS weight w_i = rho'(|r_i|)/|r_i|):
+
+    cost   E  = sum_i s_i rho(|r_i|)                      (what ``error`` reports, GTSAM's 0.5|e|^2)
+    rows      = sqrt(s_i w_i) [r_i, J_i]                   H = J^T J, g = J^T r (one BLAS call
+                                                           on [J r] per chunk, accumulated)
+    g is the exact gradient of E (for frozen s_i), H its Gauss-Newton/IRLS approximation.
+
+Since 2 rho(s) >= w(s) s^2 (equality inside the Huber threshold), the weighted rows alone would
+under-report the cost. The remainder row carries the difference, with a zero Jacobian:
+
+    compressed: e = [R^-T g ; sqrt(2E - |R^-T g|^2)],  blocks [R ; 0],  R^T R = H   (dim n + 1)
+    full:       e = [weighted rows ; sqrt(2E - sum_i s_i w_i |r_i|^2)], blocks [J ; 0]
+
+so 0.5|e|^2 = E exactly, GTSAM forms the same system (H, g) in both forms, and the linear model
+GTSAM builds agrees with E in value and gradient at the linearisation point. R comes from an
+eigen-decomposition of H; directions with eigenvalue <= rank_tol * max eigenvalue are dropped
+(zero rows), so no overlap or a textureless view gives a zero factor, not an exception.
+
+Error-only calls (LM's trial points) skip the Jacobians: the compressed vector is then
+[0, ..., 0, sqrt(2E)], which has the right norm (all GTSAM's error() uses); a linearisation at
+the same values is cached and its vector returned instead.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import List, NamedTuple, Optional, Sequence, Tuple
+
+import gtsam
+import numpy as np
+
+from scenecode_graph.errors import FactorError
+from scenecode_graph.geometry import PinholeCamera
+from scenecode_graph.keys import describe
+
+from .robust import huber
+
+POSE = "pose"  # variable kind of a gtsam.Pose3 key; an int kind is a vector of that size
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """How one residual type is weighted and sampled.
+
+    sigma: residual units per whitened unit (relative weight of the residual type).
+    huber: Huber threshold on the whitened per-point residual norm; None = quadratic.
+    stride: use every stride-th pixel in u and v (the pyramid level is the LinearDecoding given).
+    min_depth: points closer than this (metres) in the target camera are dropped ("behind").
+    slant_max_deg: surfaces more slanted than this w.r.t. the viewing ray are down-weighted.
+    occlusion_threshold / occlusion_weight: weight of points lying behind the target view's
+        surface by more than this relative depth (where that depth is known).
+    compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
+    chunk_rows: rows reduced per BLAS call. rank_tol: relative eigenvalue cut-off of H.
+    """
+
+    sigma: float = 1.0
+    huber: Optional[float] = None
+    stride: int = 1
+    min_depth: float = 1e-2
+    slant_max_deg: Optional[float] = None
+    occlusion_threshold: Optional[float] = None
+    occlusion_weight: float = 0.1
+    compress: bool = True
+    chunk_rows: int = 32768
+    rank_tol: float = 1e-12
+
+    def __post_init__(self):
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise FactorError(f"ResidualConfig: sigma must be positive and finite, got {self.sigma}")
+        if self.huber is not None and not (np.isfinite(self.huber) and self.huber > 0):
+            raise FactorError(f"ResidualConfig: huber must be positive or None, got {self.huber}")
+        if int(self.stride) != self.stride or self.stride < 1:
+            raise FactorError(f"ResidualConfig: stride must be an integer >= 1, got {self.stride}")
+        if self.chunk_rows < 1:
+            raise FactorError(f"ResidualConfig: chunk_rows must be >= 1, got {self.chunk_rows}")
+
+    def with_(self, **changes) -> "ResidualConfig":
+        return replace(self, **changes)
+
+    @staticmethod
+    def default(kind: str) -> "ResidualConfig":
+        """The defaults of a residual type: 'photometric', 'geometric', 'semantic', 'depth'."""
+        if kind not in DEFAULTS:
+            raise FactorError(f"ResidualConfig: no defaults for residual type {kind!r}")
+        return DEFAULTS[kind]
+
+
+DEFAULTS = {
+    # intensity in [0, 1]; Huber at 0.1 grey levels
+    "photometric": ResidualConfig(sigma=0.05, huber=2.0, slant_max_deg=80.0),
+    # metres
+    "geometric": ResidualConfig(sigma=0.05, huber=2.0, slant_max_deg=80.0,
+                                occlusion_threshold=0.1, occlusion_weight=0.1),
+    # difference of softmax probabilities (norm <= sqrt 2)
+    "semantic": ResidualConfig(sigma=0.2, huber=2.0, slant_max_deg=80.0),
+    "depth": ResidualConfig(sigma=0.05, huber=3.0),
+}
+
+
+class Rows(NamedTuple):
+    """What ``DenseResidual.rows`` returns for k points with m residual rows each."""
+
+    r: np.ndarray  # k x m raw (unwhitened) residuals, finite everywhere
+    blocks: Optional[List[np.ndarray]]  # per key: k x m x dof (or k x dof when m == 1)
+    weight: np.ndarray  # k static weights >= 0 (0 = invalid point, dropped)
+
+
+@dataclass
+class FactorStats:
+    """What ``evaluate`` reports: the robust cost E and how many points took part."""
+
+    kind: str
+    cost: float
+    num_valid: int
+    num_points: int
+    inlier_ratio: float  # valid points inside the Huber threshold / valid points
+
+
+@dataclass
+class Linearization:
+    cost: float
+    stats: FactorStats
+    H: Optional[np.ndarray] = None  # n x n
+    g: Optional[np.ndarray] = None  # n
+    error: Optional[np.ndarray] = None  # the vector handed to GTSAM
+    blocks: Optional[List[np.ndarray]] = None  # its Jacobian blocks
+
+
+class DenseResidual:
+    """The numpy core of a factor. Subclasses set ``kind`` and call ``super().__init__``, and
+    implement ``prepare`` and ``rows``; everything else (robust weights, whitening, chunked
+    reduction, compression, caching, input checks, the GTSAM callback) lives here."""
+
+    kind = "dense"
+
+    def __init__(self, keys: Sequence[int], var_kinds: Sequence, num_points: int,
+                 rows_per_point: int, config: ResidualConfig):
+        self.keys = [int(k) for k in keys]
+        self.var_kinds = list(var_kinds)
+        self.config = config
+        self.num_points = int(num_points)
+        self.rows_per_point = int(rows_per_point)
+        self.name = f"{self.kind} factor ({', '.join(describe(k) for k in self.keys)})"
+        if len(set(self.keys)) != len(self.keys):
+            raise FactorError(f"{self.name}: the same key appears twice")
+        if not isinstance(config, ResidualConfig):
+            raise FactorError(f"{self.name}: config must be a ResidualConfig, got {type(config)}")
+        self.dofs = [6 if k == POSE else int(k) for k in self.var_kinds]
+        self.num_dof = sum(self.dofs)
+        full = self.num_points * self.rows_per_point + 1
+        self.dim = self.num_dof + 1 if config.compress else full
+        self._cache = None  # (variables key, Linearization)
+
+    # -- to implement ------------------------------------------------------------------
+    def prepare(self, variables: list, jacobians: bool):
+        """Whole-image work at ``variables`` (poses as gtsam.Pose3, codes as arrays)."""
+        raise NotImplementedError
+
+    def rows(self, state, sl: slice, jacobians: bool) -> Rows:
+        """Residuals (and Jacobian blocks, in key order) of points ``sl``."""
+        raise NotImplementedError
+
+    # -- input checks --------------------------------------------------------------------
+    def fail(self, message: str) -> FactorError:
+        return FactorError(f"{self.name}: {message}")
+
+    def check_array(self, label: str, array, shape: Tuple) -> np.ndarray:
+        """float64 copy-free view of ``array``; FactorError on a wrong shape or NaN/inf."""
+        if array is None:
+            raise self.fail(f"{label} is missing")
+        a = np.asarray(array, dtype=np.float64)
+        if a.shape != tuple(shape):
+            raise self.fail(f"{label} has shape {a.shape}, expected {tuple(shape)}")
+        if not np.all(np.isfinite(a)):
+            raise self.fail(f"{label} contains NaN or infinite values")
+        return a
+
+    def check_cameras(self, a: PinholeCamera, b: PinholeCamera, what: str = "keyframes"):
+        ka = (a.width, a.height, a.fx, a.fy, a.cx, a.cy)
+        kb = (b.width, b.height, b.fx, b.fy, b.cx, b.cy)
+        if a.shape != b.shape:
+            raise self.fail(f"{what} have different image sizes {a.width}x{a.height} and "
+                            f"{b.width}x{b.height} (use the same pyramid level)")
+        if not np.allclose(ka, kb, rtol=1e-9, atol=1e-9):
+            raise self.fail(f"{what} have different intrinsics {ka[2:]} and {kb[2:]}")
+
+    def check_image(self, kf, label: str) -> np.ndarray:
+        cam = getattr(kf, "camera", None)
+        if not isinstance(cam, PinholeCamera):
+            raise self.fail(f"{label} has no PinholeCamera .camera")
+        return self.check_array(f"{label} intensity", getattr(kf, "intensity", None), cam.shape)
+
+    def check_depth_decoding(self, kf, label: str) -> Tuple[np.ndarray, np.ndarray]:
+        """(prox0 H x W, prox_jacobian H x W x Cd) of a LinearDecoding, checked."""
+        cam = kf.camera
+        jp = getattr(kf, "prox_jacobian", None)
+        cd = jp.shape[-1] if jp is not None and np.ndim(jp) == 3 else -1
+        p0 = self.check_array(f"{label} prox0", getattr(kf, "prox0", None), cam.shape)
+        jp = self.check_array(f"{label} prox_jacobian", jp, cam.shape + (cd,))
+        return p0, jp
+
+    def check_semantic_decoding(self, kf, label: str) -> Tuple[np.ndarray, np.ndarray]:
+        """(logits0 H x W x C, logits_jacobian H x W x C x Cs) of a LinearDecoding, checked."""
+        cam = kf.camera
+        l0, js = getattr(kf, "logits0", None), getattr(kf, "logits_jacobian", None)
+        if l0 is None or js is None:
+            raise self.fail(f"{label} has no semantic decoder (logits0 / logits_jacobian)")
+        c = np.shape(l0)[-1] if np.ndim(l0) == 3 else -1
+        cs = np.shape(js)[-1] if np.ndim(js) == 4 else -1
+        l0 = self.check_array(f"{label} logits0", l0, cam.shape + (c,))
+        js = self.check_array(f"{label} logits_jacobian", js, cam.shape + (c, cs))
+        return l0, js
+
+    def check_variables(self, variables: Sequence) -> list:
+        if len(variables) != len(self.keys):
+            raise self.fail(f"expected {len(self.keys)} variables, got {len(variables)}")
+        out = []
+        for key, kind, v in zip(self.keys, self.var_kinds, variables):
+            if kind == POSE:
+                if not isinstance(v, gtsam.Pose3):
+                    raise self.fail(f"{describe(key)} must be a gtsam.Pose3, got {type(v)}")
+                if not np.all(np.isfinite(v.matrix())):
+                    raise self.fail(f"pose {describe(key)} contains NaN or infinite values")
+            else:
+                v = np.asarray(v, dtype=np.float64).reshape(-1)
+                if v.shape != (kind,):
+                    raise self.fail(f"code {describe(key)} has size {v.size}, expected {kind}")
+                if not np.all(np.isfinite(v)):
+                    raise self.fail(f"code {describe(key)} contains NaN or infinite values")
+            out.append(v)
+        return out
+
+    def read(self, values: gtsam.Values) -> list:
+        variables = []
+        for key, kind in zip(self.keys, self.var_kinds):
+            if not values.exists(key):
+                raise self.fail(f"no value for key {describe(key)}")
+            variables.append(values.atPose3(key) if kind == POSE else values.atVector(key))
+        return self.check_variables(variables)
+
+    # -- the reduction -------------------------------------------------------------------
+    def _reduce(self, variables: list, jacobians: bool, full: bool) -> Linearization:
+        cfg, m, n = self.config, self.rows_per_point, self.num_dof
+        state = self.prepare(variables, jacobians)
+        chunk = max(1, cfg.chunk_rows // m)
+        M = np.zeros((n + 1, n + 1)) if jacobians else None
+        cost, valid, inliers, wrr = 0.0, 0, 0, 0.0
+        full_rows, full_r = [], []
+        for s in range(0, self.num_points, chunk):
+            rows = self.rows(state, slice(s, min(s + chunk, self.num_points)), jacobians)
+            k = len(rows.weight)
+            r = rows.r.reshape(k, m)
+            norm = np.sqrt(np.einsum("ij,ij->i", r, r)) / cfg.sigma
+            rho, w = huber(norm, cfg.huber)
+            s_w = rows.weight
+            cost += float(s_w @ rho)
+            ok = s_w > 0
+            valid += int(ok.sum())
+            inliers += int((ok & (w >= 1.0)).sum())
+            scale = np.sqrt(s_w * w) / cfg.sigma
+            if jacobians:
+                buf = np.empty((k, m, n + 1))
+                col = 0
+                for blk, dof in zip(rows.blocks, self.dofs):
+                    buf[:, :, col:col + dof] = blk.reshape(k, m, dof)
+                    col += dof
+                buf[:, :, n] = r
+                buf *= scale[:, None, None]
+                buf = buf.reshape(k * m, n + 1)
+                M += buf.T @ buf
+                if full:
+                    full_rows.append(buf)
+            elif full:
+                wr = (r * scale[:, None]).ravel()
+                wrr += float(wr @ wr)
+                full_r.append(wr)
+        if not np.isfinite(cost):
+            raise self.fail("the cost is not finite (check the inputs)")
+        stats = FactorStats(self.kind, cost, valid, self.num_points,
+                            inliers / valid if valid else 0.0)
+        lin = Linearization(cost, stats)
+        if jacobians:
+            if not np.all(np.isfinite(M)):
+                raise self.fail("the linearisation is not finite (check the inputs)")
+            lin.H, lin.g, wrr = M[:n, :n], M[:n, n], M[n, n]
+        if full:
+            if jacobians:
+                stacked = np.concatenate(full_rows) if full_rows else np.zeros((0, n + 1))
+                wr = stacked[:, n]
+                lin.blocks = self._split(np.vstack([stacked[:, :n], np.zeros((1, n))]))
+            else:
+                wr = np.concatenate(full_r) if full_r else np.zeros(0)
+            lin.error = np.append(wr, np.sqrt(max(0.0, 2 * cost - wrr)))
+        elif jacobians:
+            R, y = self.compress(lin.H, lin.g)
+            lin.blocks = self._split(R)
+            lin.error = np.append(y, np.sqrt(max(0.0, 2 * cost - y @ y)))
+        else:
+            lin.error = np.zeros(n + 1)
+            lin.error[n] = np.sqrt(2 * cost)
+        return lin
+
+    def compress(self, H: np.ndarray, g: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(R (n x n), y (n)) with R^T R = H and R^T y = g; null directions give zero rows."""
+        n = len(g)
+        lam, V = np.linalg.eigh(H)
+        top = lam.max() if n else 0.0
+        keep = lam > max(top, 0.0) * self.config.rank_tol
+        if top <= 0:
+            keep[:] = False
+        sq = np.sqrt(lam[keep])
+        R = np.zeros((n, n))
+        y = np.zeros(n)
+        k = int(keep.sum())
+        R[:k] = sq[:, None] * V[:, keep].T
+        y[:k] = (V[:, keep].T @ g) / sq
+        return R, y
+
+    def _split(self, J: np.ndarray) -> List[np.ndarray]:
+        out, col = [], 0
+        for dof in self.dofs:
+            out.append(np.ascontiguousarray(J[:, col:col + dof]))
+            col += dof
+        return out
+
+    def _cache_key(self, variables: list) -> bytes:
+        return b"".join((v.matrix() if isinstance(v, gtsam.Pose3) else v).tobytes()
+                        for v in variables)
+
+    def linearization(self, variables: list, jacobians: bool) -> Linearization:
+        """Cached: recomputed only when the variables change (or Jacobians are newly needed)."""
+        key = self._cache_key(variables)
+        if self._cache is not None and self._cache[0] == key:
+            lin = self._cache[1]
+            if lin.blocks is not None or not jacobians:
+                return lin
+        lin = self._reduce(variables, jacobians, full=not self.config.compress)
+        self._cache = (key, lin)
+        return lin
+
+    # -- the GTSAM callback and the numpy API -------------------------------------------
+    def error_function(self, this, values: gtsam.Values, H) -> np.ndarray:
+        lin = self.linearization(self.read(values), jacobians=H is not None)
+        if H is not None:
+            for i, blk in enumerate(lin.blocks):
+                H[i] = blk
+        return lin.error
+
+    def evaluate(self, values: gtsam.Values) -> FactorStats:
+        return self.linearization(self.read(values), jacobians=False).stats
+
+    def normal_equations(self, *variables) -> Tuple[np.ndarray, np.ndarray, float]:
+        """(H, g, E) at ``variables`` (key order): for a caller's own Gauss-Newton,
+        solve H dx = -g and retract each variable by its slice of dx."""
+        lin = self.linearization(self.check_variables(variables), jacobians=True)
+        if lin.H is None:
+            lin = self._reduce(self.check_variables(variables), True, full=False)
+        return lin.H, lin.g, lin.cost
+
+    def linearize_arrays(self, *variables) -> Tuple[np.ndarray, List[np.ndarray], float]:
+        """Full form without GTSAM: (weighted whitened residual rows r (N*m), Jacobian blocks
+        [N*m x dof] in key order, E). The remainder row is left out, so 0.5|r|^2 <= E."""
+        lin = self._reduce(self.check_variables(variables), True, full=True)
+        return lin.error[:-1], [b[:-1] for b in lin.blocks], lin.cost
+
+    def compressed_arrays(self, *variables) -> Tuple[np.ndarray, List[np.ndarray]]:
+        """The compressed form (e (n+1), blocks [(n+1) x dof]) with 0.5|e|^2 = E."""
+        lin = self._reduce(self.check_variables(variables), True, full=False)
+        return lin.error, lin.blocks
+
+    def weighted_residual(self, variables: Sequence, weights: np.ndarray) -> np.ndarray:
+        """sqrt(weights) * whitened raw residuals (N*m): the residual function with every
+        weight frozen (given). ``weights`` (N) are typically from ``point_weights``; the
+        Jacobian tests differentiate this numerically."""
+        variables = self.check_variables(variables)
+        state = self.prepare(variables, False)
+        rows = self.rows(state, slice(0, self.num_points), False)
+        r = rows.r.reshape(self.num_points, self.rows_per_point) / self.config.sigma
+        return (r * np.sqrt(weights)[:, None]).ravel()
+
+    def point_weights(self, variables: Sequence) -> np.ndarray:
+        """Total per-point weights s_i w_i at ``variables`` (the rows' squared scale)."""
+        variables = self.check_variables(variables)
+        state = self.prepare(variables, False)
+        rows = self.rows(state, slice(0, self.num_points), False)
+        r = rows.r.reshape(self.num_points, self.rows_per_point) / self.config.sigma
+        _, w = huber(np.sqrt((r * r).sum(1)), self.config.huber)
+        return rows.weight * w
+
+
+class DenseFactor(gtsam.CustomFactor):
+    """A ``gtsam.CustomFactor`` around a :class:`DenseResidual`: ``graph.add(f)`` directly."""
+
+    def __init__(self, residual: DenseResidual):
+        super().__init__(gtsam.noiseModel.Unit.Create(residual.dim), residual.keys,
+                         residual.error_function)
+        self.residual = residual
+
+    @property
+    def kind(self) -> str:
+        return self.residual.kind
+
+    @property
+    def name(self) -> str:
+        return self.residual.name
+
+    @property
+    def config(self) -> ResidualConfig:
+        return self.residual.config
+
+    def evaluate(self, values: gtsam.Values) -> FactorStats:
+        return self.residual.evaluate(values)
+
+    def normal_equations(self, *variables):
+        return self.residual.normal_equations(*variables)
+
+    def linearize_arrays(self, *variables):
+        return self.residual.linearize_arrays(*variables)
+
+    def compressed_arrays(self, *variables):
+        return self.residual.compressed_arrays(*variables)

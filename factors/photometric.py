@@ -1,0 +1,86 @@
+"""Photometric factor (paper eq. 6): r = I_A[u] - I_B[w(u, c_A, T_BA)] on X(a), X(b), D(a)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
+
+from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
+from .warp import DepthDecoder, occlusion_weight, slant_weight, strided_pixels, warp
+
+
+@dataclass
+class ImageView:
+    """What the photometric factor needs of view B: a grey image and its camera (a plain frame
+    being tracked has no network outputs)."""
+
+    camera: PinholeCamera
+    intensity: np.ndarray  # H x W float64
+
+
+class PhotometricResidual(DenseResidual):
+    """Numpy core of :class:`PhotometricFactor`.
+
+    ``depth_b`` (optional H x W metres, e.g. B's current depth estimate) enables the occlusion
+    down-weighting; it is a frozen weight, refresh it with :meth:`set_depth_b`.
+    """
+
+    kind = "photometric"
+
+    def __init__(self, kf_a, kf_b, key_pose_a: int, key_pose_b: int, key_depth_a: int,
+                 config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
+        config = config or ResidualConfig.default(self.kind)
+        cd = int(np.shape(kf_a.prox_jacobian)[-1])
+        index, self.rays = strided_pixels(kf_a.camera, config.stride)
+        super().__init__([key_pose_a, key_pose_b, key_depth_a], [POSE, POSE, cd], len(index), 1,
+                         config)
+        self.camera = kf_a.camera
+        i_a = self.check_image(kf_a, "keyframe A")
+        self.i_b = self.check_image(kf_b, "view B")
+        self.check_cameras(kf_a.camera, kf_b.camera)
+        self.decoder = DepthDecoder(*self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.i_a = i_a.reshape(-1)[index]
+        self.depth_b = None
+        if depth_b is not None:
+            self.set_depth_b(depth_b)
+
+    def set_depth_b(self, depth_b: np.ndarray):
+        self.depth_b = self.check_array("depth_b", depth_b, self.camera.shape)
+        self._cache = None
+
+    def prepare(self, variables, jacobians):
+        T_a, T_b, code = variables
+        depth, ok, jd = self.decoder.at(code, jacobians)
+        w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
+                 jacobians)
+        weight = (ok & w.valid) * slant_weight(self.camera, self.decoder.image(code),
+                                               self.decoder.index, self.config.slant_max_deg)
+        if self.depth_b is not None:
+            db, _, _ = bilinear(self.depth_b, w.uv)
+            weight = weight * occlusion_weight(w.z, db, self.config.occlusion_threshold,
+                                               self.config.occlusion_weight)
+        return w, jd, weight
+
+    def rows(self, state, sl, jacobians):
+        w, jd, weight = state
+        val, gu, gv = bilinear(self.i_b, w.uv[sl])
+        r = (self.i_a[sl] - val)[:, None]
+        if not jacobians:
+            return Rows(r, None, weight[sl])
+        gu, gv = gu[:, None], gv[:, None]
+        j_a = -(gu * w.duv_pose_a[sl, 0] + gv * w.duv_pose_a[sl, 1])
+        j_b = -(gu * w.duv_pose_b[sl, 0] + gv * w.duv_pose_b[sl, 1])
+        dr_dd = -(gu * w.duv_depth[sl, 0:1] + gv * w.duv_depth[sl, 1:2])
+        return Rows(r, [j_a, j_b, dr_dd * jd[sl]], weight[sl])
+
+
+class PhotometricFactor(DenseFactor):
+    """gtsam.CustomFactor on (X(a), X(b), D(a)); ``kf_b`` needs only ``.camera``/``.intensity``."""
+
+    def __init__(self, kf_a, kf_b, key_pose_a: int, key_pose_b: int, key_depth_a: int,
+                 config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
+        super().__init__(PhotometricResidual(kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a,
+                                             config, depth_b))

@@ -1,0 +1,178 @@
+"""Semantic factors (paper eq. 8): r_s = softmax(S_A[u]) - softmax(S_B[w]) per pixel (C rows),
+so |r_s|^2 is the squared Euclidean distance of the softmax probabilities.
+
+* SemanticFactor on X(a), X(b), D(a), S(a), S(b): the correspondence w moves with pose and depth.
+* FixedAssociationSemanticFactor on S(a), S(b): correspondences fixed once from given depths and
+  poses (label fusion in any SLAM system): only the semantic codes are variables.
+
+The Huber weight applies to each pixel's C-vector norm. Softmax Jacobian: J = diag(p) - p p^T,
+applied without forming C x C matrices.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import gtsam
+import numpy as np
+
+from scenecode_graph.geometry import bilinear, relative_pose
+
+from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
+from .warp import (DepthDecoder, bilinear_corners, gather_bilinear, gather_corners,
+                   occlusion_weight, slant_weight, strided_pixels, warp)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
+def softmax_jvp(p: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(diag(p) - p p^T) x for p (k x C) and x (k x C x q): k x C x q."""
+    px = p[:, :, None] * x
+    return px - p[:, :, None] * px.sum(1, keepdims=True)
+
+
+class _SemanticBase(DenseResidual):
+    kind = "semantic"
+
+    def _semantic_inputs(self, kf_a, kf_b, index):
+        l0_a, js_a = self.check_semantic_decoding(kf_a, "keyframe A")
+        l0_b, js_b = self.check_semantic_decoding(kf_b, "keyframe B")
+        if l0_a.shape[-1] != l0_b.shape[-1]:
+            raise self.fail(f"keyframes have {l0_a.shape[-1]} and {l0_b.shape[-1]} classes")
+        h, w, c = l0_a.shape
+        self.index = index
+        self.l0_a = l0_a.reshape(h * w, c)[index]
+        self.js_a = js_a.reshape(h * w, c, -1)  # gathered per chunk: no N x C x Cs copy
+        self.l0_b, self.js_b = l0_b, js_b
+
+
+class SemanticResidual(_SemanticBase):
+    def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,
+                 config: Optional[ResidualConfig] = None):
+        config = config or ResidualConfig.default(self.kind)
+        cd = int(np.shape(kf_a.prox_jacobian)[-1])
+        cs_a = int(np.shape(kf_a.logits_jacobian)[-1]) if kf_a.logits_jacobian is not None else 0
+        cs_b = int(np.shape(kf_b.logits_jacobian)[-1]) if kf_b.logits_jacobian is not None else 0
+        index, self.rays = strided_pixels(kf_a.camera, config.stride)
+        c = int(np.shape(kf_a.logits0)[-1]) if kf_a.logits0 is not None else 1
+        super().__init__([key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b],
+                         [POSE, POSE, cd, cs_a, cs_b], len(index), c, config)
+        self.camera = kf_a.camera
+        self.check_cameras(kf_a.camera, kf_b.camera)
+        self._semantic_inputs(kf_a, kf_b, index)
+        self.decoder = DepthDecoder(*self.check_depth_decoding(kf_a, "keyframe A"), index)
+
+    def prepare(self, variables, jacobians):
+        T_a, T_b, code_d, code_a, code_b = variables
+        depth, ok, jd = self.decoder.at(code_d, jacobians)
+        w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
+                 jacobians)
+        weight = (ok & w.valid) * slant_weight(self.camera, self.decoder.image(code_d),
+                                               self.index, self.config.slant_max_deg)
+        logits_a = self._logits_a(code_a)
+        logits_b = self.l0_b + self.js_b @ code_b
+        return w, jd, weight, logits_a, logits_b
+
+    def _logits_a(self, code_a):
+        out = self.l0_a.copy()
+        step = max(1, self.config.chunk_rows)
+        for s in range(0, len(self.index), step):
+            idx = self.index[s:s + step]
+            out[s:s + step] += self.js_a[idx] @ code_a
+        return out
+
+    def rows(self, state, sl, jacobians):
+        w, jd, weight, logits_a, logits_b = state
+        uv = w.uv[sl]
+        p_a = softmax(logits_a[sl])
+        lb, gu, gv = bilinear(logits_b, uv)
+        p_b = softmax(lb)
+        r = p_a - p_b
+        if not jacobians:
+            return Rows(r, None, weight[sl])
+        j_sa = softmax_jvp(p_a, self.js_a[self.index[sl]])
+        j_sb = -softmax_jvp(p_b, gather_bilinear(self.js_b, uv))
+        duv = -softmax_jvp(p_b, np.stack([gu, gv], -1))  # k x C x 2
+        du, dv = duv[:, :, 0:1], duv[:, :, 1:2]
+        j_a = du * w.duv_pose_a[sl, None, 0] + dv * w.duv_pose_a[sl, None, 1]
+        j_b = du * w.duv_pose_b[sl, None, 0] + dv * w.duv_pose_b[sl, None, 1]
+        dr_dd = du[:, :, 0] * w.duv_depth[sl, None, 0] + dv[:, :, 0] * w.duv_depth[sl, None, 1]
+        j_d = dr_dd[:, :, None] * jd[sl][:, None, :]
+        return Rows(r, [j_a, j_b, j_d, j_sa, j_sb], weight[sl])
+
+
+class FixedAssociationResidual(_SemanticBase):
+    kind = "semantic_fixed"
+
+    def __init__(self, kf_a, kf_b, key_sem_a, key_sem_b, depth_a, pose_a, pose_b,
+                 depth_b=None, config: Optional[ResidualConfig] = None):
+        config = config or ResidualConfig.default("semantic")
+        cs_a = int(np.shape(kf_a.logits_jacobian)[-1]) if kf_a.logits_jacobian is not None else 0
+        cs_b = int(np.shape(kf_b.logits_jacobian)[-1]) if kf_b.logits_jacobian is not None else 0
+        c = int(np.shape(kf_a.logits0)[-1]) if kf_a.logits0 is not None else 1
+        index, rays = strided_pixels(kf_a.camera, config.stride)
+        super().__init__([key_sem_a, key_sem_b], [cs_a, cs_b], len(index), c, config)
+        self.check_cameras(kf_a.camera, kf_b.camera)
+        self._semantic_inputs(kf_a, kf_b, index)
+        cam = kf_a.camera
+        depth_a = self.check_array("depth_a", depth_a, cam.shape)
+        for label, T in (("pose_a", pose_a), ("pose_b", pose_b)):
+            if not isinstance(T, gtsam.Pose3) or not np.all(np.isfinite(T.matrix())):
+                raise self.fail(f"{label} must be a finite gtsam.Pose3")
+        # the association, once: points without a valid correspondence get weight 0
+        w = warp(cam, rays, depth_a.reshape(-1)[index], relative_pose(pose_a, pose_b),
+                 config.min_depth, jacobians=False)
+        self.weight = w.valid.astype(float)
+        if depth_b is not None:
+            depth_b = self.check_array("depth_b", depth_b, cam.shape)
+            db, _, _ = bilinear(depth_b, w.uv)
+            thr = 0.1 if config.occlusion_threshold is None else config.occlusion_threshold
+            self.weight *= occlusion_weight(w.z, db, thr, 0.0)
+        h, wd = cam.shape
+        self.corners, self.corner_w = bilinear_corners(w.uv, h, wd)
+        self.js_b_flat = self.js_b.reshape(h * wd, c, -1)
+        self.l0_b_w = gather_corners(self.l0_b.reshape(h * wd, c), self.corners, self.corner_w)
+
+    def prepare(self, variables, jacobians):
+        code_a, code_b = variables
+        logits_a = self.l0_a.copy()
+        logits_b = self.l0_b_w.copy()
+        step = max(1, self.config.chunk_rows)
+        for s in range(0, self.num_points, step):
+            sl = slice(s, s + step)
+            logits_a[sl] += self.js_a[self.index[sl]] @ code_a
+            logits_b[sl] += gather_corners(self.js_b_flat, self.corners[sl],
+                                           self.corner_w[sl]) @ code_b
+        return logits_a, logits_b
+
+    def rows(self, state, sl, jacobians):
+        logits_a, logits_b = state
+        p_a, p_b = softmax(logits_a[sl]), softmax(logits_b[sl])
+        weight = self.weight[sl]
+        if not jacobians:
+            return Rows(p_a - p_b, None, weight)
+        j_sa = softmax_jvp(p_a, self.js_a[self.index[sl]])
+        j_sb = -softmax_jvp(p_b, gather_corners(self.js_b_flat, self.corners[sl],
+                                                self.corner_w[sl]))
+        return Rows(p_a - p_b, [j_sa, j_sb], weight)
+
+
+class SemanticFactor(DenseFactor):
+    """gtsam.CustomFactor on (X(a), X(b), D(a), S(a), S(b))."""
+
+    def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,
+                 config: Optional[ResidualConfig] = None):
+        super().__init__(SemanticResidual(kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a,
+                                          key_sem_a, key_sem_b, config))
+
+
+class FixedAssociationSemanticFactor(DenseFactor):
+    """gtsam.CustomFactor on (S(a), S(b)); correspondences from ``depth_a`` (H x W metres) and
+    the poses (T_world_cam), fixed at construction; ``depth_b`` drops points hidden in B."""
+
+    def __init__(self, kf_a, kf_b, key_sem_a, key_sem_b, depth_a, pose_a, pose_b,
+                 depth_b=None, config: Optional[ResidualConfig] = None):
+        super().__init__(FixedAssociationResidual(kf_a, kf_b, key_sem_a, key_sem_b, depth_a,
+                                                  pose_a, pose_b, depth_b, config))

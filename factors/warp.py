@@ -1,0 +1,200 @@
+"""The dense correspondence shared by every two-view factor, and its Jacobians (paper eq. 5):
+
+    w(u, c_d, T_BA) = pi(T_BA pi^-1(u, D_A[u])),   T_BA = T_wB^-1 T_wA.
+
+Jacobians are with respect to GTSAM's Pose3 chart (T -> T Exp(xi), xi = [omega, v]) of each pose,
+and with respect to the scalar depth D_A[u]; a factor chains the latter with
+dD/dc = dd/dp * Jp[u] itself, so the (N x Cd) code block is formed once, by one outer product.
+
+First order, with p_A = D_A[u] K^-1 [u; 1] and p_B = R_BA p_A + t_BA:
+    T_wA Exp(xi_A):  p_B -> T_BA Exp(xi_A) p_A   => dp_B/dxi_A = R_BA [-[p_A]x, I] = [-[q]x R_BA, R_BA]
+                      with q = R_BA p_A (since R [p]x = [R p]x R)
+    T_wB Exp(xi_B):  p_B -> Exp(-xi_B) p_B       => dp_B/dxi_B = [[p_B]x, -I]
+    depth d:                                      dp_B/dd    = R_BA K^-1 [u; 1]
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import gtsam
+import numpy as np
+
+from scenecode_graph.geometry import PinholeCamera
+from scenecode_graph.linear_decoding import (MIN_PROXIMITY, depth_derivative,
+                                             proximity_to_depth)
+
+
+def skew(p: np.ndarray) -> np.ndarray:
+    """N x 3 vectors to N x 3 x 3 cross-product matrices [p]x."""
+    out = np.zeros(p.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -p[..., 2], p[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = p[..., 2], -p[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -p[..., 1], p[..., 0]
+    return out
+
+
+@dataclass
+class Warp:
+    """Correspondences of N pixels of A in B; Jacobian fields are None unless requested.
+
+    Invalid points (behind B, invalid depth, outside B's image) have ``valid`` False and finite
+    placeholder values (uv = 0, z = 1), so no NaN travels further.
+    """
+
+    uv: np.ndarray  # N x 2 pixel coordinates in B
+    z: np.ndarray  # N depth of the point in B
+    valid: np.ndarray  # N bool
+    duv_pose_a: Optional[np.ndarray] = None  # N x 2 x 6
+    duv_pose_b: Optional[np.ndarray] = None  # N x 2 x 6
+    duv_depth: Optional[np.ndarray] = None  # N x 2
+    dz_pose_a: Optional[np.ndarray] = None  # N x 6
+    dz_pose_b: Optional[np.ndarray] = None  # N x 6
+    dz_depth: Optional[np.ndarray] = None  # N
+
+
+def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba: gtsam.Pose3,
+         min_depth: float = 1e-2, jacobians: bool = True) -> Warp:
+    """Warp points ``depth_a * rays_a`` (rays K_A^-1 [u; 1], N x 3) of camera A into camera B."""
+    M = T_ba.matrix()
+    R, t = M[:3, :3], M[:3, 3]
+    valid = np.isfinite(depth_a) & (depth_a > 0)
+    d = np.where(valid, depth_a, 1.0)
+    ray_b = rays_a @ R.T  # dp_B/dd
+    q = ray_b * d[:, None]  # R p_A
+    p_b = q + t
+    z = p_b[:, 2]
+    valid &= z > min_depth
+    zs = np.where(valid, z, 1.0)
+    iz = 1.0 / zs
+    x_n, y_n = p_b[:, 0] * iz, p_b[:, 1] * iz
+    uv = np.stack([camera_b.fx * x_n + camera_b.cx, camera_b.fy * y_n + camera_b.cy], -1)
+    valid &= camera_b.in_image(uv)
+    uv[~valid] = 0.0
+    zs = np.where(valid, z, 1.0)
+    out = Warp(uv, zs, valid)
+    if not jacobians:
+        return out
+    n = len(d)
+    # projection Jacobian d(u, v)/dp_B, N x 2 x 3
+    P = np.zeros((n, 2, 3))
+    P[:, 0, 0] = camera_b.fx * iz
+    P[:, 0, 2] = -camera_b.fx * x_n * iz
+    P[:, 1, 1] = camera_b.fy * iz
+    P[:, 1, 2] = -camera_b.fy * y_n * iz
+    dpa = np.empty((n, 3, 6))
+    dpa[:, :, :3] = -skew(q) @ R
+    dpa[:, :, 3:] = R
+    dpb = np.empty((n, 3, 6))
+    dpb[:, :, :3] = skew(p_b)
+    dpb[:, :, 3:] = -np.eye(3)
+    out.duv_pose_a = P @ dpa
+    out.duv_pose_b = P @ dpb
+    out.duv_depth = np.einsum("nij,nj->ni", P, ray_b)
+    out.dz_pose_a = dpa[:, 2]
+    out.dz_pose_b = dpb[:, 2]
+    out.dz_depth = ray_b[:, 2].copy()
+    for name in ("duv_pose_a", "duv_pose_b", "duv_depth", "dz_pose_a", "dz_pose_b", "dz_depth"):
+        getattr(out, name)[~valid] = 0.0
+    return out
+
+
+def bilinear_corners(uv: np.ndarray, h: int, w: int):
+    """Flat indices (N x 4) and weights (N x 4) of the bilinear interpolant at N x 2 in-image
+    coordinates: the same interpolant as ``geometry.bilinear`` (same cell choice at borders)."""
+    u = np.clip(uv[:, 0], 0, w - 1)
+    v = np.clip(uv[:, 1], 0, h - 1)
+    u0 = np.minimum(np.floor(u).astype(np.int64), w - 2)
+    v0 = np.minimum(np.floor(v).astype(np.int64), h - 2)
+    au, av = u - u0, v - v0
+    i00 = v0 * w + u0
+    idx = np.stack([i00, i00 + 1, i00 + w, i00 + w + 1], -1)
+    wts = np.stack([(1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av], -1)
+    return idx, wts
+
+
+def gather_corners(flat: np.ndarray, idx: np.ndarray, wts: np.ndarray) -> np.ndarray:
+    """Interpolate rows of ``flat`` ((H*W) x ...) with corners from :func:`bilinear_corners`."""
+    shape = (-1,) + (1,) * (flat.ndim - 1)
+    out = flat[idx[:, 0]] * wts[:, 0].reshape(shape)
+    for k in range(1, 4):
+        out += flat[idx[:, k]] * wts[:, k].reshape(shape)
+    return out
+
+
+def gather_bilinear(array: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear values (no derivatives) of an H x W x ... array at N x 2 in-image coordinates.
+
+    Used for Jacobian tensors (H x W x Cd, or H x W x C x Cs), where the derivatives that
+    ``geometry.bilinear`` also forms would triple the cost.
+    """
+    h, w = array.shape[:2]
+    idx, wts = bilinear_corners(uv, h, w)
+    return gather_corners(array.reshape(h * w, *array.shape[2:]), idx, wts)
+
+
+def strided_pixels(camera: PinholeCamera, stride: int):
+    """(flat indices N, rays K^-1 [u; 1] N x 3) of every stride-th pixel in u and v."""
+    h, w = camera.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    index = (v * w + u).ravel()
+    rays = camera.rays().reshape(-1, 3)[index]
+    return index, rays
+
+
+class DepthDecoder:
+    """Depth of a keyframe at sampled pixels from its linear proximity decoder:
+    p = P0[u] + Jp[u] c, d = a (1 - p) / p, valid for MIN_PROXIMITY < p < 1."""
+
+    def __init__(self, prox0: np.ndarray, prox_jacobian: np.ndarray, index: np.ndarray):
+        self.prox0 = prox0
+        self.prox_jacobian = prox_jacobian
+        self.index = index
+        self.p0 = prox0.reshape(-1)[index]
+        self.jp = prox_jacobian.reshape(-1, prox_jacobian.shape[-1])[index]
+
+    def at(self, code: np.ndarray, jacobians: bool):
+        """(depth N, valid N, dd/dc N x Cd or None); depth is 1 where invalid."""
+        p = self.p0 + self.jp @ code
+        valid = (p > MIN_PROXIMITY) & (p < 1.0)
+        ps = np.where(valid, p, 0.5)
+        depth = np.where(valid, proximity_to_depth(ps), 1.0)
+        jd = None
+        if jacobians:
+            jd = (np.where(valid, depth_derivative(ps), 0.0))[:, None] * self.jp
+        return depth, valid, jd
+
+    def image(self, code: np.ndarray) -> np.ndarray:
+        """H x W depth (for slant weights), clipped to valid proximities."""
+        p = self.prox0 + self.prox_jacobian @ code
+        return proximity_to_depth(np.clip(p, MIN_PROXIMITY, 1.0))
+
+
+def slant_weight(camera: PinholeCamera, depth: np.ndarray, index: np.ndarray,
+                 max_angle_deg: Optional[float]) -> np.ndarray:
+    """Down-weight of strongly slanted surfaces at flat pixel ``index`` of an H x W depth image.
+
+    cos(theta) between the surface normal (from central differences of back-projected points)
+    and the viewing ray; pixels beyond ``max_angle_deg`` get weight cos(theta)/cos(max) < 1.
+    A weight, not a residual term: it is frozen at the linearisation point (like IRLS weights).
+    """
+    if max_angle_deg is None:
+        return np.ones(len(index))
+    pts = camera.backproject_image(depth)
+    du = np.gradient(pts, axis=1).reshape(-1, 3)[index]
+    dv = np.gradient(pts, axis=0).reshape(-1, 3)[index]
+    normal = np.cross(du, dv)
+    p = pts.reshape(-1, 3)[index]
+    nn = np.linalg.norm(normal, axis=1) * np.linalg.norm(p, axis=1)
+    cos = np.abs(np.einsum("ni,ni->n", normal, p)) / np.where(nn > 0, nn, 1.0)
+    cos = np.where(nn > 0, cos, 1.0)
+    return np.clip(cos / np.cos(np.deg2rad(max_angle_deg)), 0.0, 1.0)
+
+
+def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optional[float],
+                     weight: float) -> np.ndarray:
+    """``weight`` where the warped point lies behind B's surface by more than a relative
+    ``threshold`` (it is likely hidden in B), else 1. Frozen at the linearisation point."""
+    if threshold is None:
+        return np.ones(len(z_b))
+    return np.where(z_b > depth_b_at_w * (1.0 + threshold), weight, 1.0)

@@ -1,0 +1,108 @@
+"""Every Jacobian block of every factor vs gtsam.utils.numerical_derivative central differences
+on Values.retract, at random poses, codes and synthetic scenes (float64, rel. error <= 1e-5).
+
+Robust weights are frozen at the linearisation point: the numerically differentiated function is
+``residual.weighted_residual(variables, weights)`` with the weights s_i w_i from
+``point_weights`` at that point (validity, slant, occlusion and Huber weights all fixed), which
+is exactly the function whose Jacobian the factor hands GTSAM. Points whose warped coordinate
+lies within 1e-3 px of a bilinear cell border get weight 0: the interpolant has a kink there and
+central differences straddling it are not a derivative.
+"""
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative11
+
+from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
+                     GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)
+from factors.scene import two_views
+from scenecode_graph.keys import D, S, X
+
+
+def frozen_weights(res, variables):
+    w = res.point_weights(variables)
+    state = res.prepare(res.check_variables(variables), False)
+    warp = state[0] if isinstance(state, tuple) and hasattr(state[0], "uv") else None
+    if warp is not None:
+        frac = warp.uv - np.round(warp.uv)
+        w = w * (np.abs(frac) > 1e-3).all(1)
+    return w
+
+
+def check_blocks(factor, variables, min_valid=50):
+    res = factor.residual
+    w = frozen_weights(res, variables)
+    assert (w > 0).sum() >= min_valid
+    r, blocks, _ = factor.linearize_arrays(*variables)
+    np.testing.assert_allclose(r, res.weighted_residual(variables, res.point_weights(variables)),
+                               rtol=1e-12, atol=1e-12)
+    # rows of kink points are zeroed in the analytic blocks too
+    keep = np.repeat(w > 0, res.rows_per_point)
+    for i, var in enumerate(variables):
+        def h(x, i=i):
+            v = list(variables)
+            v[i] = x
+            return res.weighted_residual(v, w)
+        num = numericalDerivative11(h, var, 1e-5)
+        ana = blocks[i][keep]
+        num = num[keep]
+        assert np.linalg.norm(num) > 0
+        err = np.linalg.norm(ana - num) / np.linalg.norm(num)
+        assert err <= 1e-5, f"{factor.kind} block {i}: relative error {err:.2e}"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_photometric(seed):
+    kf_a, kf_b, T_a, T_b = two_views(seed)
+    rng = np.random.default_rng(10 + seed)
+    f = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0))
+    check_blocks(f, [T_a, T_b, rng.normal(size=8)])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_geometric(seed):
+    kf_a, kf_b, T_a, T_b = two_views(seed)
+    rng = np.random.default_rng(20 + seed)
+    # a small sigma makes the Huber threshold bite, so the frozen weights are not all 1
+    f = GeometricFactor(kf_a, kf_b, X(0), X(1), D(0), D(1),
+                        config=ResidualConfig.default("geometric").with_(sigma=0.01))
+    check_blocks(f, [T_a, T_b, rng.normal(size=8), rng.normal(size=8)])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_semantic(seed):
+    kf_a, kf_b, T_a, T_b = two_views(seed, semantic_code=5, classes=4)
+    rng = np.random.default_rng(30 + seed)
+    f = SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1))
+    check_blocks(f, [T_a, T_b, rng.normal(size=8), rng.normal(size=5), rng.normal(size=5)])
+
+
+def test_fixed_association_semantic():
+    kf_a, kf_b, T_a, T_b = two_views(2, semantic_code=5, classes=4)
+    rng = np.random.default_rng(40)
+    f = FixedAssociationSemanticFactor(kf_a, kf_b, S(0), S(1), kf_a.depth(np.zeros(8)), T_a, T_b)
+    check_blocks(f, [rng.normal(size=5), rng.normal(size=5)])
+
+
+def test_depth_measurement_worked_example():
+    kf_a, kf_b, _, _ = two_views(3)
+    rng = np.random.default_rng(50)
+    measured = kf_a.depth(rng.normal(size=8)) + 0.05 * rng.normal(size=kf_a.camera.shape)
+    measured[:3] = 0.0  # no measurement
+    f = DepthMeasurementFactor(kf_a, D(0), measured)
+    check_blocks(f, [rng.normal(size=8)])
+
+
+def test_code_prior_matches_gtsam_prior():
+    rng = np.random.default_rng(60)
+    c = rng.normal(size=7)
+    f = CodePriorFactor(D(0), 7, 0.5)
+    check_blocks(f, [c], min_valid=7)
+    ref = gtsam.PriorFactorVector(D(0), np.zeros(7), gtsam.noiseModel.Isotropic.Sigma(7, 0.5))
+    values = gtsam.Values()
+    values.insert(D(0), c)
+    assert f.error(values) == pytest.approx(ref.error(values), rel=1e-12)
+    A1, b1 = f.linearize(values).jacobian()
+    A2, b2 = ref.linearize(values).jacobian()
+    np.testing.assert_allclose(A1.T @ A1, A2.T @ A2, rtol=1e-12)
+    np.testing.assert_allclose(A1.T @ b1, A2.T @ b2, rtol=1e-12)
