@@ -1,5 +1,6 @@
 """Each real-dataset loader reads small files written here in that dataset's exact format."""
 import json
+import pickle
 
 import cv2
 import h5py
@@ -98,8 +99,8 @@ def write_7scenes(root, n=3, ext="color.png", seed=0):
         d = rng.integers(400, 4000, (480, 640)).astype(np.uint16)
         d[0, 0], d[0, 1] = 0, 65535
         p = look_at([0.1 * i, 0.3, 1.2], [1.0, 2.0, 0.0])
-        cv2.imwrite(str(root / f"frame-{i:06d}.{ext}"), img[..., ::-1],
-                    [cv2.IMWRITE_JPEG_QUALITY, 100])
+        params = [cv2.IMWRITE_JPEG_QUALITY, 100] if ext.endswith("jpg") else []
+        cv2.imwrite(str(root / f"frame-{i:06d}.{ext}"), img[..., ::-1], params)
         cv2.imwrite(str(root / f"frame-{i:06d}.depth.png"), d)
         M = p.matrix()
         (root / f"frame-{i:06d}.pose.txt").write_text(
@@ -161,6 +162,9 @@ def test_nyuv2_crop_transpose_and_13_classes(tmp_path):
     table = np.array([0, 12, 5, 2, 7, 6])
     np.testing.assert_array_equal(fr.labels, table[labels[1, 45:470, 41:601]])
     assert fr.pose is None
+    clone = pickle.loads(pickle.dumps(src))  # worker processes get a source without a handle
+    np.testing.assert_array_equal(clone[1].labels, fr.labels)
+    src.close()
 
 
 def test_nyuv2_label_map_file_and_no_crop(tmp_path):
@@ -187,11 +191,12 @@ def write_scenenet(root, n=2, seed=0):
         cv2.imwrite(str(root / "photo" / f"{25 * i}.jpg"), rgb_u8(rng, 240, 320))
         cv2.imwrite(str(root / "depth" / f"{25 * i}.png"), np.rint(ray * 1000).astype(np.uint16))
         cv2.imwrite(str(root / "instance" / f"{25 * i}.png"), inst)
+        x = 0.1 * i
         frames.append({"index": 25 * i,
-                       "shutter_open": {"camera": [1.0 + 0.1 * i, 1.5, 2.0],
-                                        "lookat": [1.0 + 0.1 * i, 1.5, 5.0], "timestamp": i},
-                       "shutter_close": {"camera": [1.2 + 0.1 * i, 1.5, 2.0],
-                                         "lookat": [1.2 + 0.1 * i, 1.5, 5.0], "timestamp": i + 0.5}})
+                       "shutter_open": {"camera": [1.0 + x, 1.5, 2.0],
+                                        "lookat": [1.0 + x, 1.5, 5.0], "timestamp": i},
+                       "shutter_close": {"camera": [1.2 + x, 1.5, 2.0],
+                                         "lookat": [1.2 + x, 1.5, 5.0], "timestamp": i + 0.5}})
     side = {"frames": frames, "instance_to_class": {"0": 0, "3": 5, "7": 12}}
     (root / "scenenet.json").write_text(json.dumps(side))
     return z, inst

@@ -111,7 +111,8 @@ def _parse_indexed(path: Path, n: int, count: int) -> List[List[float]]:
             continue
         fields = text.split()
         if len(fields) != count + 1:
-            raise DataError(f"expected 'index' and {count} values, got {len(fields)} fields",
+            raise DataError(f"expected {count + 1} fields (index and {count} values), got "
+                            f"{len(fields)}",
                             path, lineno)
         try:
             idx = int(fields[0])

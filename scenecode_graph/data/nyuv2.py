@@ -77,32 +77,28 @@ class NYUv2Source(FrameSource):
     def __init__(self, mat_path, indices: Optional[Sequence[int]] = None,
                  crop: Optional[Tuple[int, int, int, int]] = VALID_CROP,
                  label_map: Union[None, str, Path, np.ndarray] = None):
-        import h5py
         self.path = Path(mat_path)
         self.name = str(self.path)
         if not self.path.is_file():
             raise DataError("file not found", self.path)
-        try:
-            self.file = h5py.File(str(self.path), "r")
-        except OSError as e:
-            raise DataError(f"cannot open as HDF5 / MATLAB v7.3 ({e})", self.path) from None
-        f = self.file
+        self._file = None
+        f = self._open()
         for key in ("images",):
             if key not in f:
                 raise DataError(f"no '{key}' dataset", self.path)
-        self.images = f["images"]
-        if self.images.ndim != 4 or self.images.shape[1] != 3:
+        images = f["images"]
+        if images.ndim != 4 or images.shape[1] != 3:
             raise DataError(f"'images' must be (N, 3, W, H) as h5py sees MATLAB's HxWx3xN, got "
-                            f"{self.images.shape}", self.path)
-        n, _, w, h = self.images.shape
-        self.depths = f["depths"] if "depths" in f else None
-        self.labels = f["labels"] if "labels" in f else None
-        for key, ds in (("depths", self.depths), ("labels", self.labels)):
+                            f"{images.shape}", self.path)
+        n, _, w, h = images.shape
+        self.has_depth, self.has_labels = "depths" in f, "labels" in f
+        for key in ("depths", "labels"):
+            ds = f[key] if key in f else None
             if ds is not None and ds.shape != (n, w, h):
                 raise DataError(f"'{key}' has shape {ds.shape}, expected {(n, w, h)} to match "
-                                f"'images' {self.images.shape}", self.path)
+                                f"'images' {images.shape}", self.path)
         self.table = None
-        if self.labels is not None:
+        if self.has_labels:
             if label_map is not None:
                 self.table = read_label_map(label_map)
             elif "names" in f:
@@ -118,7 +114,30 @@ class NYUv2Source(FrameSource):
             raise DataError(f"frame indices {bad[:5]} outside 0..{n - 1}", self.path)
         full = FULL_CAMERA.resized(w, h) if (w, h) != (640, 480) else FULL_CAMERA
         self.crop = crop
-        self.camera = full if crop is None else full.cropped(*crop)
+        try:
+            self.camera = full if crop is None else full.cropped(*crop)
+        except DataError as e:
+            raise DataError(str(e), self.path) from None
+
+    def _open(self):
+        """The HDF5 file, opened lazily so that a source can be pickled to worker processes."""
+        if self._file is None:
+            import h5py
+            try:
+                self._file = h5py.File(str(self.path), "r")
+            except OSError as e:
+                raise DataError(f"cannot open as HDF5 / MATLAB v7.3 ({e})", self.path) from None
+        return self._file
+
+    def close(self):
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_file"] = None
+        return state
 
     def __len__(self):
         return len(self.indices)
@@ -132,25 +151,26 @@ class NYUv2Source(FrameSource):
     def _load(self, i: int) -> Frame:
         k = self.indices[i]
         where = f"{self.path} (frame {k})"
-        rgb = self._cut(np.asarray(self.images[k]).transpose(2, 1, 0))
+        f = self._open()
+        rgb = self._cut(np.asarray(f["images"][k]).transpose(2, 1, 0))
         rgb = np.ascontiguousarray(rgb, dtype=np.float32) / np.float32(255.0)
         depth = labels = None
-        if self.depths is not None:
-            depth = self._cut(np.asarray(self.depths[k], dtype=np.float32).T)
+        if self.has_depth:
+            depth = self._cut(np.asarray(f["depths"][k], dtype=np.float32).T)
             if np.isnan(depth).any() or np.isinf(depth).any():
                 raise DataError("depth contains NaN or infinite values", where)
             if (depth < 0).any():
                 raise DataError(f"depth contains negative values (min {depth.min():.3g})", where)
             depth = np.ascontiguousarray(depth)
-        if self.labels is not None:
-            raw = self._cut(np.asarray(self.labels[k]).T)
+        if self.has_labels:
+            raw = self._cut(np.asarray(f["labels"][k]).T)
             if not np.issubdtype(raw.dtype, np.integer):
                 if not np.all(np.isfinite(raw)) or np.any(raw != np.round(raw)):
                     raise DataError("raw label ids are not integers", where)
             raw = raw.astype(np.int64)
             if raw.size and (raw.min() < 0 or raw.max() >= len(self.table)):
-                raise DataError(f"raw label id {int(raw.max())} outside the class map "
-                                f"0..{len(self.table) - 1}", where)
+                raise DataError(f"raw label ids {int(raw.min())}..{int(raw.max())} outside the "
+                                f"class map 0..{len(self.table) - 1}", where)
             labels = np.ascontiguousarray(self.table[raw])
         return Frame(rgb=rgb, camera=self.camera, depth=depth, labels=labels,
                      timestamp=float(k), source=where)

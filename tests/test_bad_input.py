@@ -1,0 +1,203 @@
+"""Bad input gives a DataError naming the file (and line), never a bare traceback or wrong data."""
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from scenecode_graph.data.folder_format import FolderDataset, FolderSource, FolderWriter
+from scenecode_graph.data.nyuv2 import NYUv2Source
+from scenecode_graph.data.scenenet import SceneNetSource
+from scenecode_graph.data.seven_scenes import SevenScenesSource
+from scenecode_graph.data.tum import TUMSource
+from scenecode_graph.errors import DataError
+from test_folder_format import make_frames
+from test_loaders import SMALL, write_7scenes, write_nyu, write_scenenet, write_tum
+
+
+def raises_at(path, line=None, what=""):
+    """pytest.raises for a DataError whose message starts with ``path[:line]: `` then ``what``."""
+    where = str(path) if line is None else f"{path}:{line}"
+    return pytest.raises(DataError, match=re.escape(where + ": ") + what)
+
+
+@pytest.fixture
+def folder_seq(tmp_path):
+    return FolderWriter(tmp_path / "ds").write_sequence("s", make_frames(2))
+
+
+def tum_lines(root, name):
+    return (root / name).read_text().splitlines()
+
+
+# -- images ----------------------------------------------------------------------------------
+def test_missing_colour_image(tmp_path):
+    write_tum(tmp_path, n=2)
+    t, rel = tum_lines(tmp_path, "rgb.txt")[2].split()
+    (tmp_path / rel).unlink()
+    with raises_at(tmp_path / rel, what="file not found"):
+        TUMSource(tmp_path, camera=SMALL)[1]
+
+
+def test_missing_depth_image_of_one_frame(folder_seq):
+    (folder_seq / "depth" / "000001.png").unlink()
+    src = FolderSource(folder_seq)
+    src[0]
+    with raises_at(folder_seq / "depth" / "000001.png", what="file not found"):
+        src[1]
+
+
+def test_corrupt_image(folder_seq):
+    path = folder_seq / "rgb" / "000000.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n this is not really a png")
+    with raises_at(path, what="cannot decode image"):
+        FolderSource(folder_seq)[0]
+
+
+def test_depth_of_another_size_than_its_image(tmp_path):
+    write_7scenes(tmp_path, n=1)
+    path = tmp_path / "frame-000000.depth.png"
+    cv2.imwrite(str(path), np.full((240, 320), 1000, np.uint16))
+    with raises_at(path, what="depth is 320x240 but its colour image is 640x480"):
+        SevenScenesSource(tmp_path)[0]
+
+
+def test_nan_in_float_depth_file(tmp_path):
+    write_tum(tmp_path, n=1)
+    d = np.full(SMALL.shape, 1.5, np.float32)
+    d[3, 4] = np.nan
+    cv2.imwrite(str(tmp_path / "depth" / "float.tiff"), d)
+    t = tum_lines(tmp_path, "depth.txt")[1].split()[0]
+    (tmp_path / "depth.txt").write_text(f"{t} depth/float.tiff\n")
+    with raises_at(tmp_path / "depth" / "float.tiff", what="depth contains NaN"):
+        TUMSource(tmp_path, camera=SMALL)[0]
+
+
+def test_negative_float_depth(tmp_path):
+    write_tum(tmp_path, n=1)
+    d = np.full(SMALL.shape, 1.5, np.float32)
+    d[0, 0] = -0.25
+    np.save(tmp_path / "depth" / "neg.npy", d)
+    t = tum_lines(tmp_path, "depth.txt")[1].split()[0]
+    (tmp_path / "depth.txt").write_text(f"{t} depth/neg.npy\n")
+    with raises_at(tmp_path / "depth" / "neg.npy", what="depth contains negative values"):
+        TUMSource(tmp_path, camera=SMALL)[0]
+
+
+def test_nan_depth_in_nyuv2_mat(tmp_path):
+    write_nyu(tmp_path / "nyu.mat", n=1, depth_fill=np.nan)
+    with raises_at(f"{tmp_path / 'nyu.mat'} (frame 0)", what="depth contains NaN"):
+        NYUv2Source(tmp_path / "nyu.mat")[0]
+
+
+# -- poses -----------------------------------------------------------------------------------
+def test_rotation_not_orthonormal(tmp_path):
+    write_7scenes(tmp_path, n=1)
+    path = tmp_path / "frame-000000.pose.txt"
+    path.write_text("1.2 0 0 0.5\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    with raises_at(path, what="rotation is not orthonormal"):
+        SevenScenesSource(tmp_path)[0]
+
+
+def test_quaternion_not_unit_names_line(tmp_path):
+    write_tum(tmp_path, n=1)
+    lines = tum_lines(tmp_path, "groundtruth.txt")
+    f = lines[3].split()
+    lines[3] = " ".join(f[:4] + ["0.5", "0.5", "0.5", "0.9"])
+    (tmp_path / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    with raises_at(tmp_path / "groundtruth.txt", 4, "quaternion is not unit length"):
+        TUMSource(tmp_path, camera=SMALL)
+
+
+# -- labels ----------------------------------------------------------------------------------
+def test_label_id_outside_class_map(folder_seq):
+    path = folder_seq / "labels" / "000000.png"
+    lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    lab[2, 2] = 20
+    cv2.imwrite(str(path), lab)
+    with raises_at(path, what=r"label ids outside the class map 0\.\.13 \(found 20\)"):
+        FolderSource(folder_seq)[0]
+
+
+def test_nyuv2_raw_label_outside_names(tmp_path):
+    labels = np.ones((1, 480, 640), np.uint16)
+    labels[0, 200, 300] = 9  # only 5 names
+    write_nyu(tmp_path / "nyu.mat", n=1, labels=labels)
+    with raises_at(f"{tmp_path / 'nyu.mat'} (frame 0)", what=r"raw label ids 1\.\.9 outside"):
+        NYUv2Source(tmp_path / "nyu.mat")[0]
+
+
+def test_scenenet_instance_missing_from_mapping(tmp_path):
+    write_scenenet(tmp_path, n=1)
+    side = json.loads((tmp_path / "scenenet.json").read_text())
+    del side["instance_to_class"]["7"]
+    (tmp_path / "scenenet.json").write_text(json.dumps(side))
+    with raises_at(tmp_path / "instance" / "0.png", what=r"instance ids \[7\] missing"):
+        SceneNetSource(tmp_path)[0]
+
+
+# -- empty sequences -------------------------------------------------------------------------
+def test_empty_folder_sequence(folder_seq):
+    for p in (folder_seq / "rgb").iterdir():
+        p.unlink()
+    with raises_at(folder_seq, what="empty sequence"):
+        FolderSource(folder_seq)
+
+
+def test_empty_tum_sequence(tmp_path):
+    write_tum(tmp_path, n=1)
+    (tmp_path / "rgb.txt").write_text("# color images\n")
+    with raises_at(tmp_path / "rgb.txt", what="empty sequence"):
+        TUMSource(tmp_path, camera=SMALL)
+
+
+def test_writing_no_frames(tmp_path):
+    with pytest.raises(DataError, match="empty sequence"):
+        FolderWriter(tmp_path).write_sequence("s", [])
+    assert not (tmp_path / "s").exists()
+
+
+# -- malformed text --------------------------------------------------------------------------
+def test_malformed_tum_list_line(tmp_path):
+    write_tum(tmp_path, n=3)
+    lines = tum_lines(tmp_path, "rgb.txt")
+    lines[2] = "1305031100.03x rgb/x.png"
+    (tmp_path / "rgb.txt").write_text("\n".join(lines) + "\n")
+    with raises_at(tmp_path / "rgb.txt", 3, "not a number"):
+        TUMSource(tmp_path, camera=SMALL)
+
+
+def test_malformed_poses_txt_line(folder_seq):
+    path = folder_seq / "poses.txt"
+    lines = path.read_text().splitlines()
+    lines[2] = "1 0.0 0.0 0.0 0 0 1"  # seven fields
+    path.write_text("\n".join(lines) + "\n")
+    with raises_at(path, 3, r"expected 8 fields \(index and 7 values\), got 7"):
+        FolderSource(folder_seq)
+
+
+def test_malformed_7scenes_pose_row(tmp_path):
+    write_7scenes(tmp_path, n=1)
+    path = tmp_path / "frame-000000.pose.txt"
+    lines = path.read_text().splitlines()
+    lines[1] = "0 1 0"
+    path.write_text("\n".join(lines) + "\n")
+    with raises_at(path, 2, "expected 4 values, got 3"):
+        SevenScenesSource(tmp_path)[0]
+
+
+def test_invalid_camera_json(folder_seq):
+    path = folder_seq / "camera.json"
+    path.write_text('{"fx": 40.0,\n "fy": ,\n}')
+    with raises_at(path, 2, "invalid JSON"):
+        FolderSource(folder_seq)
+
+
+def test_dataset_lists_missing_sequence(folder_seq):
+    meta_path = folder_seq.parent / "dataset.json"
+    meta = json.loads(meta_path.read_text())
+    meta["sequences"].append("gone")
+    meta_path.write_text(json.dumps(meta))
+    with raises_at(meta_path, what="sequence 'gone' is listed but its folder is missing"):
+        FolderDataset(folder_seq.parent)
