@@ -106,3 +106,15 @@ def test_depth_beyond_uint16_range_is_refused(tmp_path):
     frames[0].depth[5, 5] = 14.0
     with pytest.raises(DataError, match="exceeds the uint16 range"):
         FolderWriter(tmp_path).write_sequence("s", frames)
+
+
+def test_synthetic_sequence_round_trips_through_the_folder_format(tmp_path):
+    from scenecode_graph.data.sources import open_source
+    synth = open_source("synthetic", None, seed=3, num_frames=2, width=32, height=24)
+    FolderWriter(tmp_path).write_sequence("synth", synth)
+    back = open_source("folder", tmp_path, sequence="synth")
+    assert len(back) == 2
+    for a, b in zip(synth, back):
+        assert np.abs(a.depth - b.depth).max() <= 0.5 / 5000 + 1e-6
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.pose.equals(b.pose, 1e-6) and b.camera == a.camera

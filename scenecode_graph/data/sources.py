@@ -1,7 +1,8 @@
 """One entry point for every data source: ``open_source(kind, path, **options) -> FrameSource``.
 
 kinds and their options:
-  synthetic  path ignored (may be None); options go to ``synthetic.SyntheticSource``
+  synthetic  path ignored (may be None); options go to ``synthetic.SyntheticSequence``
+             (``seed=0``, ``num_frames=50``, ``width=256``, ``height=192``, ``baseline=...``)
   folder     a dataset root (``dataset.json``; ``sequence=NAME`` picks one, else all sequences
              chained) or one sequence folder (``camera.json``)
   tum        a TUM RGB-D sequence folder; ``max_dt=0.02``, ``camera=None``
@@ -76,11 +77,8 @@ def _scenenet(path, **options):
 
 
 def _synthetic(path=None, **options):
-    from . import synthetic
-    factory = getattr(synthetic, "SyntheticSource", None)
-    if factory is None:
-        raise DataError("the synthetic world does not provide SyntheticSource")
-    return factory(**options)
+    from .synthetic import SyntheticSequence
+    return SyntheticSequence(**options)
 
 
 LOADERS: Dict[str, Callable[..., FrameSource]] = {
