@@ -85,6 +85,13 @@ def test_negative_float_depth(tmp_path):
         TUMSource(tmp_path, camera=SMALL)[0]
 
 
+def test_8bit_depth_png_is_refused(folder_seq):
+    path = folder_seq / "depth" / "000000.png"
+    cv2.imwrite(str(path), np.full((24, 32), 7, np.uint8))
+    with raises_at(path, what="integer depth must be 16-bit"):
+        FolderSource(folder_seq)[0]
+
+
 def test_nan_depth_in_nyuv2_mat(tmp_path):
     write_nyu(tmp_path / "nyu.mat", n=1, depth_fill=np.nan)
     with raises_at(f"{tmp_path / 'nyu.mat'} (frame 0)", what="depth contains NaN"):

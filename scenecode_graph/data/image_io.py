@@ -4,8 +4,9 @@ Every loader goes through these functions so that a missing, corrupt or out-of-r
 a ``DataError`` naming the file, never a bare OpenCV ``None`` or a silently wrong array.
 
 Depth files come in two kinds:
-  * integer PNGs (uint16): ``metres = value / depth_factor``; values listed in ``invalid`` (0 by
-    default, 65535 for Kinect-style files) become 0 = invalid;
+  * 16-bit integer PNGs (uint16; other integer types are refused): ``metres = value /
+    depth_factor``; values listed in ``invalid`` (0 by default, 65535 for Kinect-style files)
+    become 0 = invalid;
   * float files (``.npy``, or float32 TIFF / EXR read by OpenCV): already metres; NaN, infinite or
     negative values are refused, as they are not a documented "invalid" marker.
 Writers encode in memory and replace the target atomically (temp file in the same folder, then
@@ -84,10 +85,9 @@ def read_depth(path: PathLike, depth_factor: float = 5000.0,
         if (raw < 0).any():
             raise DataError(f"depth contains negative values (min {raw.min():.3g})", path)
         return raw.astype(np.float32)
-    if raw.dtype not in (np.uint16, np.uint8, np.int32, np.uint32):
-        raise DataError(f"depth has unsupported pixel type {raw.dtype}", path)
-    if np.issubdtype(raw.dtype, np.signedinteger) and (raw < 0).any():
-        raise DataError(f"depth contains negative values (min {raw.min()})", path)
+    if raw.dtype != np.uint16:
+        # An 8-bit depth PNG is almost always a visualisation, not data: scaling it would be wrong.
+        raise DataError(f"integer depth must be 16-bit (uint16), got {raw.dtype}", path)
     bad = np.isin(raw, np.asarray(list(invalid), dtype=np.int64))
     depth = raw.astype(np.float32) / np.float32(depth_factor)
     depth[bad] = 0.0
