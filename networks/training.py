@@ -160,6 +160,11 @@ class Trainer:
                     self._maybe_abort(abort_after_step)
             if bar is not None:
                 bar.close()
+            if self.distributed:
+                # DDP broadcasts BatchNorm statistics before each forward only: after the
+                # epoch's last step every rank has its own; take rank 0's, as DDP would
+                for buf in self.model.buffers():
+                    dist.broadcast(buf, 0)
             record = {"epoch": self.epoch + 1, "step": self.step,
                       "train": {k: v / self.steps_per_epoch for k, v in self.sums.items()}}
             if self.rank == 0:

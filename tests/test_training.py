@@ -1,0 +1,130 @@
+"""Training: the loss falls, resume after a kill is exact, DDP ranks agree, NaN stops cleanly."""
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from networks.checkpoint import read_checkpoint
+from networks.config import NetworkConfig, TrainConfig
+from networks.data import TensorData
+from networks.toy_data import toy_frames
+from networks.training import Trainer, TrainingError
+from scenecode_graph.train import main
+
+W, H = 64, 32
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--data", "toy", "--width", str(W), "--height", str(H), "--decoder-width", "8",
+        "--code-size", "4", "--num-frames", "24", "--val-frames", "4", "--batch-size", "4",
+        "--epochs", "2", "--checkpoint-every", "2", "--kl-start-epoch", "0.5",
+        "--kl-ramp-epochs", "1", "--no-progress", "--threads", "1"]
+
+
+def tiny_cfg(**kw):
+    return NetworkConfig(width=W, height=H, code_size=4, decoder_width=8, recognition_width=4, **kw)
+
+
+def run_cli(args, **kw):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "scenecode_graph.train", *args], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=300, **kw)
+
+
+def params(path):
+    return read_checkpoint(path)["model"]
+
+
+def test_short_training_run_loss_falls():
+    data = TensorData.from_frames(toy_frames(16, W, H, seed=0), W, H)
+    cfg = TrainConfig(epochs=6, batch_size=8, lr=2e-3, kl_start_epoch=0, seed=1)
+    torch.set_num_threads(1)
+    history = Trainer(tiny_cfg(), cfg, data, data).run()
+    losses = [h["train"]["loss"] for h in history]
+    assert losses[-1] < losses[0] - 0.3, losses
+    assert history[-1]["val"]["encoded"]["proximity_l1"] < history[0]["val"]["encoded"]["proximity_l1"]
+
+
+def test_resume_after_kill_mid_epoch_is_exact(tmp_path):
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    r = run_cli(TINY + ["--out", str(full)])
+    assert r.returncode == 0, r.stderr
+    r = run_cli(TINY + ["--out", str(killed), "--abort-after-step", "3"])
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    state = read_checkpoint(killed / "checkpoint.pt")["train"]
+    # 6 steps per epoch: killed right after the checkpoint at step 4, in the middle of epoch 1
+    assert (state["epoch"], state["step_in_epoch"], state["step"]) == (0, 4, 4)
+    assert not (killed / "model.pt").exists()
+    r = run_cli(TINY + ["--out", str(killed), "--resume"])
+    assert r.returncode == 0, r.stderr
+    assert "resumed from" in (killed / "train.log").read_text()
+    a, b = params(full / "model.pt"), params(killed / "model.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    ha = read_checkpoint(full / "checkpoint.pt")["train"]["history"]
+    hb = read_checkpoint(killed / "checkpoint.pt")["train"]["history"]
+    assert ha == hb
+    for name in ("history.json", "curves.png", "model.json", "train.log"):
+        assert (killed / name).stat().st_size > 0
+
+
+WORKER = textwrap.dedent("""
+    import sys, torch
+    from scenecode_graph.train import parse_args, run
+    trainer = run(parse_args(sys.argv[2:]))
+    torch.save(trainer.model.state_dict(), f"{sys.argv[1]}/rank{trainer.rank}.pt")
+""")
+
+
+def test_ddp_two_gloo_processes_end_with_identical_parameters(tmp_path):
+    (tmp_path / "worker.py").write_text(WORKER)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                        "--master_addr", "127.0.0.1", "--master_port", str(port),
+                        str(tmp_path / "worker.py"), str(tmp_path),
+                        *TINY, "--epochs", "1", "--device", "cpu", "--out", str(tmp_path / "out")],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    a = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    init = tiny_cfg()
+    torch.manual_seed(0)
+    from networks.cvae import SceneCodeNet
+    start = SceneCodeNet(init).state_dict()
+    assert any(not torch.equal(a[k], start[k]) for k in a)  # it trained
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # 24 frames / 2 ranks / batch 4 = 3 steps per epoch
+    assert read_checkpoint(tmp_path / "out" / "checkpoint.pt")["train"]["step"] == 3
+    assert "24 training images (12 per process)" in (tmp_path / "out" / "train.log").read_text()
+
+
+def test_nan_batch_stops_with_the_step_and_keeps_the_last_checkpoint(tmp_path):
+    data = TensorData.from_frames(toy_frames(12, W, H, seed=0), W, H)
+    cfg = TrainConfig(epochs=1, batch_size=4, checkpoint_every=1, seed=0)
+    trainer = Trainer(tiny_cfg(), cfg, data, None, tmp_path)
+    bad = int(trainer.epoch_order(0)[5])  # in the second batch: step 1
+    data.rgb[bad, :, 3, 7] = float("nan")
+    torch.set_num_threads(1)
+    with pytest.raises(TrainingError, match=r"non-finite loss at step 1 \(epoch 0, batch 1\)"):
+        trainer.run()
+    state = read_checkpoint(tmp_path / "checkpoint.pt")["train"]
+    assert state["step"] == 1  # the checkpoint of the last good step, intact
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_cli_bad_options_give_a_message(tmp_path, capsys):
+    assert main(["--data", "folder", "--out", str(tmp_path)]) == 2
+    assert "--data folder needs --path" in capsys.readouterr().err
+    assert main(["--data", "folder", "--path", str(tmp_path / "nope"), "--out",
+                 str(tmp_path)]) == 2
+    assert "dataset.json" in capsys.readouterr().err
+    assert main(TINY + ["--out", str(tmp_path / "r"), "--resume"]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
