@@ -307,7 +307,7 @@ class DenseResidual:
             lin.error = np.append(wr, np.sqrt(max(0.0, 2 * cost - wrr)))
         elif jacobians:
             R, y = self.compress(lin.H, lin.g)
-            lin.blocks = self._split(R)
+            lin.blocks = self._split(np.vstack([R, np.zeros((1, n))]))
             lin.error = np.append(y, np.sqrt(max(0.0, 2 * cost - y @ y)))
         else:
             lin.error = np.zeros(n + 1)

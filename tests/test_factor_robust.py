@@ -1,0 +1,123 @@
+"""Robust weighting inside the factor: the reported error is the robust cost E = sum s_i rho(r_i),
+and GTSAM's linear model of the factor agrees with E in value and gradient at the point.
+
+(The gradient check runs with slant and occlusion weights off: those are frozen weights, not
+differentiated, so the gradient of E including their variation is not what the factor models.)
+"""
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative11
+
+from factors import GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor
+from factors.robust import huber
+from factors.scene import two_views
+from scenecode_graph.keys import D, S, X
+
+
+def values_of(keys, variables):
+    v = gtsam.Values()
+    for k, x in zip(keys, variables):
+        v.insert(k, x)
+    return v
+
+
+def robust_cost(res, variables):
+    """E from scratch: raw residuals, whitening, Huber, static weights (no factor code path)."""
+    state = res.prepare(res.check_variables(variables), False)
+    rows = res.rows(state, slice(0, res.num_points), False)
+    r = rows.r.reshape(res.num_points, -1) / res.config.sigma
+    rho, _ = huber(np.linalg.norm(r, axis=1), res.config.huber)
+    return float(rows.weight @ rho)
+
+
+def scene_factors():
+    kf_a, kf_b, T_a, T_b = two_views(11, semantic_code=4, classes=5)
+    rng = np.random.default_rng(3)
+    off = dict(slant_max_deg=None, occlusion_threshold=None)
+    pc = ResidualConfig.default("photometric").with_(sigma=0.01, **off)
+    gc = ResidualConfig.default("geometric").with_(sigma=0.2, **off)
+    sc = ResidualConfig.default("semantic").with_(sigma=0.3, **off)
+    cd, ca, cb = rng.normal(size=8), rng.normal(size=4), rng.normal(size=4)
+    return [
+        (PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), config=pc), [T_a, T_b, cd]),
+        (GeometricFactor(kf_a, kf_b, X(0), X(1), D(0), D(1), config=gc),
+         [T_a, T_b, cd, rng.normal(size=8)]),
+        (SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), config=sc),
+         [T_a, T_b, cd, ca, cb]),
+    ]
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_error_and_linearisation_agree(index):
+    f, variables = scene_factors()[index]
+    v = values_of(f.keys(), variables)
+    stats = f.evaluate(v)
+    assert 0.05 < stats.inlier_ratio < 0.95  # the Huber threshold bites
+    E = robust_cost(f.residual, variables)
+    assert f.error(v) == pytest.approx(E, rel=1e-12) and stats.cost == pytest.approx(E)
+    # the weighted rows alone would under-report: the remainder row carries the difference
+    r, _, _ = f.linearize_arrays(*variables)
+    assert 0.5 * r @ r < 0.99 * E
+    lin = f.linearize(v)
+    A, b = lin.jacobian()
+    assert lin.error(gtsam.VectorValues.Zero(lin_zero(v))) == pytest.approx(E, rel=1e-12)
+    assert 0.5 * b @ b == pytest.approx(E, rel=1e-12)
+    grad_model = -(A.T @ b)  # gradient of 0.5|A dx - b|^2 at dx = 0
+    col = 0
+    for key, x in zip(f.keys(), variables):
+        def cost(y, key=key):
+            vv = gtsam.Values(v)
+            vv.update(key, y)
+            return np.array([f.error(vv)])
+        num = numericalDerivative11(cost, x, 1e-6)[0]
+        dof = len(num)
+        got = grad_model[col:col + dof]
+        assert np.linalg.norm(got - num) <= 1e-5 * np.linalg.norm(num) + 1e-9, (key, got, num)
+        col += dof
+
+
+def lin_zero(v):
+    vv = gtsam.VectorValues()
+    for k in v.keys():
+        vv.insert(k, np.zeros(v.atPose3(k).localCoordinates(v.atPose3(k)).size
+                              if gtsam.Symbol(k).chr() == ord("x") else v.atVector(k).size))
+    return vv
+
+
+def test_one_bad_pixel_does_not_down_weight_the_others():
+    kf_a, kf_b, T_a, T_b = two_views(12)
+    cfg = ResidualConfig.default("photometric")
+    f = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), config=cfg)
+    c = np.zeros(8)
+    w0 = f.residual.point_weights([T_a, T_b, c])
+    kf_a.intensity = kf_a.intensity.copy()
+    kf_a.intensity[12, 16] += 5.0  # one gross outlier
+    g = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), config=cfg)
+    w1 = g.residual.point_weights([T_a, T_b, c])
+    changed = np.flatnonzero(~np.isclose(w0, w1))
+    assert list(changed) == [12 * 32 + 16] and w1[changed[0]] < 0.1
+
+
+def test_slant_and_occlusion_down_weight():
+    kf_a, kf_b, T_a, T_b = two_views(13)
+    cfg = ResidualConfig.default("geometric").with_(huber=None, slant_max_deg=None)
+    zero = [T_a, T_b, np.zeros(8), np.zeros(8)]
+    kf_b.prox0 = np.full(kf_b.camera.shape, 2.0 / (2.0 + 10.0))  # B sees a wall 10 m away
+    far = GeometricFactor(kf_a, kf_b, X(0), X(1), D(0), D(1), config=cfg)
+    w_far = far.residual.point_weights(zero)
+    kf_b.prox0 = np.full(kf_b.camera.shape, 2.0 / (2.0 + 0.5))  # ... or 0.5 m away
+    near = GeometricFactor(kf_a, kf_b, X(0), X(1), D(0), D(1), config=cfg)
+    w_near = near.residual.point_weights(zero)
+    valid = w_far > 0
+    assert valid.sum() > 300 and np.all(w_far[valid] == 1.0)
+    assert np.all(w_near[valid] == cfg.occlusion_weight)  # A's points lie behind B's surface
+    # a steep ramp in A's depth is strongly slanted: its weight drops below 1
+    kf_a.prox0 = np.tile(np.linspace(0.4, 0.9, 32), (24, 1)) ** 6
+    pc = ResidualConfig.default("photometric").with_(huber=None)
+    flat = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), config=pc.with_(slant_max_deg=None))
+    slanted = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), config=pc)
+    same = [T_a, T_a, np.zeros(8)]
+    w_flat, w_sl = flat.residual.point_weights(same), slanted.residual.point_weights(same)
+    assert np.all(w_flat[w_flat > 0] == 1.0)
+    assert w_sl[w_sl > 0].min() < 0.7 and np.all(w_sl <= w_flat)
