@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from scenecode_graph.errors import FactorError
+from scenecode_graph.keys import describe
 
 from .base import DenseFactor, DenseResidual, ResidualConfig, Rows
 
@@ -17,7 +18,8 @@ class CodePriorResidual(DenseResidual):
 
     def __init__(self, key: int, dim: int, sigma: float):
         if int(dim) != dim or dim < 1:
-            raise FactorError(f"code prior: dim must be a positive integer, got {dim}")
+            raise FactorError(f"code_prior factor ({describe(key)}): dim must be a positive "
+                              f"integer, got {dim}")
         config = ResidualConfig(sigma=float(sigma), huber=None, compress=False)
         super().__init__([key], [int(dim)], int(dim), 1, config)
         self._eye = np.eye(int(dim))
