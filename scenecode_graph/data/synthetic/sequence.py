@@ -14,6 +14,13 @@ HOLD_OUT_SEED = 1_000_000   # seeds >= this are the held-out test scenes
 DEFAULT_HFOV_DEG = 60.0     # SceneNet RGB-D's horizontal field of view
 
 
+def held_out_seed(i: int) -> int:
+    """Seed of the i-th held-out test scene (i >= 0)."""
+    if not 0 <= int(i) < HOLD_OUT_SEED:
+        raise DataError(f"held-out scene index must be in 0..{HOLD_OUT_SEED - 1}, got {i}")
+    return HOLD_OUT_SEED + int(i)
+
+
 class SyntheticSequence(FrameSource):
     """``num_frames`` views of the room of ``seed`` (rendered lazily, deterministic per seed).
 

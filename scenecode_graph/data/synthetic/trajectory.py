@@ -90,16 +90,26 @@ def _eye_waypoints(room: Room, rng, length: float) -> np.ndarray:
     return np.array(pts)
 
 
-def _look_rotations(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) camera-to-world rotations looking from eye to target (z forward, y down)."""
+def _look_rotations(eye: np.ndarray, target: np.ndarray, max_turn_deg: float,
+                    gain: float = 1.0) -> np.ndarray:
+    """(n, 3, 3) camera-to-world rotations looking from eye towards target (z forward, y down).
+
+    Heading and pitch follow the target's direction with ``gain`` (1 = at once) and turn at
+    most ``max_turn_deg`` per frame, so a target passing close to the camera never flips the
+    view; the pitch stays within [-55, 25] deg (no looking straight down, no degenerate look-at).
+    """
     g = target - eye
-    h = np.linalg.norm(g[:, :2], axis=1, keepdims=True)
-    # keep a horizontal distance of >= 1 m and a pitch within [-55, 25] deg: no looking straight
-    # down at the floor, no degenerate look-at
-    g[:, :2] = np.where(h < 1.0, g[:, :2] / np.maximum(h, 1e-6), g[:, :2])
-    h = np.maximum(h[:, 0], 1.0)
-    g[:, 2] = np.clip(g[:, 2], -np.tan(np.deg2rad(55)) * h, np.tan(np.deg2rad(25)) * h)
-    z = g / np.linalg.norm(g, axis=1, keepdims=True)
+    want = np.arctan2(g[:, 1], g[:, 0])
+    cap = np.deg2rad(max_turn_deg)
+    h = np.maximum(np.linalg.norm(g[:, :2], axis=1), 1.0)
+    want_pitch = np.clip(np.arctan2(g[:, 2], h), np.deg2rad(-55), np.deg2rad(25))
+    yaw, pitch = np.empty_like(want), np.empty_like(want)
+    yaw[0], pitch[0] = want[0], want_pitch[0]
+    for i in range(1, len(want)):
+        turn = (want[i] - yaw[i - 1] + np.pi) % (2 * np.pi) - np.pi
+        yaw[i] = yaw[i - 1] + np.clip(gain * turn, -cap, cap)
+        pitch[i] = pitch[i - 1] + np.clip(gain * (want_pitch[i] - pitch[i - 1]), -cap, cap)
+    z = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
     x = np.cross(z, UP)
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
@@ -146,20 +156,26 @@ def make_trajectory(room: Room, num_frames: int, rng: np.random.Generator,
     tnoise = np.clip(1 + 0.5 * _smooth_noise(rng, max(n - 1, 1), 3.0), 0.1, None)
     tcum = np.concatenate([[0], np.cumsum(tnoise / tnoise.mean())])[:n]
 
-    def rotations(k):
+    def rotations(k, gain=1.0):
         target, _ = _arc_sample(tdense, k * tcum)
-        return _look_rotations(eye, target)
+        return _look_rotations(eye, target, 3 * rot_target, gain)
 
-    if n > 1:
-        lo, hi = 0.0, 2.0 * scale
-        if rotation_steps_deg(rotations(lo)).mean() < rot_target:
-            for _ in range(30):
-                mid = 0.5 * (lo + hi)
-                if rotation_steps_deg(rotations(mid)).mean() < rot_target:
-                    lo = mid
-                else:
-                    hi = mid
-        R = rotations(lo)
-    else:
+    def mean_rot(*args):
+        return rotation_steps_deg(rotations(*args)).mean()
+
+    def bisect(f, lo, hi):
+        """Largest x in [lo, hi] with f(x) < rot_target (f increasing)."""
+        for _ in range(25):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) < rot_target else (lo, mid)
+        return lo
+
+    if n < 2:
         R = rotations(0.0)
+    elif mean_rot(0.0) < rot_target:
+        # the target moves: calibrate its speed (metres per frame)
+        R = rotations(bisect(mean_rot, 0.0, 2.0 * scale))
+    else:
+        # the eye's motion alone turns the view too fast (a close target): follow it lazily
+        R = rotations(0.0, bisect(lambda gain: mean_rot(0.0, gain), 0.02, 1.0))
     return [gtsam.Pose3(gtsam.Rot3(R[i]), eye[i]) for i in range(n)]
