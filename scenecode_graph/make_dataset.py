@@ -1,0 +1,85 @@
+"""Write synthetic-world sequences as a dataset in the project folder format.
+
+    python -m scenecode_graph.make_dataset --scenes N --frames M --out DIR
+        [--width 256] [--height 192] [--seed 0] [--baseline default] [--hold-out] [--overwrite]
+
+One sequence (shard) per scene, named ``scene_<seed>``: scenes use seeds seed .. seed+N-1, or
+the held-out test scenes (seed + 1_000_000 ...) with ``--hold-out``. Sequences already in DIR are
+kept (an interrupted run resumes) unless ``--overwrite``. Format: scenecode_graph.data.folder_format.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Iterator, Optional
+
+from tqdm import tqdm
+
+from .data.folder_format import FolderWriter
+from .data.frame import Frame
+from .data.synthetic import BASELINES, HOLD_OUT_SEED, SyntheticSequence
+from .errors import DataError
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _frames(seq: SyntheticSequence, bar: tqdm) -> Iterator[Frame]:
+    for frame in seq:
+        yield frame
+        bar.update(1)
+
+
+def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 192,
+                 seed: int = 0, baseline: str = "default", hold_out: bool = False,
+                 overwrite: bool = False, progress: bool = True) -> list:
+    """Render and write ``scenes`` sequences of ``frames`` frames; returns the sequence names."""
+    out = Path(out)
+    writer = FolderWriter(out)
+    first = seed + HOLD_OUT_SEED if hold_out and seed < HOLD_OUT_SEED else seed
+    names = []
+    with tqdm(total=scenes * frames, unit="frame", disable=not progress,
+              desc=f"writing {out}") as bar:
+        for s in range(first, first + scenes):
+            name = f"scene_{s:07d}"
+            names.append(name)
+            if (out / name).is_dir() and not overwrite:
+                bar.update(frames)  # written by an earlier run
+                continue
+            seq = SyntheticSequence(seed=s, num_frames=frames, width=width, height=height,
+                                    baseline=baseline)
+            writer.write_sequence(name, _frames(seq, bar), seq.camera, overwrite=overwrite)
+    return names
+
+
+def main(argv: Optional[list] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m scenecode_graph.make_dataset",
+                                 description="Write synthetic scenes in the project folder format.")
+    ap.add_argument("--scenes", type=_positive, required=True, help="number of scenes (shards)")
+    ap.add_argument("--frames", type=_positive, required=True, help="frames per scene")
+    ap.add_argument("--out", required=True, help="dataset root folder")
+    ap.add_argument("--width", type=_positive, default=256)
+    ap.add_argument("--height", type=_positive, default=192)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the first scene")
+    ap.add_argument("--baseline", choices=sorted(BASELINES), default="default")
+    ap.add_argument("--hold-out", action="store_true",
+                    help=f"held-out test scenes (seeds >= {HOLD_OUT_SEED})")
+    ap.add_argument("--overwrite", action="store_true", help="rewrite existing sequences")
+    args = ap.parse_args(argv)
+    try:
+        names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,
+                             args.seed, args.baseline, args.hold_out, args.overwrite)
+    except DataError as e:
+        print(f"make_dataset: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(names)} sequences to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

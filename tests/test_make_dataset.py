@@ -1,0 +1,39 @@
+import subprocess
+import sys
+
+import numpy as np
+
+from scenecode_graph.data.folder_format import FolderDataset
+from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.make_dataset import main
+
+
+def test_make_dataset_end_to_end_reads_back(tmp_path):
+    out = tmp_path / "ds"
+    assert main(["--scenes", "2", "--frames", "3", "--out", str(out), "--width", "64",
+                 "--height", "48", "--seed", "5"]) == 0
+    ds = FolderDataset(out)
+    assert ds.sequences == ["scene_0000005", "scene_0000006"]
+    for seed, name in zip((5, 6), ds.sequences):
+        src = ds.sequence(name)
+        ref = SyntheticSequence(seed=seed, num_frames=3, width=64, height=48)
+        assert len(src) == 3
+        assert src.camera.width == 64 and abs(src.camera.fx - ref.camera.fx) < 1e-9
+        for i in (0, 2):
+            got, want = src[i], ref[i]
+            assert np.abs(got.rgb - want.rgb).max() <= 1 / 255 + 1e-6      # 8-bit PNG
+            np.testing.assert_allclose(got.depth, want.depth, atol=1.5 / 5000)  # 0.2 mm steps
+            np.testing.assert_array_equal(got.labels, want.labels)
+            np.testing.assert_array_equal(got.instances, want.instances)
+            np.testing.assert_allclose(got.pose.matrix(), want.pose.matrix(), atol=1e-6)
+    # a second run keeps what is there (resume) and adds the missing scene
+    assert main(["--scenes", "3", "--frames", "3", "--out", str(out), "--width", "64",
+                 "--height", "48", "--seed", "5"]) == 0
+    assert FolderDataset(out).sequences == ["scene_0000005", "scene_0000006", "scene_0000007"]
+
+
+def test_make_dataset_rejects_bad_arguments(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "scenecode_graph.make_dataset", "--scenes", "0",
+                        "--frames", "2", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--scenes" in r.stderr and ">= 1" in r.stderr
