@@ -25,15 +25,6 @@ from scenecode_graph.linear_decoding import (MIN_PROXIMITY, depth_derivative,
                                              proximity_to_depth)
 
 
-def skew(p: np.ndarray) -> np.ndarray:
-    """N x 3 vectors to N x 3 x 3 cross-product matrices [p]x."""
-    out = np.zeros(p.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -p[..., 2], p[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = p[..., 2], -p[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -p[..., 1], p[..., 0]
-    return out
-
-
 @dataclass
 class Warp:
     """Correspondences of N pixels of A in B; Jacobian fields are None unless requested.
@@ -76,23 +67,26 @@ def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba:
     if not jacobians:
         return out
     n = len(d)
-    # projection Jacobian d(u, v)/dp_B, N x 2 x 3
-    P = np.zeros((n, 2, 3))
-    P[:, 0, 0] = camera_b.fx * iz
-    P[:, 0, 2] = -camera_b.fx * x_n * iz
-    P[:, 1, 1] = camera_b.fy * iz
-    P[:, 1, 2] = -camera_b.fy * y_n * iz
-    dpa = np.empty((n, 3, 6))
-    dpa[:, :, :3] = -skew(q) @ R
-    dpa[:, :, 3:] = R
-    dpb = np.empty((n, 3, 6))
-    dpb[:, :, :3] = skew(p_b)
-    dpb[:, :, 3:] = -np.eye(3)
-    out.duv_pose_a = P @ dpa
-    out.duv_pose_b = P @ dpb
-    out.duv_depth = np.einsum("nij,nj->ni", P, ray_b)
-    out.dz_pose_a = dpa[:, 2]
-    out.dz_pose_b = dpb[:, 2]
+    # rows of the projection Jacobian d(u, v)/dp_B, each N x 3
+    P = np.zeros((2, n, 3))
+    P[0, :, 0] = camera_b.fx * iz
+    P[0, :, 2] = -camera_b.fx * x_n * iz
+    P[1, :, 1] = camera_b.fy * iz
+    P[1, :, 2] = -camera_b.fy * y_n * iz
+    # a^T [p]x = (a x p)^T turns the 3 x 6 chains into cross products and 3 x 3 BLAS products
+    out.duv_pose_a = np.empty((n, 2, 6))
+    out.duv_pose_b = np.empty((n, 2, 6))
+    for k in range(2):
+        out.duv_pose_a[:, k, :3] = -(np.cross(P[k], q) @ R)
+        out.duv_pose_a[:, k, 3:] = P[k] @ R
+        out.duv_pose_b[:, k, :3] = np.cross(P[k], p_b)
+        out.duv_pose_b[:, k, 3:] = -P[k]
+    out.duv_depth = np.einsum("kni,ni->nk", P, ray_b)
+    out.dz_pose_a = np.empty((n, 6))
+    out.dz_pose_a[:, :3] = -(np.stack([-q[:, 1], q[:, 0], np.zeros(n)], -1) @ R)
+    out.dz_pose_a[:, 3:] = R[2]
+    out.dz_pose_b = np.zeros((n, 6))
+    out.dz_pose_b[:, 0], out.dz_pose_b[:, 1], out.dz_pose_b[:, 5] = -p_b[:, 1], p_b[:, 0], -1.0
     out.dz_depth = ray_b[:, 2].copy()
     for name in ("duv_pose_a", "duv_pose_b", "duv_depth", "dz_pose_a", "dz_pose_b", "dz_depth"):
         getattr(out, name)[~valid] = 0.0
