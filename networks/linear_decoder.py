@@ -5,7 +5,7 @@
     y(c)  = up(conv(m(c)))                (convolution without nonlinearity, bilinear upsampling)
 
 f is affine in c and R does not depend on c, so y(c) = y(0) + J c exactly. ``affine`` returns
-y(0) and J in one batched pass by pushing the code's unit directions through the linear part.
+y(0) and J in one batched pass by reading the linear part off the layers.
 """
 from __future__ import annotations
 
@@ -43,11 +43,15 @@ class LinearDecoder(nn.Module):
         y0 = self.forward(feats, feats.new_zeros(b, k), size)
         if k == 0:
             return y0, y0.new_zeros(*y0.shape, 0)
-        # the part linear in c: f_lin = W c, m_lin = [W c, 0, (W c) * R], conv without bias
-        w = self.code_proj.weight.t()  # KxF: the image of each unit code vector
-        fl = w[None, :, :, None, None].expand(b, k, -1, *feats.shape[-2:])
-        r = feats[:, None].expand_as(fl)
-        m = torch.cat([fl, torch.zeros_like(fl), fl * r], 2).flatten(0, 1)
-        j = self._up(F.conv2d(m, self.conv.weight, None, 1, self.conv.padding), size)
-        j = j.view(b, k, self.out_channels, *size).permute(0, 2, 3, 4, 1)
-        return y0, j
+        # the part linear in c is conv([W c, 0, (W c) * R]) without bias. Per input channel f
+        # the code enters as a scalar (W c)_f, so J[o, k] = sum_f (A_of * 1 + C_of * R_f) W_fk:
+        # one depthwise conv per (f, o) pair, then a matmul with W (cheaper than K full convs)
+        fch = feats.shape[1]
+        wa, wc = self.conv.weight[:, :fch], self.conv.weight[:, 2 * fch:]  # O x F x k x k
+        dw = lambda x, w: F.conv2d(x, w.transpose(0, 1).reshape(-1, 1, *w.shape[-2:]),  # noqa
+                                   None, 1, self.conv.padding, groups=fch)
+        g = dw(torch.ones_like(feats), wa) + dw(feats, wc)  # B x (F O) x h x w
+        g = g.view(b, fch, self.out_channels, *feats.shape[-2:])
+        j = torch.einsum("bfohw,fk->bokhw", g, self.code_proj.weight)
+        j = self._up(j.flatten(1, 2), size).view(b, self.out_channels, k, *size)
+        return y0, j.permute(0, 1, 3, 4, 2)

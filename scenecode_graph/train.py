@@ -1,6 +1,6 @@
 """Train the multitask CVAE: ``python -m scenecode_graph.train --out runs/x [options]``.
 
-Data: ``--data synthetic`` (generated on the fly, a held-out sequence for validation),
+Data: ``--data synthetic`` (rendered on the fly; validation on held-out scenes),
 ``--data folder --path DIR`` (the project's dataset folder format; the last sequences, or the
 last frames, by ``--val-fraction``, are held out) or ``--data toy`` (a tiny procedural set for
 smoke tests). Writes to --out: checkpoint.pt (every --checkpoint-every steps and each epoch),
@@ -37,7 +37,7 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--num-frames", type=int, default=2000, help="synthetic/toy training frames")
     p.add_argument("--val-frames", type=int, default=100, help="synthetic/toy validation frames")
-    p.add_argument("--sequence-length", type=int, default=100,
+    p.add_argument("--sequence-length", type=int, default=20,
                    help="synthetic frames per generated sequence (more sequences = more rooms)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held out of --data folder")
     d, t = NetworkConfig(), TrainConfig()
@@ -75,16 +75,17 @@ def load_data(args, width, height):
     if args.data == "synthetic":
         from .data.synthetic import SyntheticSequence
 
-        def frames(n, base):
+        def frames(n, hold_out):
+            # many short walks: more rooms, less correlated frames
             out, s = [], 0
             while len(out) < n:
                 m = min(args.sequence_length, n - len(out))
-                out.extend(SyntheticSequence(seed=base + s, num_frames=m, width=width,
-                                             height=height))
+                out.extend(SyntheticSequence(seed=args.seed * 100_000 + s, num_frames=m,
+                                             width=width, height=height, hold_out=hold_out))
                 s += 1
             return out
-        return frames(args.num_frames, args.seed * 1000), frames(args.val_frames,
-                                                                 args.seed * 1000 + 500)
+        # validation on held-out scenes (seeds >= HOLD_OUT_SEED), never seen in training
+        return frames(args.num_frames, False), frames(args.val_frames, True)
     from .data.folder_format import FolderDataset
     from .errors import DataError
     if not args.path:
