@@ -13,7 +13,7 @@ from scenecode_graph.geometry import bilinear, relative_pose
 from scenecode_graph.linear_decoding import MIN_PROXIMITY, depth_derivative, proximity_to_depth
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import DepthDecoder, gather_bilinear, occlusion_weight, slant_weight, strided_pixels, warp
+from .warp import DepthDecoder, gather_bilinear, occlusion_weight, strided_pixels, warp
 
 
 class GeometricResidual(DenseResidual):
@@ -29,7 +29,7 @@ class GeometricResidual(DenseResidual):
                          [POSE, POSE, cd_a, cd_b], len(index), 1, config)
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
-        self.decoder = DepthDecoder(*self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
         self.p0_b, self.jp_b = self.check_depth_decoding(kf_b, "keyframe B")
 
     def prepare(self, variables, jacobians):
@@ -37,8 +37,7 @@ class GeometricResidual(DenseResidual):
         depth, ok, jd = self.decoder.at(code_a, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * slant_weight(self.camera, self.decoder.image(code_a),
-                                               self.decoder.index, self.config.slant_max_deg)
+        weight = (ok & w.valid) * self.decoder.slant_weight(code_a, self.config.slant_max_deg)
         prox_b = self.p0_b + self.jp_b @ code_b
         return w, jd, weight, prox_b
 
@@ -56,12 +55,11 @@ class GeometricResidual(DenseResidual):
         if not jacobians:
             return Rows(r, None, weight)
         ddp = depth_derivative(p)
-        du, dv = (ddp * pu)[:, None], (ddp * pv)[:, None]
-        j_a = du * w.duv_pose_a[sl, 0] + dv * w.duv_pose_a[sl, 1] - w.dz_pose_a[sl]
-        j_b = du * w.duv_pose_b[sl, 0] + dv * w.duv_pose_b[sl, 1] - w.dz_pose_b[sl]
-        dr_dd = du * w.duv_depth[sl, 0:1] + dv * w.duv_depth[sl, 1:2] - w.dz_depth[sl, None]
+        dr_dp = w.point_gradient(ddp * pu, ddp * pv, sl)
+        dr_dp[:, 2] -= 1.0  # - z_B
+        j_a, j_b, dr_dd = w.chain(dr_dp, sl)
         j_cb = ddp[:, None] * gather_bilinear(self.jp_b, uv)
-        return Rows(r, [j_a, j_b, dr_dd * jd[sl], j_cb], weight)
+        return Rows(r, [j_a, j_b, dr_dd[:, None] * jd[sl], j_cb], weight)
 
 
 class GeometricFactor(DenseFactor):

@@ -9,7 +9,7 @@ import numpy as np
 from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import DepthDecoder, occlusion_weight, slant_weight, strided_pixels, warp
+from .warp import DepthDecoder, occlusion_weight, strided_pixels, warp
 
 
 @dataclass
@@ -41,7 +41,7 @@ class PhotometricResidual(DenseResidual):
         i_a = self.check_image(kf_a, "keyframe A")
         self.i_b = self.check_image(kf_b, "view B")
         self.check_cameras(kf_a.camera, kf_b.camera)
-        self.decoder = DepthDecoder(*self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
         self.i_a = i_a.reshape(-1)[index]
         self.depth_b = None
         if depth_b is not None:
@@ -56,8 +56,7 @@ class PhotometricResidual(DenseResidual):
         depth, ok, jd = self.decoder.at(code, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * slant_weight(self.camera, self.decoder.image(code),
-                                               self.decoder.index, self.config.slant_max_deg)
+        weight = (ok & w.valid) * self.decoder.slant_weight(code, self.config.slant_max_deg)
         if self.depth_b is not None:
             db, _, _ = bilinear(self.depth_b, w.uv)
             weight = weight * occlusion_weight(w.z, db, self.config.occlusion_threshold,
@@ -70,11 +69,8 @@ class PhotometricResidual(DenseResidual):
         r = (self.i_a[sl] - val)[:, None]
         if not jacobians:
             return Rows(r, None, weight[sl])
-        gu, gv = gu[:, None], gv[:, None]
-        j_a = -(gu * w.duv_pose_a[sl, 0] + gv * w.duv_pose_a[sl, 1])
-        j_b = -(gu * w.duv_pose_b[sl, 0] + gv * w.duv_pose_b[sl, 1])
-        dr_dd = -(gu * w.duv_depth[sl, 0:1] + gv * w.duv_depth[sl, 1:2])
-        return Rows(r, [j_a, j_b, dr_dd * jd[sl]], weight[sl])
+        j_a, j_b, dr_dd = w.chain(-w.point_gradient(gu, gv, sl), sl)
+        return Rows(r, [j_a, j_b, dr_dd[:, None] * jd[sl]], weight[sl])
 
 
 class PhotometricFactor(DenseFactor):

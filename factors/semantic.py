@@ -19,7 +19,7 @@ from scenecode_graph.geometry import bilinear, relative_pose
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
 from .warp import (DepthDecoder, bilinear_corners, gather_bilinear, gather_corners,
-                   occlusion_weight, slant_weight, strided_pixels, warp)
+                   occlusion_weight, strided_pixels, warp)
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -62,15 +62,14 @@ class SemanticResidual(_SemanticBase):
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
         self._semantic_inputs(kf_a, kf_b, index)
-        self.decoder = DepthDecoder(*self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_d, code_a, code_b = variables
         depth, ok, jd = self.decoder.at(code_d, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * slant_weight(self.camera, self.decoder.image(code_d),
-                                               self.index, self.config.slant_max_deg)
+        weight = (ok & w.valid) * self.decoder.slant_weight(code_d, self.config.slant_max_deg)
         logits_a = self._logits_a(code_a)
         logits_b = self.l0_b + self.js_b @ code_b
         return w, jd, weight, logits_a, logits_b
@@ -95,10 +94,7 @@ class SemanticResidual(_SemanticBase):
         j_sa = softmax_jvp(p_a, self.js_a[self.index[sl]])
         j_sb = -softmax_jvp(p_b, gather_bilinear(self.js_b, uv))
         duv = -softmax_jvp(p_b, np.stack([gu, gv], -1))  # k x C x 2
-        du, dv = duv[:, :, 0:1], duv[:, :, 1:2]
-        j_a = du * w.duv_pose_a[sl, None, 0] + dv * w.duv_pose_a[sl, None, 1]
-        j_b = du * w.duv_pose_b[sl, None, 0] + dv * w.duv_pose_b[sl, None, 1]
-        dr_dd = du[:, :, 0] * w.duv_depth[sl, None, 0] + dv[:, :, 0] * w.duv_depth[sl, None, 1]
+        j_a, j_b, dr_dd = w.chain(w.point_gradient(duv[..., 0], duv[..., 1], sl), sl)
         j_d = dr_dd[:, :, None] * jd[sl][:, None, :]
         return Rows(r, [j_a, j_b, j_d, j_sa, j_sb], weight[sl])
 

@@ -25,23 +25,56 @@ from scenecode_graph.linear_decoding import (MIN_PROXIMITY, depth_derivative,
                                              proximity_to_depth)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcasting), cheaper than np.cross for small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 @dataclass
 class Warp:
-    """Correspondences of N pixels of A in B; Jacobian fields are None unless requested.
+    """Correspondences of N pixels of A in B.
 
     Invalid points (behind B, invalid depth, outside B's image) have ``valid`` False and finite
-    placeholder values (uv = 0, z = 1), so no NaN travels further.
+    placeholder values (uv = 0, z = 1), so no NaN travels further. With Jacobians requested,
+    ``chain`` turns a residual's gradient with respect to the point p_B into its pose and depth
+    Jacobians, per chunk of points (no N x 2 x 6 arrays are kept).
     """
 
     uv: np.ndarray  # N x 2 pixel coordinates in B
     z: np.ndarray  # N depth of the point in B
     valid: np.ndarray  # N bool
-    duv_pose_a: Optional[np.ndarray] = None  # N x 2 x 6
-    duv_pose_b: Optional[np.ndarray] = None  # N x 2 x 6
-    duv_depth: Optional[np.ndarray] = None  # N x 2
-    dz_pose_a: Optional[np.ndarray] = None  # N x 6
-    dz_pose_b: Optional[np.ndarray] = None  # N x 6
-    dz_depth: Optional[np.ndarray] = None  # N
+    camera: Optional[PinholeCamera] = None
+    R: Optional[np.ndarray] = None  # R_BA
+    q: Optional[np.ndarray] = None  # N x 3, R_BA p_A
+    p_b: Optional[np.ndarray] = None  # N x 3
+    ray_b: Optional[np.ndarray] = None  # N x 3, dp_B/dd
+    iz: Optional[np.ndarray] = None  # N, 1 / z (0 where invalid)
+    xn: Optional[np.ndarray] = None  # N, x / z
+    yn: Optional[np.ndarray] = None  # N, y / z
+
+    def point_gradient(self, gu: np.ndarray, gv: np.ndarray, sl: slice) -> np.ndarray:
+        """d(.)/dp_B from d(.)/du, d(.)/dv (k or k x m each): k [x m] x 3, through pi."""
+        iz, xn, yn = self.iz[sl], self.xn[sl], self.yn[sl]
+        if gu.ndim == 2:
+            iz, xn, yn = iz[:, None], xn[:, None], yn[:, None]
+        a = gu * (self.camera.fx * iz)
+        b = gv * (self.camera.fy * iz)
+        return np.stack([a, b, -(a * xn + b * yn)], -1)
+
+    def chain(self, dr_dp: np.ndarray, sl: slice):
+        """(dr/dxi_A, dr/dxi_B (k [x m] x 6), dr/dd (k [x m])) from dr/dp_B (k [x m] x 3)."""
+        q, p_b, ray = self.q[sl], self.p_b[sl], self.ray_b[sl]
+        if dr_dp.ndim == 3:
+            q, p_b, ray = q[:, None], p_b[:, None], ray[:, None]
+        j_a = np.empty(dr_dp.shape[:-1] + (6,))
+        j_b = np.empty(dr_dp.shape[:-1] + (6,))
+        j_a[..., :3] = -(cross(dr_dp, q) @ self.R)
+        j_a[..., 3:] = dr_dp @ self.R
+        j_b[..., :3] = cross(dr_dp, p_b)
+        j_b[..., 3:] = -dr_dp
+        return j_a, j_b, (dr_dp * ray).sum(-1)
 
 
 def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba: gtsam.Pose3,
@@ -56,40 +89,16 @@ def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba:
     p_b = q + t
     z = p_b[:, 2]
     valid &= z > min_depth
-    zs = np.where(valid, z, 1.0)
-    iz = 1.0 / zs
-    x_n, y_n = p_b[:, 0] * iz, p_b[:, 1] * iz
-    uv = np.stack([camera_b.fx * x_n + camera_b.cx, camera_b.fy * y_n + camera_b.cy], -1)
+    iz = 1.0 / np.where(valid, z, 1.0)
+    xn, yn = p_b[:, 0] * iz, p_b[:, 1] * iz
+    uv = np.stack([camera_b.fx * xn + camera_b.cx, camera_b.fy * yn + camera_b.cy], -1)
     valid &= camera_b.in_image(uv)
     uv[~valid] = 0.0
-    zs = np.where(valid, z, 1.0)
-    out = Warp(uv, zs, valid)
-    if not jacobians:
-        return out
-    n = len(d)
-    # rows of the projection Jacobian d(u, v)/dp_B, each N x 3
-    P = np.zeros((2, n, 3))
-    P[0, :, 0] = camera_b.fx * iz
-    P[0, :, 2] = -camera_b.fx * x_n * iz
-    P[1, :, 1] = camera_b.fy * iz
-    P[1, :, 2] = -camera_b.fy * y_n * iz
-    # a^T [p]x = (a x p)^T turns the 3 x 6 chains into cross products and 3 x 3 BLAS products
-    out.duv_pose_a = np.empty((n, 2, 6))
-    out.duv_pose_b = np.empty((n, 2, 6))
-    for k in range(2):
-        out.duv_pose_a[:, k, :3] = -(np.cross(P[k], q) @ R)
-        out.duv_pose_a[:, k, 3:] = P[k] @ R
-        out.duv_pose_b[:, k, :3] = np.cross(P[k], p_b)
-        out.duv_pose_b[:, k, 3:] = -P[k]
-    out.duv_depth = np.einsum("kni,ni->nk", P, ray_b)
-    out.dz_pose_a = np.empty((n, 6))
-    out.dz_pose_a[:, :3] = -(np.stack([-q[:, 1], q[:, 0], np.zeros(n)], -1) @ R)
-    out.dz_pose_a[:, 3:] = R[2]
-    out.dz_pose_b = np.zeros((n, 6))
-    out.dz_pose_b[:, 0], out.dz_pose_b[:, 1], out.dz_pose_b[:, 5] = -p_b[:, 1], p_b[:, 0], -1.0
-    out.dz_depth = ray_b[:, 2].copy()
-    for name in ("duv_pose_a", "duv_pose_b", "duv_depth", "dz_pose_a", "dz_pose_b", "dz_depth"):
-        getattr(out, name)[~valid] = 0.0
+    out = Warp(uv, np.where(valid, z, 1.0), valid)
+    if jacobians:
+        iz[~valid] = 0.0  # zero Jacobians at invalid points
+        out.camera, out.R, out.q, out.p_b, out.ray_b = camera_b, R, q, p_b, ray_b
+        out.iz, out.xn, out.yn = iz, xn, yn
     return out
 
 
@@ -140,12 +149,21 @@ class DepthDecoder:
     """Depth of a keyframe at sampled pixels from its linear proximity decoder:
     p = P0[u] + Jp[u] c, d = a (1 - p) / p, valid for MIN_PROXIMITY < p < 1."""
 
-    def __init__(self, prox0: np.ndarray, prox_jacobian: np.ndarray, index: np.ndarray):
+    def __init__(self, camera: PinholeCamera, prox0: np.ndarray, prox_jacobian: np.ndarray,
+                 index: np.ndarray):
+        self.camera = camera
         self.prox0 = prox0
         self.prox_jacobian = prox_jacobian
         self.index = index
         self.p0 = prox0.reshape(-1)[index]
         self.jp = prox_jacobian.reshape(-1, prox_jacobian.shape[-1])[index]
+        # the 4 neighbours (u-1, u+1, v-1, v+1; clamped at the border) for surface normals
+        h, w = camera.shape
+        v, u = np.divmod(index, w)
+        self.neighbours = np.stack([v * w + np.maximum(u - 1, 0), v * w + np.minimum(u + 1, w - 1),
+                                    np.maximum(v - 1, 0) * w + u, np.minimum(v + 1, h - 1) * w + u])
+        rays = camera.rays().reshape(-1, 3)
+        self.rays, self.neighbour_rays = rays[index], rays[self.neighbours]
 
     def at(self, code: np.ndarray, jacobians: bool):
         """(depth N, valid N, dd/dc N x Cd or None); depth is 1 where invalid."""
@@ -159,30 +177,27 @@ class DepthDecoder:
         return depth, valid, jd
 
     def image(self, code: np.ndarray) -> np.ndarray:
-        """H x W depth (for slant weights), clipped to valid proximities."""
+        """H x W depth, clipped to valid proximities."""
         p = self.prox0 + self.prox_jacobian @ code
         return proximity_to_depth(np.clip(p, MIN_PROXIMITY, 1.0))
 
+    def slant_weight(self, code: np.ndarray, max_angle_deg: Optional[float]) -> np.ndarray:
+        """Down-weight of strongly slanted surfaces at the sampled pixels.
 
-def slant_weight(camera: PinholeCamera, depth: np.ndarray, index: np.ndarray,
-                 max_angle_deg: Optional[float]) -> np.ndarray:
-    """Down-weight of strongly slanted surfaces at flat pixel ``index`` of an H x W depth image.
-
-    cos(theta) between the surface normal (from central differences of back-projected points)
-    and the viewing ray; pixels beyond ``max_angle_deg`` get weight cos(theta)/cos(max) < 1.
-    A weight, not a residual term: it is frozen at the linearisation point (like IRLS weights).
-    """
-    if max_angle_deg is None:
-        return np.ones(len(index))
-    pts = camera.backproject_image(depth)
-    du = np.gradient(pts, axis=1).reshape(-1, 3)[index]
-    dv = np.gradient(pts, axis=0).reshape(-1, 3)[index]
-    normal = np.cross(du, dv)
-    p = pts.reshape(-1, 3)[index]
-    nn = np.linalg.norm(normal, axis=1) * np.linalg.norm(p, axis=1)
-    cos = np.abs(np.einsum("ni,ni->n", normal, p)) / np.where(nn > 0, nn, 1.0)
-    cos = np.where(nn > 0, cos, 1.0)
-    return np.clip(cos / np.cos(np.deg2rad(max_angle_deg)), 0.0, 1.0)
+        cos(theta) between the surface normal (central differences of back-projected
+        neighbours) and the viewing ray; beyond ``max_angle_deg`` the weight is
+        cos(theta) / cos(max) < 1. A weight, not a residual term: it is frozen at the
+        linearisation point (like the IRLS weights), not differentiated.
+        """
+        if max_angle_deg is None:
+            return np.ones(len(self.index))
+        depth = self.image(code).reshape(-1)
+        pts = self.neighbour_rays * depth[self.neighbours][..., None]  # 4 x N x 3
+        normal = cross(pts[1] - pts[0], pts[3] - pts[2])
+        nn = np.linalg.norm(normal, axis=1) * np.linalg.norm(self.rays, axis=1)
+        cos = np.abs((normal * self.rays).sum(1)) / np.where(nn > 0, nn, 1.0)
+        cos = np.where(nn > 0, cos, 1.0)
+        return np.minimum(cos / np.cos(np.deg2rad(max_angle_deg)), 1.0)
 
 
 def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optional[float],
