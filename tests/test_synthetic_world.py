@@ -82,10 +82,10 @@ def test_brightness_constancy_between_views():
     col_b = bilinear(fb.rgb.astype(np.float64), uv[inside][visible])[0]
     col_a = fa.rgb.reshape(-1, 3)[inside][visible]
     assert visible.sum() > 1000
-    assert np.median(np.abs(col_a - col_b)) < 0.02
+    assert np.median(np.abs(col_a - col_b)) < 0.01
     # ... and the images are textured: photometric alignment needs gradients
     gy, gx = np.gradient(fa.gray)
-    assert np.median(np.hypot(gx, gy)) > 0.003
+    assert np.median(np.hypot(gx, gy)) > 0.005
 
 
 def test_default_motion_matches_scenenet_table1():

@@ -17,7 +17,7 @@ import numpy as np
 from ...geometry import PinholeCamera
 from ..frame import Frame
 from .scene import Room
-from .textures import TILE, texture_tiles
+from .textures import TILE, texture_mips
 
 NEAR = 0.05  # metres; clipping plane for projecting box corners (trajectories keep >= 0.3 m)
 
@@ -104,76 +104,86 @@ def cast(room: Room, pose: gtsam.Pose3, camera: PinholeCamera):
     return depth, sid, rays_w, t_wc
 
 
-def _texture(pattern, uv):
-    """Bilinear, wrapping lookup of per-pixel pattern ids at texel coordinates uv (P x 2)."""
-    tiles = texture_tiles()
-    x, y = uv[:, 0], uv[:, 1]
-    x0, y0 = np.floor(x), np.floor(y)
-    ax, ay = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
-    x0 = x0.astype(np.int64) % TILE
-    y0 = y0.astype(np.int64) % TILE
-    x1, y1 = (x0 + 1) % TILE, (y0 + 1) % TILE
-    base = pattern * (TILE * TILE)
-    flat = tiles.reshape(-1)
-    t00 = flat[base + y0 * TILE + x0]
-    t01 = flat[base + y0 * TILE + x1]
-    t10 = flat[base + y1 * TILE + x0]
-    t11 = flat[base + y1 * TILE + x1]
-    top = t00 + ax * (t01 - t00)
-    return top + ay * (t10 + ax * (t11 - t10) - top)
+def _texture(pattern, uv, level):
+    """Trilinear (mip-mapped), wrapping lookup of pattern ids at level-0 texel coordinates uv.
+
+    ``level`` is log2 of the pixel footprint in texels: filtering by it removes the aliasing
+    that would otherwise make a surface point's colour change from view to view.
+    """
+    flat, offsets, sizes = texture_mips()
+    level = np.clip(level, 0, len(sizes) - 1.001)
+    l0 = np.floor(level).astype(np.int64)
+    out = []
+    for lv in (l0, l0 + 1):
+        n = sizes[lv]
+        x = uv[:, 0] / (TILE / n) - 0.5    # texel centres of the coarser level
+        y = uv[:, 1] / (TILE / n) - 0.5
+        x0, y0 = np.floor(x), np.floor(y)
+        ax, ay = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+        x0 = x0.astype(np.int64) % n
+        y0 = y0.astype(np.int64) % n
+        x1, y1 = (x0 + 1) % n, (y0 + 1) % n
+        row0 = offsets[lv] + (pattern * n + y0) * n
+        row1 = offsets[lv] + (pattern * n + y1) * n
+        t00, t01 = flat[row0 + x0], flat[row0 + x1]
+        t10, t11 = flat[row1 + x0], flat[row1 + x1]
+        top = t00 + ax * (t01 - t00)
+        out.append(top + ay * (t10 + ax * (t11 - t10) - top))
+    a = (level - l0).astype(np.float32)
+    return out[0] + a * (out[1] - out[0])
 
 
-def shade(room: Room, depth, sid, rays_w, t_wc):
+def shade(room: Room, depth, sid, rays_w, t_wc, focal: float):
     """RGB (HxWx3 float32), labels and instances of the surfaces hit."""
     H, W = depth.shape
-    N = room.num_boxes
-    X = (t_wc + rays_w * depth[..., None]).reshape(-1, 3)
+    S = room.surfaces
     sid = sid.reshape(-1)
-    is_box = sid < N
-    b = np.where(is_box, sid, 0)
-    # Box-frame coordinates (the shell is a box with identity rotation centred in the room).
-    centre = np.where(is_box[:, None], room.centres[b], room.size / 2)
-    half = np.where(is_box[:, None], room.half[b], room.size / 2)
-    rot = room.rot[b]
-    p = X - centre
-    p_box = np.einsum("pji,pj->pi", rot, p)
-    p = np.where(is_box[:, None], p_box, p)
+    ray = rays_w.reshape(-1, 3).astype(np.float32)
+    X = (t_wc + rays_w * depth[..., None]).reshape(-1, 3).astype(np.float32)
+    # Surface-frame coordinates: boxes rotate about z only; the shell is the room box itself.
+    d = X - S["centre"][sid]
+    c, s_ = S["cos"][sid], S["sin"][sid]
+    p = np.stack([c * d[:, 0] + s_ * d[:, 1], c * d[:, 1] - s_ * d[:, 0], d[:, 2]], 1)
+    half = S["half"][sid]
     k = np.abs(p / half).argmax(1)
-    pk = np.take_along_axis(p, k[:, None], 1)[:, 0]
-    face = 2 * k + (pk > 0)
-    shell_face = np.where(is_box, 0, sid - N)
-    sign = np.where(is_box, np.sign(pk), -np.sign(pk))   # shell normals point into the room
-    normal = np.where(is_box[:, None], rot[np.arange(len(k)), :, k], np.eye(3)[k]) * sign[:, None]
-    mat = np.where(is_box, room.material[b], room.shell_material[shell_face])
-    labels = np.where(is_box, room.labels[b], room.shell_labels[shell_face]).astype(np.uint8)
-    inst = np.where(is_box, room.instances[b], room.shell_instances[shell_face]).astype(np.int32)
-    del face
-    # Texture coordinates: the two in-face axes, from the box corner, in tiles.
+    rows = np.arange(len(k))
+    pk = p[rows, k]
+    sign = np.where(pk > 0, 1, -1).astype(np.float32) * S["sign"][sid]  # shell normals point in
+    # world normal: local axis k rotated by the surface's yaw
+    nx = np.where(k == 0, c, np.where(k == 1, -s_, 0))
+    ny = np.where(k == 0, s_, np.where(k == 1, c, 0))
+    normal = np.stack([nx, ny, (k == 2).astype(np.float32)], 1) * sign[:, None]
+    mat = S["material"][sid]
+    # Texture coordinates: the two in-face axes, from the box corner, in level-0 texels.
     q = p + half
-    a = np.take_along_axis(q, _FACE_A[k][:, None], 1)[:, 0]
-    c = np.take_along_axis(q, _FACE_B[k][:, None], 1)[:, 0]
     m = room.materials
-    scale = m["scale"][mat]
-    uv = (np.stack([a, c], 1) / scale[:, None] + m["offset"][mat]) * TILE
-    tex = _texture(m["pattern"][mat], uv)[:, None]
+    scale = m["scale"][mat].astype(np.float32)
+    uv = (np.stack([q[rows, _FACE_A[k]], q[rows, _FACE_B[k]]], 1) / scale[:, None] +
+          m["offset"][mat].astype(np.float32)) * TILE
+    # pixel footprint on the surface (metres), widened on slanted surfaces, in level-0 texels
+    rnorm = np.sqrt((ray * ray).sum(1))
+    cos = np.abs((normal * ray).sum(1)) / rnorm
+    footprint = depth.reshape(-1).astype(np.float32) / focal / np.sqrt(np.maximum(cos, 0.05))
+    level = np.log2(np.maximum(footprint * TILE / scale, 1e-6))
+    tex = _texture(m["pattern"][mat], uv, level)[:, None]
     albedo = m["colour_a"][mat] * (1 - tex) + m["colour_b"][mat] * tex
     # Lambertian shading from fixed point lights, with soft distance fall-off.
-    light = np.full(len(X), room.ambient)
-    for lp, power in zip(room.light_pos, room.light_power):
+    light = np.full(len(X), room.ambient, np.float32)
+    for lp, power in zip(room.light_pos.astype(np.float32), room.light_power):
         L = lp - X
-        r = np.linalg.norm(L, axis=1)
-        cos = np.maximum((normal * L).sum(1) / r, 0)
-        light += power * cos / (1 + (r / 3.0) ** 2)
-    rgb = albedo * (light + m["emissive"][mat])[:, None].astype(np.float32)
-    return (np.clip(rgb, 0, 1).reshape(H, W, 3).astype(np.float32), labels.reshape(H, W),
-            inst.reshape(H, W))
+        r2 = (L * L).sum(1)
+        cosl = np.maximum((normal * L).sum(1), 0) / np.sqrt(r2)
+        light += np.float32(power) * cosl / (1 + r2 / np.float32(9.0))
+    rgb = albedo * (light + m["emissive"][mat])[:, None]
+    return (np.clip(rgb, 0, 1).reshape(H, W, 3).astype(np.float32),
+            S["labels"][sid].reshape(H, W), S["instances"][sid].reshape(H, W))
 
 
 def render_frame(room: Room, pose: gtsam.Pose3, camera: PinholeCamera, index: int = 0,
                  source: str = None) -> Frame:
     """Render any view of ``room``: a Frame with rgb, depth (z, metres), labels, instances, pose."""
     depth, sid, rays_w, t_wc = cast(room, pose, camera)
-    rgb, labels, inst = shade(room, depth, sid, rays_w, t_wc)
+    rgb, labels, inst = shade(room, depth, sid, rays_w, t_wc, np.sqrt(camera.fx * camera.fy))
     return Frame(rgb=rgb, camera=camera, depth=depth.astype(np.float32), labels=labels,
                  pose=pose, instances=inst, timestamp=float(index), index=index,
                  source=source or f"synthetic(seed={room.seed})")

@@ -10,6 +10,7 @@ rugs on the floor. Wall-face ids: 0 x=0, 1 x=W, 2 y=0, 3 y=L, 4 floor, 5 ceiling
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import List
 
 import numpy as np
@@ -52,6 +53,21 @@ class Room:
 
     def __post_init__(self):
         self.rot = rot_z(self.yaw)
+
+    @cached_property
+    def surfaces(self) -> dict:
+        """Per-surface tables for the renderer: boxes 0..N-1, then the 6 shell faces N + f."""
+        n6 = np.ones(6)
+        f32 = np.float32
+        return dict(
+            centre=np.concatenate([self.centres, np.tile(self.size / 2, (6, 1))]).astype(f32),
+            half=np.concatenate([self.half, np.tile(self.size / 2, (6, 1))]).astype(f32),
+            cos=np.concatenate([np.cos(self.yaw), n6]).astype(f32),
+            sin=np.concatenate([np.sin(self.yaw), 0 * n6]).astype(f32),
+            sign=np.concatenate([np.ones(self.num_boxes), -n6]).astype(f32),
+            material=np.concatenate([self.material, self.shell_material]).astype(np.int64),
+            labels=np.concatenate([self.labels, self.shell_labels]).astype(np.uint8),
+            instances=np.concatenate([self.instances, self.shell_instances]).astype(np.int32))
 
     @property
     def num_boxes(self) -> int:

@@ -68,6 +68,27 @@ def texture_tiles() -> np.ndarray:
     return np.clip(np.stack(tiles), 0, 1).astype(np.float32)
 
 
+MIP_LEVELS = 8  # 256, 128, ..., 2 texels
+
+
+@lru_cache(maxsize=1)
+def texture_mips():
+    """Mip pyramid of the tiles by 2x2 averaging: (flat float32 array, offsets, sizes) per level.
+
+    Level l of pattern p, texel (x, y), is ``flat[offsets[l] + (p * sizes[l] + y) * sizes[l] + x]``.
+    """
+    level = texture_tiles()
+    flats, offsets, sizes, off = [], [], [], 0
+    for _ in range(MIP_LEVELS):
+        n = level.shape[1]
+        flats.append(level.reshape(-1))
+        offsets.append(off)
+        sizes.append(n)
+        off += level.size
+        level = level.reshape(len(level), n // 2, 2, n // 2, 2).mean(axis=(2, 4))
+    return np.concatenate(flats), np.array(offsets, np.int64), np.array(sizes, np.int64)
+
+
 @dataclass(frozen=True)
 class Family:
     patterns: tuple        # pattern ids to choose from

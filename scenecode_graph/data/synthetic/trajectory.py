@@ -138,10 +138,13 @@ def make_trajectory(room: Room, num_frames: int, rng: np.random.Generator,
     s = np.concatenate([[0], np.cumsum(steps)])[:n]
     best = None
     for _ in range(30):
-        dense = _catmull_rom(_eye_waypoints(room, rng, s[-1] * 1.1 + 0.5))
+        dense = _catmull_rom(_eye_waypoints(room, rng, s[-1] * 1.2 + 0.5))
         eye, length = _arc_sample(dense, s)
-        clear = room.clearance(dense).min()
-        if length >= s[-1] and clear >= MIN_CLEARANCE:
+        if n > 1:  # chords are shorter than arcs: rescale so the frame-to-frame mean is exact
+            chord = np.linalg.norm(np.diff(eye, axis=0), axis=1).mean()
+            eye, length = _arc_sample(dense, s * step / chord)
+            length /= step / chord
+        if length >= s[-1] and room.clearance(dense).min() >= MIN_CLEARANCE:
             best = eye
             break
     if best is None:
