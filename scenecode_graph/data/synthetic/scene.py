@@ -514,6 +514,8 @@ def make_room(seed: int) -> Room:
     light_pos = np.stack([rng.uniform(0.2, 0.8, nl) * size[0], rng.uniform(0.2, 0.8, nl) * size[1],
                           np.full(nl, size[2] - 0.3)], 1)
     light_power = rng.uniform(0.5, 0.9, nl) * (1.3 / np.sqrt(nl))
+    for lp in light_pos:  # now and then the camera looks up at a light (and sees the ceiling)
+        b.interest.append((lp, 0.4))
     c, h, yaw, lab, inst, mat = zip(*b.boxes)
     ip, iw = zip(*b.interest)
     return Room(seed=int(seed), size=size, centres=np.array(c), half=np.array(h),
