@@ -27,8 +27,8 @@ under-report the cost. The remainder row carries the difference, with a zero Jac
     full:       e = [weighted rows ; sqrt(2E - sum_i s_i w_i |r_i|^2)], blocks [J ; 0]
 
 so 0.5|e|^2 = E exactly, GTSAM forms the same system (H, g) in both forms, and the linear model
-GTSAM builds agrees with E in value and gradient at the linearisation point. R comes from an
-eigen-decomposition of H; directions with eigenvalue <= rank_tol * max eigenvalue are dropped
+GTSAM builds agrees with E in value and gradient at the linearisation point. R comes from a
+Cholesky factor of H, or where H is (near) singular from its eigen-decomposition: directions with eigenvalue <= rank_tol * max eigenvalue are dropped
 (zero rows), so no overlap or a textureless view gives a zero factor, not an exception.
 
 Error-only calls (LM's trial points) skip the Jacobians: the compressed vector is then
@@ -75,7 +75,7 @@ class ResidualConfig:
     occlusion_threshold: Optional[float] = None
     occlusion_weight: float = 0.1
     compress: bool = True
-    chunk_rows: int = 32768
+    chunk_rows: int = 8192
     rank_tol: float = 1e-12
 
     def __post_init__(self):
@@ -273,7 +273,7 @@ class DenseResidual:
             inliers += int((ok & (w >= 1.0)).sum())
             scale = np.sqrt(s_w * w) / cfg.sigma
             if jacobians:
-                buf = np.empty((k, m, n + 1))
+                buf = self._buffer(k, m, n + 1)
                 col = 0
                 for blk, dof in zip(rows.blocks, self.dofs):
                     buf[:, :, col:col + dof] = blk.reshape(k, m, dof)
@@ -283,7 +283,7 @@ class DenseResidual:
                 buf = buf.reshape(k * m, n + 1)
                 M += buf.T @ buf
                 if full:
-                    full_rows.append(buf)
+                    full_rows.append(buf.copy())
             elif full:
                 wr = (r * scale[:, None]).ravel()
                 wrr += float(wr @ wr)
@@ -315,8 +315,21 @@ class DenseResidual:
         return lin
 
     def compress(self, H: np.ndarray, g: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """(R (n x n), y (n)) with R^T R = H and R^T y = g; null directions give zero rows."""
+        """(R (n x n), y (n)) with R^T R = H and R^T y = g; null directions give zero rows.
+
+        Cholesky when H is clearly positive definite (the common case, and ~50x cheaper than an
+        eigen-decomposition); otherwise eigen-decomposition, dropping eigenvalues below
+        rank_tol * the largest.
+        """
         n = len(g)
+        tol = self.config.rank_tol * max(float(np.max(np.diag(H))) if n else 0.0, 0.0)
+        if tol > 0:
+            try:
+                L = np.linalg.cholesky(H)
+                if np.min(np.diag(L)) ** 2 > 1e3 * tol:
+                    return L.T.copy(), np.linalg.solve(L, g)
+            except np.linalg.LinAlgError:
+                pass
         lam, V = np.linalg.eigh(H)
         top = lam.max() if n else 0.0
         keep = lam > max(top, 0.0) * self.config.rank_tol
@@ -329,6 +342,13 @@ class DenseResidual:
         R[:k] = sq[:, None] * V[:, keep].T
         y[:k] = (V[:, keep].T @ g) / sq
         return R, y
+
+    def _buffer(self, k: int, m: int, cols: int) -> np.ndarray:
+        """A reused chunk buffer: fresh multi-MB arrays cost page faults on every call."""
+        size = k * m * cols
+        if getattr(self, "_buf", None) is None or self._buf.size < size:
+            self._buf = np.empty(size)
+        return self._buf[:size].reshape(k, m, cols)
 
     def _split(self, J: np.ndarray) -> List[np.ndarray]:
         out, col = [], 0

@@ -119,9 +119,12 @@ def bilinear_corners(uv: np.ndarray, h: int, w: int):
 def gather_corners(flat: np.ndarray, idx: np.ndarray, wts: np.ndarray) -> np.ndarray:
     """Interpolate rows of ``flat`` ((H*W) x ...) with corners from :func:`bilinear_corners`."""
     shape = (-1,) + (1,) * (flat.ndim - 1)
-    out = flat[idx[:, 0]] * wts[:, 0].reshape(shape)
-    for k in range(1, 4):
-        out += flat[idx[:, k]] * wts[:, k].reshape(shape)
+    out = np.take(flat, idx[:, 0], axis=0)
+    out *= wts[:, 0].reshape(shape)
+    for k in range(1, 4):  # in place: no full-size temporaries
+        tmp = np.take(flat, idx[:, k], axis=0)
+        tmp *= wts[:, k].reshape(shape)
+        out += tmp
     return out
 
 
