@@ -1,3 +1,4 @@
+import gtsam
 import numpy as np
 import pytest
 
@@ -142,3 +143,6 @@ def test_hold_out_seed_convention_and_bad_arguments():
         SyntheticSequence(seed=0, num_frames=2, baseline="huge")
     with pytest.raises(DataError, match="num_frames"):
         SyntheticSequence(seed=0, num_frames=0)
+    outside = gtsam.Pose3(gtsam.Rot3(), np.array([-1.0, 1.0, 1.0]))
+    with pytest.raises(DataError, match="outside the room"):
+        render_frame(a.room, outside, a.camera)

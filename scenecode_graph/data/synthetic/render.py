@@ -14,6 +14,7 @@ from functools import lru_cache
 import gtsam
 import numpy as np
 
+from ...errors import DataError
 from ...geometry import PinholeCamera
 from ..frame import Frame
 from .scene import Room
@@ -181,7 +182,14 @@ def shade(room: Room, depth, sid, rays_w, t_wc, focal: float):
 
 def render_frame(room: Room, pose: gtsam.Pose3, camera: PinholeCamera, index: int = 0,
                  source: str = None) -> Frame:
-    """Render any view of ``room``: a Frame with rgb, depth (z, metres), labels, instances, pose."""
+    """Render any view of ``room``: a Frame with rgb, depth (z, metres), labels, instances, pose.
+
+    The camera must be inside the room (a box that contains the camera is not seen).
+    """
+    t = pose.translation()
+    if not (np.all(t > 0) and np.all(t < room.size)):
+        raise DataError(f"camera at {np.round(t, 3).tolist()} is outside the room of seed "
+                        f"{room.seed} (size {np.round(room.size, 3).tolist()})")
     depth, sid, rays_w, t_wc = cast(room, pose, camera)
     rgb, labels, inst = shade(room, depth, sid, rays_w, t_wc, np.sqrt(camera.fx * camera.fy))
     return Frame(rgb=rgb, camera=camera, depth=depth.astype(np.float32), labels=labels,

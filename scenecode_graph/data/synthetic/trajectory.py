@@ -4,7 +4,10 @@ The eye follows a Catmull-Rom spline through random free-space waypoints (cleara
 height 1.2-1.8 m), sampled by arc length with a smoothly varying speed; the look-at point follows
 a second spline through the room's interest points (furniture centres, weighted by size). The
 consecutive-frame motion is calibrated per sequence to SceneNet RGB-D's statistics (paper
-Table 1: rotation mean 5.95 deg, translation mean 0.149 m), scaled by the baseline option. The
+Table 1: rotation mean 5.95 deg, translation mean 0.149 m), scaled by the baseline option: the
+translation by rescaling the arc-length steps, the rotation by bisection on the look-at point's
+speed (or, where the eye's motion alone turns the view too fast, on how lazily the heading
+follows the target). Turns are capped at 3x the mean rotation per frame. The
 whole eye path keeps >= ``MIN_CLEARANCE`` from every surface, so every depth exceeds ~0.3 m.
 """
 from __future__ import annotations
