@@ -268,3 +268,21 @@ def nearest_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
     return image[v, u]
+
+
+def downsample_depth(depth: np.ndarray, levels: int = 1, max_ratio: float = 1.05) -> np.ndarray:
+    """Depth at a coarser pyramid level: 2x2 means, 0 (invalid) where the block straddles an edge.
+
+    Averaging across a depth discontinuity would invent surfaces in mid-air; such blocks (max/min
+    above ``max_ratio``, or any invalid pixel) are marked invalid instead.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    for _ in range(levels):
+        h, w = d.shape
+        if h % 2 or w % 2:
+            raise DataError(f"cannot halve a depth image of odd size {w}x{h}")
+        blocks = d.reshape(h // 2, 2, w // 2, 2).transpose(0, 2, 1, 3).reshape(h // 2, w // 2, 4)
+        lo, hi = blocks.min(-1), blocks.max(-1)
+        ok = (lo > 0) & (hi <= max_ratio * lo)
+        d = np.where(ok, blocks.mean(-1), 0.0)
+    return d

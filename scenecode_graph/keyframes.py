@@ -16,18 +16,7 @@ import numpy as np
 from .data.frame import Frame
 from .errors import SceneCodeError
 from .keys import D, S, X
-from .linear_decoding import LinearDecoding
-
-
-def softmax(logits: np.ndarray) -> np.ndarray:
-    z = logits - logits.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=-1, keepdims=True)
-
-
-def entropy(prob: np.ndarray) -> np.ndarray:
-    """Per-pixel entropy (nats) of ...xC probabilities."""
-    return -(prob * np.log(np.clip(prob, 1e-12, None))).sum(-1)
+from .linear_decoding import LinearDecoding, softmax
 
 
 @dataclass

@@ -9,7 +9,8 @@ first and after every iteration. Faults are handled here, in one place, never as
   are dropped; both are reported in ``SolveResult.faults``;
 * divergence (error not finite, or above ``divergence_factor`` x the initial error) returns the
   last good estimate with a warning;
-* the estimate returned is never NaN: values that are not finite are replaced by the last good.
+* the estimate returned is the best one seen (lowest error), never a NaN one. LM never accepts
+  a worse step; iSAM2's steps are not damped, so it stops when its error rises twice in a row.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ class SolverConfig:
     lambda_initial: float = 1e-2
     divergence_factor: float = 10.0
     fallback_prior_sigma: float = 1.0
+    isam2_dogleg: bool = True  # iSAM2 steps by Powell's dogleg (trust region); False: Gauss-Newton
 
     def __post_init__(self):
         if self.method not in ("lm", "isam2"):
@@ -88,7 +90,7 @@ def _run(graph, values, config, callback) -> SolveResult:
     e0 = _error(graph, values)
     errors = [e0]
     faults: List[str] = []
-    best = values
+    best, best_error = values, e0
     if config.method == "lm":
         params = gtsam.LevenbergMarquardtParams()
         params.setlambdaInitial(config.lambda_initial)
@@ -99,6 +101,8 @@ def _run(graph, values, config, callback) -> SolveResult:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.0)  # dense factors: relinearise every update
         params.relinearizeSkip = 1
+        if config.isam2_dogleg:
+            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         isam = gtsam.ISAM2(params)
         isam.update(graph, values)
         first = [True]
@@ -119,14 +123,16 @@ def _run(graph, values, config, callback) -> SolveResult:
             faults.append(f"diverged at iteration {it}")
             break
         errors.append(e)
-        if e <= errors[-2] or config.method == "isam2":
-            best = current
+        if e <= best_error:
+            best, best_error = current, e
         if callback is not None:
             callback(it, current, e)
         prev = errors[-2]
         if abs(prev - e) <= config.relative_tolerance * max(prev, 1e-12) or \
                 e <= config.absolute_tolerance:
             break
+        if config.method == "isam2" and e > prev and len(errors) > 2 and errors[-2] > errors[-3]:
+            break  # iSAM2's steps are undamped: two rises in a row mean it oscillates
     return SolveResult(gtsam.Values(best), errors, faults)
 
 

@@ -1,0 +1,140 @@
+"""Paper Table 2: multi-view semantic label fusion on held-out synthetic sequences.
+
+    python -m benchmarks.label_fusion [--references 500] [--model PATH]
+
+Each held-out sequence gives reference frames, each extended with the next 1-3 frames (2-4
+views), with perfect depth and poses for data association (occluded pixels masked). Baselines
+shift from small to large across sequences so that the set covers a wide spread of baselines;
+their consecutive-frame motion statistics are reported as Table 1 does. For every number of
+views: pixel accuracy, class accuracy and mIoU (percent) of the single view (zero code),
+element-wise multiplication and averaging, code fusion, and code fusion without the zero-code
+prior, all evaluated on the reference view; plus the mean entropy before and after fusion and
+example figures like the paper's Figures 6 and 7.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.fuse_labels import views_from_frames
+from scenecode_graph.label_fusion import FusionConfig, METHODS, fuse_all
+from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
+
+from .common import write_result
+
+BASELINES = ("small", "default", "large")
+REFS_PER_SEQUENCE = 2
+FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
+
+
+def example_figure(path: Path, frames, fused_by_n, views):
+    """Paper Fig. 6/7 style: image, ground truth, zero code, fused (per method), entropies."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scenecode_graph.classes import colourise
+    probs = fused_by_n[max(fused_by_n)]
+    cols = [("input", frames[0].rgb), ("ground truth", colourise(frames[0].labels))]
+    for m in ("single", "multiplication", "average", "code"):
+        cols.append((m if m != "single" else "zero code", colourise(probs[m].argmax(-1) + 1)))
+    cols.append(("entropy zero code", entropy(probs["single"])))
+    cols.append(("entropy code fusion", entropy(probs["code"])))
+    fig, axes = plt.subplots(1, len(cols), figsize=(2.2 * len(cols), 2.2))
+    for ax, (title, img) in zip(axes, cols):
+        ax.imshow(img, vmin=0, vmax=np.log(13) if img.ndim == 2 else None)
+        ax.set_title(title, fontsize=7)
+        ax.axis("off")
+    fig.suptitle(f"{len(frames)}-view label fusion", fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.label_fusion", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--references", type=int, default=500)
+    p.add_argument("--model", default=None)
+    p.add_argument("--figures", type=int, default=4, help="example figures to save")
+    p.add_argument("--out", default="benchmarks/results")
+    args = p.parse_args(argv)
+    from networks import load_model
+    model = load_model(args.model)
+    W, H = model.config.width, model.config.height
+    config = FusionConfig()
+    acc = {n: {m: SemanticAccumulator() for m in METHODS} for n in range(1, 5)}
+    ent = {n: {m: [] for m in METHODS} for n in range(1, 5)}
+    poses_all = []
+    fig_dir = Path(args.out) / "label_fusion_figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    n_seq = -(-args.references // REFS_PER_SEQUENCE)
+    done, t0 = 0, time.time()
+    for s in range(n_seq):
+        seq = SyntheticSequence(seed=held_out_seed(s), num_frames=FRAMES_PER_SEQUENCE, width=W,
+                                height=H, baseline=BASELINES[s % len(BASELINES)])
+        frames = list(seq)
+        poses_all.append([f.pose for f in frames])
+        for r in range(REFS_PER_SEQUENCE):
+            if done >= args.references:
+                break
+            group = frames[5 * r: 5 * r + 4]
+            views = views_from_frames(model, group)
+            gt = group[0].labels
+            fused_by_n = {}
+            for n in range(1, 5):
+                fused = fuse_all(views[:n], config)
+                fused_by_n[n] = fused
+                for m, prob in fused.items():
+                    acc[n][m].update(gt, (prob.argmax(-1) + 1).astype(np.uint8))
+                    ent[n][m].append(float(entropy(prob).mean()))
+            if done < args.figures:
+                example_figure(fig_dir / f"example_{done:02d}.png", group, fused_by_n, views)
+            done += 1
+        print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="", flush=True)
+    print()
+    table = {}
+    for n in range(1, 5):
+        table[str(n)] = {}
+        for m in METHODS:
+            if not ent[n][m]:
+                continue
+            s = acc[n][m].scores()
+            table[str(n)][m] = {"pixel_acc": 100 * s["pixel_acc"], "class_acc": 100 * s["class_acc"],
+                                "miou": 100 * s["miou"], "mean_entropy": float(np.mean(ent[n][m]))}
+    motion = _motion_statistics(poses_all)
+    result = {"table": table, "references": done, "resolution": f"{W}x{H}",
+              "motion_statistics": motion, "seconds": time.time() - t0,
+              "config": {"level": config.level, "prior_sigma": config.prior_sigma}}
+    path = write_result("label_fusion", result)
+    print(markdown_table(table))
+    print(f"wrote {path}")
+    return result
+
+
+def _motion_statistics(poses_by_sequence):
+    """Table 1 statistics of consecutive-frame motion, pooled over all sequences."""
+    poses, pairs = [], []
+    for seq in poses_by_sequence:
+        pairs += [(len(poses) + i, len(poses) + i + 1) for i in range(len(seq) - 1)]
+        poses += seq
+    return motion_statistics(poses, pairs)
+
+
+def markdown_table(table) -> str:
+    lines = ["| views | method | pixel acc. | class acc. | mIoU | mean entropy |",
+             "|---|---|---|---|---|---|"]
+    for n, rows in table.items():
+        for m, r in rows.items():
+            lines.append(f"| {n} | {m} | {r['pixel_acc']:.2f} | {r['class_acc']:.2f} | "
+                         f"{r['miou']:.2f} | {r['mean_entropy']:.3f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""Multi-view semantic label fusion on a user's frames (paper section 4.2).
+
+    python -m scenecode_graph.fuse_labels --dataset folder --path DIR --frames 0 3 6 [--out DIR]
+
+The first listed frame is the reference view; every later one is paired with it. Each frame must
+have a depth image and a pose (e.g. from an RGB-D SLAM system). Writes, for every method (the
+zero-code single view, element-wise multiplication and averaging, code fusion with and without the
+zero-code prior), the reference view's labels and entropy as PNGs, and ``fusion.json`` with the
+entropy before and after and, where the frames have ground-truth labels, pixel accuracy, class
+accuracy and mIoU per method.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import List, Sequence
+
+import numpy as np
+
+from .data.frame import Frame
+from .errors import DataError
+from .label_fusion import FusionConfig, FusionView, fuse_all
+
+
+def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[FusionView]:
+    """Precompute the network outputs of frames that carry depth and pose."""
+    from networks import precompute
+    for f in frames:
+        if f.depth is None or f.pose is None:
+            raise DataError("label fusion needs a depth image and a pose for every frame "
+                            f"(missing {'depth' if f.depth is None else 'pose'})", f.source)
+    decodings = precompute(model, list(frames), levels=levels)
+    return [FusionView(d, f.depth.astype(np.float64), f.pose) for d, f in zip(decodings, frames)]
+
+
+def main(argv=None) -> int:
+    from networks import load_model
+    from .data.sources import open_source
+    from .metrics import SemanticAccumulator, entropy
+    from .outputs import atomic_write_json, write_entropy_png, write_label_pngs
+
+    p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", default="synthetic",
+                   help="synthetic | folder | tum | 7scenes | scenenet | nyuv2")
+    p.add_argument("--path", default=None, help="dataset folder (not needed for synthetic)")
+    p.add_argument("--frames", type=int, nargs="+", default=[0, 2, 4],
+                   help="frame indices; the first is the reference view")
+    p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma)
+    p.add_argument("--out", default="outputs/fuse_labels")
+    args = p.parse_args(argv)
+    if len(args.frames) < 2:
+        p.error("--frames needs at least two indices (reference and one more view)")
+    model = load_model(args.model)
+    source = open_source(args.dataset, args.path)
+    frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
+    views = views_from_frames(model, frames)
+    config = FusionConfig(prior_sigma=args.prior_sigma)
+    fused = fuse_all(views, config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"frames": args.frames, "methods": {}}
+    gt = frames[0].labels
+    for method, prob in fused.items():
+        labels = (prob.argmax(-1) + 1).astype(np.uint8)
+        h = entropy(prob)
+        write_label_pngs(out / f"labels_{method}.png", labels)
+        write_entropy_png(out / f"entropy_{method}.png", h)
+        rec = {"mean_entropy": float(h.mean())}
+        if gt is not None:
+            acc = SemanticAccumulator()
+            acc.update(gt, labels)
+            s = acc.scores()
+            rec.update({k: s[k] for k in ("pixel_acc", "class_acc", "miou") if k in s})
+        summary["methods"][method] = rec
+        print(f"{method:15s} " + "  ".join(f"{k} {v:.3f}" for k, v in rec.items()))
+    atomic_write_json(out / "fusion.json", summary)
+    print(f"outputs in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""Builds the factor graph of a keyframe map for each stage of the paper's mapping schedule.
+
+Section 5: "we first jointly optimise the geometry and poses, then optimise the semantic residual,
+and lastly jointly optimise both geometry and semantics". The stages here:
+
+* ``geometry``  photometric + geometric factors between overlapping pairs, zero-code priors on the
+  depth codes, a gauge prior on the first (oldest free) pose;
+* ``semantics`` semantic factors with the data association fixed by the current depths and poses
+  (FixedAssociationSemanticFactor), zero-code priors on the semantic codes: only semantic codes move;
+* ``joint``     everything: photometric, geometric and full semantic factors, all priors.
+
+Pairs are linked in both directions when enough of one view lands in the other. Keyframes listed
+in ``fixed`` (old keyframes of a sliding window) are held by tight priors at their estimate.
+The graph is a plain ``gtsam.NonlinearFactorGraph``: users may add their own factors to it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+import gtsam
+import numpy as np
+
+from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
+                     GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)
+
+from .geometry import correspondences, downsample_depth, relative_pose
+from .keyframes import KeyframeMap
+
+STAGES = ("geometry", "semantics", "joint")
+
+
+@dataclass
+class GraphConfig:
+    level: int = 1  # pyramid level the dense factors work on
+    photometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("photometric"))
+    geometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("geometric"))
+    semantic: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("semantic"))
+    depth_prior_sigma: float = 1.0
+    semantic_prior_sigma: float = 1.0
+    gauge_sigma: float = 1e-6
+    fixed_sigma: float = 1e-6
+    min_overlap: float = 0.25  # fraction of pixels of A that land in B
+    depth_measurement: Optional[ResidualConfig] = None  # RGB-D mode: ties codes to measured depth
+
+
+class KeyframeGraph(gtsam.NonlinearFactorGraph):
+    """A NonlinearFactorGraph that remembers each factor's type (``kinds[i]`` of factor i).
+
+    GTSAM hands back a CustomFactor as the bare C++ type, so the builder records the type names
+    ('photometric', 'geometric', 'semantic', 'semantic_fixed', 'code_prior', 'prior_pose', ...)
+    for logging and for rerun's factor-graph view.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.kinds: List[str] = []
+
+    def add(self, factor, kind: Optional[str] = None):
+        super().add(factor)
+        self.kinds.append(kind or getattr(factor, "kind", type(factor).__name__))
+
+
+def overlap(kmap: KeyframeMap, a: int, b: int, level: int = 2) -> float:
+    """Fraction of keyframe a's pixels that land inside b's image in front of it (current depth)."""
+    cam_a = kmap[a].level(level).camera
+    cam_b = kmap[b].level(level).camera
+    _, _, valid = correspondences(cam_a, kmap.depth(a, level),
+                                  relative_pose(kmap.pose(a), kmap.pose(b)), cam_b)
+    return float(valid.mean())
+
+
+def overlapping_pairs(kmap: KeyframeMap, indices: Optional[Iterable[int]] = None,
+                      min_overlap: float = 0.25, new: Optional[Iterable[int]] = None
+                      ) -> List[Tuple[int, int]]:
+    """Ordered pairs (a, b), both directions, whose overlap reaches ``min_overlap``.
+
+    With ``new``, only pairs involving one of those keyframes are considered.
+    """
+    idx = sorted(kmap.indices if indices is None else indices)
+    new = None if new is None else set(new)
+    pairs = []
+    for i, a in enumerate(idx):
+        for b in idx[i + 1:]:
+            if new is not None and a not in new and b not in new:
+                continue
+            if overlap(kmap, a, b) >= min_overlap and overlap(kmap, b, a) >= min_overlap:
+                pairs += [(a, b), (b, a)]
+    return pairs
+
+
+def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
+                config: GraphConfig = GraphConfig(), fixed: Iterable[int] = (),
+                gauge: Optional[int] = None) -> KeyframeGraph:
+    """The factor graph of one stage over the keyframes that ``pairs`` (or ``gauge``) touch."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; stages are {STAGES}")
+    fixed = set(fixed)
+    involved = sorted({k for p in pairs for k in p} | ({gauge} if gauge is not None else set()))
+    graph = KeyframeGraph()
+    L = config.level
+    geometry = stage in ("geometry", "joint")
+    semantics = stage in ("semantics", "joint")
+    for a, b in pairs:
+        ka, kb = kmap[a], kmap[b]
+        A, B = ka.level(L), kb.level(L)
+        if geometry and config.photometric is not None:
+            graph.add(PhotometricFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key,
+                                        config=config.photometric))
+        if geometry and config.geometric is not None:
+            graph.add(GeometricFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key, kb.depth_key,
+                                      config=config.geometric))
+        if stage == "joint" and config.semantic is not None:
+            graph.add(SemanticFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key, ka.semantic_key,
+                                     kb.semantic_key, config=config.semantic))
+        if stage == "semantics" and config.semantic is not None:
+            graph.add(FixedAssociationSemanticFactor(
+                A, B, ka.semantic_key, kb.semantic_key, kmap.depth(a, L), kmap.pose(a),
+                kmap.pose(b), depth_b=kmap.depth(b, L), config=config.semantic))
+    for i in involved:
+        kf = kmap[i]
+        if geometry:
+            graph.add(CodePriorFactor(kf.depth_key, kf.depth_code_size, config.depth_prior_sigma))
+            if config.depth_measurement is not None and kf.frame.depth is not None:
+                graph.add(DepthMeasurementFactor(kf.level(L), kf.depth_key,
+                                                 downsample_depth(kf.frame.depth, L),
+                                                 config=config.depth_measurement))
+        if semantics:
+            graph.add(CodePriorFactor(kf.semantic_key, kf.semantic_code_size,
+                                      config.semantic_prior_sigma))
+        if i in fixed:
+            _hold(graph, kmap, i, geometry, semantics, config.fixed_sigma)
+    if geometry:
+        anchor = gauge if gauge is not None else min(set(involved) - fixed, default=None)
+        if anchor is not None and not (fixed & set(involved)):
+            graph.add(gtsam.PriorFactorPose3(kmap[anchor].pose_key, kmap.pose(anchor),
+                                             gtsam.noiseModel.Isotropic.Sigma(6, config.gauge_sigma)),
+                      "gauge")
+    return graph
+
+
+def _hold(graph, kmap, i, geometry, semantics, sigma):
+    kf = kmap[i]
+    if geometry:
+        graph.add(gtsam.PriorFactorPose3(kf.pose_key, kmap.pose(i),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, sigma)), "fixed")
+        graph.add(gtsam.PriorFactorVector(kf.depth_key, kmap.depth_code(i),
+                                          gtsam.noiseModel.Isotropic.Sigma(kf.depth_code_size, sigma)),
+                  "fixed")
+    if semantics:
+        graph.add(gtsam.PriorFactorVector(kf.semantic_key, kmap.semantic_code(i),
+                                          gtsam.noiseModel.Isotropic.Sigma(kf.semantic_code_size,
+                                                                           sigma)), "fixed")

@@ -1,0 +1,52 @@
+"""Linear decoders with a known true code, built from ground truth: estimators tested on truth.
+
+``oracle_decoding(frame, true_depth_code, true_semantic_code, rng)`` gives a LinearDecoding whose
+decoders reproduce the frame's true proximity and (smoothed one-hot) semantic logits exactly at
+the given true codes, and deviate from them at the zero code along smooth random Jacobians.
+An optimiser that works recovers the true codes (and poses) from zero; the trained network is
+not needed. Used by the backend's tests and as a network-independent check in benchmarks.
+"""
+from __future__ import annotations
+
+from typing import List, Optional
+
+import numpy as np
+
+from .classes import NUM_CLASSES
+from .data.frame import Frame
+from .linear_decoding import LinearDecoding, depth_to_proximity
+
+
+def smooth_basis(rng: np.random.Generator, h: int, w: int, n: int, freq: float = 2.0,
+                 waves: int = 3) -> np.ndarray:
+    """H x W x n fields, each a sum of random low-frequency sinusoids with amplitude ~1."""
+    v, u = np.mgrid[0:h, 0:w]
+    x, y = u / w, v / h
+    out = np.zeros((h, w, n))
+    for _ in range(waves):
+        fx, fy = rng.uniform(-freq, freq, (2, n))
+        ph = rng.uniform(0, 2 * np.pi, n)
+        out += rng.normal(size=n) / np.sqrt(waves) * np.sin(
+            2 * np.pi * (x[..., None] * fx + y[..., None] * fy) + ph)
+    return out
+
+
+def oracle_decoding(frame: Frame, rng: np.random.Generator, depth_code: np.ndarray,
+                    semantic_code: Optional[np.ndarray] = None, prox_scale: float = 0.02,
+                    logit_scale: float = 1.0, confidence: float = 4.0,
+                    levels: int = 3) -> List[LinearDecoding]:
+    """Pyramid of LinearDecodings that equal the truth at (depth_code, semantic_code)."""
+    h, w = frame.camera.shape
+    cd = len(depth_code)
+    jp = prox_scale * smooth_basis(rng, h, w, cd)
+    p_true = depth_to_proximity(frame.depth.astype(np.float64))
+    prox0 = p_true - jp @ depth_code
+    l0 = js = None
+    if semantic_code is not None and frame.labels is not None:
+        cs = len(semantic_code)
+        onehot = np.eye(NUM_CLASSES + 1)[frame.labels][..., 1:]  # unknown -> all zero
+        true_logits = confidence * onehot
+        js = logit_scale * smooth_basis(rng, h, w, NUM_CLASSES * cs).reshape(h, w, NUM_CLASSES, cs)
+        l0 = true_logits - js @ semantic_code
+    base = LinearDecoding(frame.camera, frame.gray, prox0, jp, l0, js, None)
+    return base.pyramid(levels)

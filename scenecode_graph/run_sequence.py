@@ -1,0 +1,216 @@
+"""Run monocular (or RGB-D) dense semantic SLAM on an image sequence.
+
+    python -m scenecode_graph.run_sequence                      # built-in default: a held-out
+                                                                # synthetic sequence, shipped model
+    python -m scenecode_graph.run_sequence --dataset tum --path DIR [--rgbd] [--rerun save:run.rrd]
+
+Shows progress (frame, keyframes, tracking quality, time per frame) and ends with a summary. Writes
+into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
+``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
+``metrics.json`` and, with ``--rerun save:FILE``, the rerun recording. Every file is written
+atomically and refreshed after each keyframe, so an interrupted run leaves complete files.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError, SceneCodeError
+
+DATASETS = ("synthetic", "folder", "tum", "7scenes", "scenenet")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m scenecode_graph.run_sequence", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", choices=DATASETS, default="synthetic")
+    p.add_argument("--path", default=None, help="sequence folder (not for synthetic)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="synthetic: index of the held-out scene (default 0)")
+    p.add_argument("--frames", type=int, default=60, help="synthetic: number of frames")
+    p.add_argument("--baseline", choices=("small", "default", "large"), default="small",
+                   help="synthetic: camera motion between frames")
+    p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
+    p.add_argument("--start", type=int, default=0, help="first frame")
+    p.add_argument("--end", type=int, default=None, help="frame to stop before")
+    p.add_argument("--stride", type=int, default=1, help="use every n-th frame")
+    p.add_argument("--mapping-level", type=int, default=1,
+                   help="pyramid level of the mapping factors (0 = the model's resolution)")
+    p.add_argument("--window", type=int, default=4, help="keyframes in the sliding window")
+    p.add_argument("--rgbd", action="store_true",
+                   help="add the depth-measurement factor where frames carry depth")
+    p.add_argument("--out", default="outputs/run_sequence")
+    p.add_argument("--rerun", default=None, metavar="TARGET",
+                   help="save:FILE.rrd | spawn | connect[:URL]")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def open_frames(args, model):
+    from .data.sources import open_source
+    from .data.synthetic import held_out_seed
+    W, H = model.config.width, model.config.height
+    if args.dataset == "synthetic":
+        source = open_source("synthetic", None, seed=held_out_seed(args.seed),
+                             num_frames=args.frames, width=W, height=H, baseline=args.baseline)
+    else:
+        if args.path is None:
+            raise DataError(f"--dataset {args.dataset} needs --path")
+        source = open_source(args.dataset, args.path)
+    end = len(source) if args.end is None else min(args.end, len(source))
+    indices = list(range(args.start, end, max(1, args.stride)))
+    if len(indices) < 2:
+        raise DataError(f"sequence has {len(indices)} usable frame(s) (frames {args.start}.."
+                        f"{end}, stride {args.stride}); at least two are needed",
+                        args.path or "synthetic")
+    return source, indices
+
+
+def write_outputs(out: Path, slam, frames_by_index, metrics=None):
+    from .geometry import pose_to_tum
+    from .outputs import (atomic_write_text, write_keyframe_pngs, write_metrics_json,
+                          write_tum_trajectory)
+    traj = [(frames_by_index[i].timestamp, p) for i, _, p in slam.trajectory]
+    write_tum_trajectory(out / "trajectory.txt", [t for t, _ in traj], [p for _, p in traj])
+    lines = ["# keyframe frame timestamp tx ty tz qx qy qz qw"]
+    for kf in slam.kmap:
+        v = pose_to_tum(slam.kmap.pose(kf.index))
+        lines.append(f"{kf.index} {slam.keyframe_frames[kf.index]} {kf.frame.timestamp:.6f} "
+                     + " ".join(f"{x:.9f}" for x in v))
+    atomic_write_text(out / "keyframes.txt", "\n".join(lines) + "\n")
+    for kf in slam.kmap:
+        write_keyframe_pngs(out / "keyframes", kf.index, depth=slam.kmap.depth(kf.index),
+                            labels=slam.kmap.labels(kf.index), entropy=kf.semantic_entropy,
+                            depth_std=kf.depth_std)
+    if metrics is not None:
+        write_metrics_json(out / "metrics.json", metrics)
+
+
+def run(args) -> dict:
+    from networks import load_model
+    from .evaluation import evaluate_run
+    from .graph_builder import GraphConfig
+    from .mapping import MappingConfig
+    from .rerun_log import RerunLogger, graph_elements
+    from .slam import SemanticSlam, SlamConfig
+    from .solver import SolverConfig
+    from .uncertainty import update_uncertainty
+
+    model = load_model(args.model)
+    source, indices = open_frames(args, model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = SlamConfig(window=args.window, rgbd=args.rgbd, mapping=MappingConfig(
+        graph=GraphConfig(level=args.mapping_level),
+        solver=SolverConfig(method=args.solver, max_iterations=6, relative_tolerance=1e-3)))
+    logger = RerunLogger(args.rerun)
+    frames_by_index = {}
+
+    def on_stage(stage, it, values, err, graph):
+        logger.log_factor_errors(None, {f"{stage}/total": err})
+
+    def on_frame(slam, report):
+        frame = frames_by_index[report.index]
+        logger.log_frame(report.index, frame, report.pose)
+        if report.tracking is not None:
+            logger.log_scalar("tracking/inlier_ratio", report.tracking.inlier_ratio)
+        logger.log_scalar("timing/frame_ms", 1000 * report.seconds)
+        if report.is_keyframe:
+            if report.mapping:
+                final = report.mapping[-1].graph
+                window = sorted({k for a in report.mapping for k in _keyframes_of(a.graph)})
+                update_uncertainty(slam.kmap, final, window)
+                nodes, edges = graph_elements(final, final.kinds)
+                logger.log_graph(nodes, edges)
+            for kf in slam.kmap:
+                logger.log_keyframe(kf.index, kf.frame.rgb, kf.frame.camera,
+                                    slam.kmap.pose(kf.index), slam.kmap.depth(kf.index),
+                                    slam.kmap.labels(kf.index), kf.semantic_entropy, kf.depth_std)
+            write_outputs(out, slam, frames_by_index)
+
+    slam = SemanticSlam(model, config, on_frame=on_frame, stage_callback=on_stage)
+    progress = None
+    if not args.quiet:
+        from tqdm import tqdm
+        progress = tqdm(total=len(indices), unit="frame", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    size = None
+    skipped = 0
+    try:
+        for i in indices:
+            try:
+                frame = source[i]
+            except DataError as exc:
+                warnings.warn(f"frame {i} skipped: {exc}")
+                skipped += 1
+                continue
+            if size is None:
+                size = frame.camera.shape
+            elif frame.camera.shape != size:
+                warnings.warn(f"frame {i} ({frame.source}) has another size than the first frame; "
+                              "resized to the model's input like every frame")
+            frame = frame.resized(model.config.width, model.config.height)
+            frames_by_index[i] = frame
+            report = slam.process(frame)
+            if progress is not None:
+                q = report.tracking
+                progress.set_postfix(kf=len(slam.kmap), inl=f"{q.inlier_ratio:.2f}" if q else "-",
+                                     ms=f"{1000 * report.seconds:.0f}")
+                progress.update(1)
+    finally:
+        if progress is not None:
+            progress.close()
+    seconds = time.perf_counter() - t0
+    update_uncertainty(slam.kmap, _final_graph(slam), slam.kmap.indices)
+    metrics = evaluate_run(slam.kmap, slam.trajectory, frames_by_index, seconds,
+                           len(frames_by_index))
+    write_outputs(out, slam, frames_by_index, metrics)
+    logger.close()
+    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out))
+    return metrics
+
+
+def _keyframes_of(graph):
+    import gtsam
+    return {gtsam.Symbol(k).index() for k in graph.keyVector()}
+
+
+def _final_graph(slam):
+    """The joint-stage graph over the last window (for the final uncertainty maps)."""
+    from .graph_builder import build_graph, overlapping_pairs
+    idx = slam.kmap.indices[-slam.config.window:]
+    pairs = overlapping_pairs(slam.kmap, idx, slam.config.mapping.graph.min_overlap)
+    return build_graph(slam.kmap, pairs, "joint", slam.config.mapping.graph, gauge=idx[0])
+
+
+def summary(m, frames, keyframes, skipped, out) -> str:
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+    lines = [f"frames {frames} ({skipped} unreadable), keyframes {keyframes}, "
+             f"{f(m['frames_per_second'], '.1f')} frames/s",
+             f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), {f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
+             f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "
+             f"{f(m['depth_abs_rel_optimised'], '.3f')}",
+             f"mIoU: zero code {f(m['miou_zero_code'], '.3f')}, fused {f(m['miou_fused'], '.3f')}",
+             f"outputs in {out}"]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        run(args)
+    except SceneCodeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Monocular dense semantic SLAM (paper section 5): tracking and mapping, alternating.
+
+The map is a collection of keyframes, each with a pose and two codes. For every frame:
+
+1. **Tracking** aligns the frame to the last keyframe photometrically (``tracking.Tracker``).
+   A failed frame is skipped with a warning and the next one is tracked against the keyframe
+   again; nothing of a failed frame enters the map.
+2. **Keyframing**: a frame becomes a keyframe when its motion from the last keyframe passes a
+   translation (relative to the keyframe's median depth) or rotation threshold, or when its
+   overlap with the keyframe drops below a threshold. Its codes start at zero.
+3. **Mapping** links the new keyframe to its overlapping neighbours inside a sliding window and
+   optimises the window with the staged schedule (``mapping.optimise_map``); keyframes outside
+   the window that are linked to it are held fixed, so the cost of an update stays bounded as
+   the map grows.
+
+Monocular initialisation needs no special case: the first keyframe's zero-code depth is a
+metric depth prior, so the second frame is tracked against it like any other, pure rotation
+included. In RGB-D mode a DepthMeasurementFactor ties each keyframe's code to its measured depth.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional
+
+import gtsam
+import numpy as np
+
+from .data.frame import Frame
+from .geometry import correspondences, relative_pose
+from .graph_builder import GraphConfig, overlapping_pairs
+from .keyframes import Keyframe, KeyframeMap
+from .mapping import MappingConfig, StageReport, optimise_map
+from .solver import SolverConfig
+from .tracking import Tracker, TrackingConfig, TrackingResult
+
+
+def _default_mapping() -> MappingConfig:
+    return MappingConfig(graph=GraphConfig(level=1),
+                         solver=SolverConfig(max_iterations=6, relative_tolerance=1e-3))
+
+
+@dataclass
+class SlamConfig:
+    pyramid_levels: int = 3
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=_default_mapping)
+    window: int = 4  # keyframes optimised together
+    keyframe_translation: float = 0.12  # x the keyframe's median depth
+    keyframe_rotation_deg: float = 12.0
+    keyframe_min_overlap: float = 0.6
+    rgbd: bool = False
+
+
+@dataclass
+class FrameReport:
+    index: int
+    pose: Optional[gtsam.Pose3]
+    is_keyframe: bool
+    tracking: Optional[TrackingResult]
+    seconds: float
+    mapping: List[StageReport] = field(default_factory=list)
+    mapping_seconds: float = 0.0
+    window_size: int = 0
+
+
+MapCallback = Callable[["SemanticSlam", FrameReport], None]
+
+
+class SemanticSlam:
+    """Feed frames (at the model's resolution) to ``process``; read ``kmap`` and ``trajectory``."""
+
+    def __init__(self, model, config: SlamConfig = SlamConfig(),
+                 on_frame: Optional[MapCallback] = None, stage_callback=None):
+        self.model = model
+        self.config = config
+        self.tracker = Tracker(config.tracking)
+        self.kmap = KeyframeMap()
+        self.trajectory: List[tuple] = []  # (frame index, timestamp, pose) of tracked frames
+        self.keyframe_frames: dict = {}  # keyframe index -> frame index
+        self.on_frame = on_frame
+        self.stage_callback = stage_callback
+        self._last_pose: Optional[gtsam.Pose3] = None
+        self._velocity = gtsam.Pose3()
+        if config.rgbd:
+            from factors import ResidualConfig
+            config.mapping.graph.depth_measurement = ResidualConfig.default("depth")
+
+    # -- the loop ------------------------------------------------------------------------
+    def process(self, frame: Frame) -> FrameReport:
+        t0 = time.perf_counter()
+        if len(self.kmap) == 0:
+            self._add_keyframe(frame, gtsam.Pose3())
+            report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0)
+        else:
+            kf = self._last_keyframe()
+            guess = self._last_pose.compose(self._velocity)
+            result = self.tracker.track(kf.levels, self.kmap.pose(kf.index),
+                                        self.kmap.depth_code(kf.index), frame, guess)
+            if not result.ok:
+                warnings.warn(f"tracking failed at frame {frame.index} ({frame.source}): "
+                              f"{result.reason}; frame skipped")
+                report = FrameReport(frame.index, None, False, result, 0.0)
+                report.seconds = time.perf_counter() - t0
+                self._notify(report)
+                return report
+            pose = result.pose
+            self._velocity = self._last_pose.between(pose)
+            report = FrameReport(frame.index, pose, False, result, 0.0)
+            if self._needs_keyframe(kf, pose):
+                report.is_keyframe = True
+                tm = time.perf_counter()
+                report.mapping, report.window_size = self._add_keyframe(frame, pose)
+                report.mapping_seconds = time.perf_counter() - tm
+                report.pose = self.kmap.pose(self._last_keyframe().index)
+        self._last_pose = report.pose
+        self.trajectory.append((frame.index, frame.timestamp, report.pose))
+        report.seconds = time.perf_counter() - t0
+        self._notify(report)
+        return report
+
+    def _notify(self, report):
+        if self.on_frame is not None:
+            self.on_frame(self, report)
+
+    def _last_keyframe(self) -> Keyframe:
+        return self.kmap[self.kmap.indices[-1]]
+
+    def _needs_keyframe(self, kf: Keyframe, pose: gtsam.Pose3) -> bool:
+        cfg = self.config
+        rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
+        depth = self.kmap.depth(kf.index, level=2)
+        median = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
+        if np.linalg.norm(rel.translation()) > cfg.keyframe_translation * median:
+            return True
+        if np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation()))) > cfg.keyframe_rotation_deg:
+            return True
+        cam = kf.level(2).camera
+        _, _, valid = correspondences(cam, depth, relative_pose(self.kmap.pose(kf.index), pose), cam)
+        return float(valid.mean()) < cfg.keyframe_min_overlap
+
+    def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
+        from networks import precompute
+        levels = precompute(self.model, [frame], levels=self.config.pyramid_levels)[0]
+        kf = self.kmap.add(frame, levels, pose)
+        self.keyframe_frames[kf.index] = frame.index
+        return self._map(kf.index)
+
+    def _map(self, new: int):
+        """Optimise the sliding window around the new keyframe."""
+        cfg = self.config
+        indices = self.kmap.indices
+        window = indices[-cfg.window:]
+        candidates = indices[-(cfg.window + 2):]  # the window plus two fixed neighbours
+        pairs = overlapping_pairs(self.kmap, candidates, cfg.mapping.graph.min_overlap)
+        pairs = [(a, b) for a, b in pairs if a in window or b in window]
+        if not pairs:
+            if len(indices) > 1:
+                warnings.warn(f"keyframe {new} overlaps no keyframe of the window; not linked")
+            return [], len(window)
+        linked = {k for p in pairs for k in p}
+        fixed = sorted(linked - set(window))
+        gauge = None if fixed else min(linked)
+        reports = optimise_map(self.kmap, pairs, cfg.mapping, fixed=fixed, gauge=gauge,
+                               callback=self.stage_callback)
+        return reports, len(window)

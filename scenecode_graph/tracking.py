@@ -1,0 +1,105 @@
+"""Tracking front-end (paper section 5): frame-to-last-keyframe SE(3) photometric alignment.
+
+The keyframe's depth is its current code depth; the frame's pose is estimated alone (the
+keyframe's pose and code stay fixed), coarse to fine over the pyramid levels of the keyframe's
+precomputed outputs, by Levenberg-Marquardt on the photometric factor's own normal equations
+(``PhotometricFactor.residual.normal_equations``: the same residual, robust weights and
+Jacobians as the mapping graph, without building a GTSAM graph per frame).
+
+A frame is rejected (``TrackingResult.ok`` False, with the reason) when too few pixels land in
+the frame or too few of those are inliers of the Huber threshold: the caller skips it and
+tracks the next frame against the keyframe again, so a bad frame never enters the map.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import gtsam
+import numpy as np
+
+from factors import ImageView, PhotometricFactor, ResidualConfig
+
+from .data.frame import Frame
+from .geometry import image_pyramid
+from .keys import D, X
+from .linear_decoding import LinearDecoding
+
+POSE_B = slice(6, 12)  # the frame's pose block in the factor's (X(a), X(b), D(a)) variables
+
+
+@dataclass
+class TrackingConfig:
+    levels: Tuple[int, ...] = (2, 1)  # coarse to fine
+    iterations: int = 8  # per level
+    photometric: ResidualConfig = field(
+        default_factory=lambda: ResidualConfig.default("photometric"))
+    min_valid_fraction: float = 0.25  # of keyframe pixels landing in the frame
+    min_inlier_ratio: float = 0.5  # of those, inside the Huber threshold
+    step_tolerance: float = 1e-5
+
+
+@dataclass
+class TrackingResult:
+    pose: gtsam.Pose3  # T_world_frame
+    ok: bool
+    valid_fraction: float
+    inlier_ratio: float
+    cost: float
+    iterations: int
+    reason: str = ""
+
+
+class Tracker:
+    def __init__(self, config: TrackingConfig = TrackingConfig()):
+        self.config = config
+
+    def track(self, keyframe: Sequence[LinearDecoding], keyframe_pose: gtsam.Pose3,
+              depth_code: np.ndarray, frame: Frame, initial_pose: gtsam.Pose3) -> TrackingResult:
+        """Align ``frame`` (at the keyframe's level-0 resolution) to the keyframe."""
+        cfg = self.config
+        levels = max(cfg.levels) + 1
+        grey = image_pyramid(frame.gray, levels)
+        pose = initial_pose
+        total_it = 0
+        stats = None
+        for lv in cfg.levels:
+            kf = keyframe[lv]
+            view = ImageView(kf.camera, grey[lv])
+            residual = PhotometricFactor(kf, view, X(0), X(1), D(0), config=cfg.photometric).residual
+            pose, it, stats = self._align(residual, keyframe_pose, depth_code, pose)
+            total_it += it
+        valid_fraction = stats.num_valid / max(stats.num_points, 1)
+        reason = ""
+        if valid_fraction < cfg.min_valid_fraction:
+            reason = f"only {100 * valid_fraction:.0f}% of the keyframe lands in the frame"
+        elif stats.inlier_ratio < cfg.min_inlier_ratio:
+            reason = f"only {100 * stats.inlier_ratio:.0f}% photometric inliers"
+        elif not np.all(np.isfinite(pose.matrix())):
+            reason = "pose is not finite"
+        return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, stats.cost,
+                              total_it, reason)
+
+    def _align(self, residual, keyframe_pose, code, pose):
+        lam = 1e-4
+        H, g, cost = residual.normal_equations(keyframe_pose, pose, code)
+        it = 0
+        for it in range(1, self.config.iterations + 1):
+            Hb, gb = H[POSE_B, POSE_B], g[POSE_B]
+            if not np.any(Hb):
+                break
+            step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
+            candidate = pose.retract(step)
+            H2, g2, cost2 = residual.normal_equations(keyframe_pose, candidate, code)
+            if cost2 < cost:
+                pose, H, g, cost = candidate, H2, g2, cost2
+                lam = max(lam / 10, 1e-7)
+                if np.linalg.norm(step) < self.config.step_tolerance:
+                    break
+            else:
+                lam *= 10
+                if lam > 1e4:
+                    break
+        stats = residual.linearization(residual.check_variables([keyframe_pose, pose, code]),
+                                       jacobians=False).stats
+        return pose, it, stats

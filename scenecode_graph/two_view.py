@@ -1,0 +1,103 @@
+"""Two-view dense semantic structure from motion (paper sections 4-5, Figures 1 and 8).
+
+From two images alone: precompute both keyframes' linear decoders, start from zero codes and
+the identity (or a given) relative motion, and run the staged schedule (geometry and pose, then
+semantics, then jointly). Keyframe 0 holds the gauge (its pose stays the identity, or the pose
+given for it), so the result is the pose of view B relative to view A plus both views' codes.
+
+    python -m scenecode_graph.two_view IMAGE_A IMAGE_B [--hfov 60] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import gtsam
+import numpy as np
+
+from .data.frame import Frame
+from .keyframes import KeyframeMap
+from .mapping import MappingConfig, StageReport, optimise_map
+
+
+@dataclass
+class TwoViewResult:
+    kmap: KeyframeMap
+    reports: List[StageReport]
+
+    @property
+    def T_ba(self) -> gtsam.Pose3:
+        """Estimated motion mapping points of camera A into camera B."""
+        return self.kmap.pose(1).between(self.kmap.pose(0))
+
+
+def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
+                 config: MappingConfig = MappingConfig(),
+                 initial_T_ba: Optional[gtsam.Pose3] = None,
+                 pose_a: Optional[gtsam.Pose3] = None) -> TwoViewResult:
+    """Estimate T_BA, both depth codes and both semantic codes from two frames."""
+    from networks import precompute
+    levels = max(3, config.graph.level + 1)
+    decodings = precompute(model, [frame_a, frame_b], levels=levels)
+    pose_a = gtsam.Pose3() if pose_a is None else pose_a
+    T_ba = gtsam.Pose3() if initial_T_ba is None else initial_T_ba
+    kmap = KeyframeMap()
+    kmap.add(frame_a, decodings[0], pose_a, index=0)
+    kmap.add(frame_b, decodings[1], pose_a.compose(T_ba.inverse()), index=1)
+    reports = optimise_map(kmap, [(0, 1), (1, 0)], config, gauge=0)
+    return TwoViewResult(kmap, reports)
+
+
+def main(argv=None) -> int:
+    from networks import load_model
+    from .data.image_io import read_rgb
+    from .geometry import PinholeCamera
+    from .outputs import write_depth_png, write_label_pngs, atomic_write_json
+
+    p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("image_a")
+    p.add_argument("image_b")
+    p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, degrees")
+    p.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                   help="intrinsics of the input images (instead of --hfov)")
+    p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
+    p.add_argument("--out", default="outputs/two_view")
+    args = p.parse_args(argv)
+    model = load_model(args.model)
+    frames = []
+    for path in (args.image_a, args.image_b):
+        rgb = read_rgb(path)
+        h, w = rgb.shape[:2]
+        cam = (PinholeCamera(*args.intrinsics, w, h) if args.intrinsics
+               else PinholeCamera.from_fov(w, h, args.hfov))
+        frames.append(Frame(rgb, cam, source=str(path)).validate()
+                      .resized(model.config.width, model.config.height))
+    config = MappingConfig()
+    config.solver.method = args.solver
+    result = two_view_sfm(model, frames[0], frames[1], config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    T = result.T_ba
+    summary = {"T_ba_rotation_deg": float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
+               "T_ba_translation_m": T.translation().tolist(),
+               "T_ba_matrix": T.matrix().tolist(),
+               "stages": {r.stage: r.errors for r in result.reports}}
+    for i, name in enumerate("ab"):
+        write_depth_png(out / f"depth_{name}.png", result.kmap.depth(i))
+        write_label_pngs(out / f"labels_{name}.png", result.kmap.labels(i))
+    atomic_write_json(out / "two_view.json", summary)
+    print(f"T_BA: rotation {summary['T_ba_rotation_deg']:.2f} deg, translation "
+          f"{np.round(T.translation(), 3).tolist()} m; outputs in {out}")
+    for r in result.reports:
+        print(f"  stage {r.stage:9s} error {r.errors[0]:.4g} -> {r.errors[-1]:.4g} "
+              f"({len(r.errors) - 1} iterations)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""Per-pixel uncertainty from the codes' marginal covariances (issue: keyframe uncertainty maps).
+
+With the depth code's marginal covariance Sigma_d (gtsam.Marginals of the mapping graph), the
+proximity p = P0 + Jp c_d has per-pixel variance  diag(Jp Sigma_d Jp^T), and depth d(p) has, to
+first order, std |dd/dp| sqrt(var p) = (a / p^2) sqrt(var p). The semantic code's covariance is
+not turned into a map: the per-pixel entropy of the softmax probabilities is the map users read.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Dict, Iterable
+
+import gtsam
+import numpy as np
+
+from .keyframes import KeyframeMap
+from .linear_decoding import MIN_PROXIMITY, depth_derivative
+from .metrics import entropy_from_logits
+
+
+def depth_std_map(prox_jacobian: np.ndarray, prox: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """HxW depth standard deviation (m) from a depth code covariance (Cd x Cd)."""
+    var = np.einsum("hwi,ij,hwj->hw", prox_jacobian, covariance, prox_jacobian)
+    p = np.clip(prox, MIN_PROXIMITY, None)
+    return np.abs(depth_derivative(p)) * np.sqrt(np.clip(var, 0, None))
+
+
+def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
+                       indices: Iterable[int], level: int = 0) -> Dict[int, bool]:
+    """Compute depth-std and entropy maps of keyframes ``indices`` from ``graph``'s marginals.
+
+    Returns, per keyframe, whether its covariance was available (an indeterminate system
+    leaves the keyframe's previous maps in place, with a warning, instead of failing).
+    """
+    ok = {}
+    values = gtsam.Values()
+    used = set(graph.keyVector())
+    for key in kmap.values.keys():
+        if key in used:
+            values.insert(key, kmap.values.atPose3(key) if chr(gtsam.Symbol(key).chr()) == "x"
+                          else kmap.values.atVector(key))
+    try:
+        marginals = gtsam.Marginals(graph, values)
+    except RuntimeError as exc:
+        warnings.warn(f"marginals unavailable ({str(exc).strip().splitlines()[0]}); "
+                      "uncertainty maps not updated")
+        return {i: False for i in indices}
+    for i in indices:
+        kf = kmap[i]
+        kf.semantic_entropy = entropy_from_logits(kmap.logits(i, level))
+        if not values.exists(kf.depth_key):
+            ok[i] = False
+            continue
+        cov = marginals.marginalCovariance(kf.depth_key)
+        dec = kf.level(level)
+        kf.depth_std = depth_std_map(dec.prox_jacobian, dec.proximity(kmap.depth_code(i)), cov)
+        ok[i] = True
+    return ok
