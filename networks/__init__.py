@@ -11,6 +11,7 @@ from scenecode_graph.errors import ModelError
 
 from .config import NetworkConfig, TrainConfig
 from .cvae import SceneCodeNet
+from .metrics import evaluate
 from .precompute import precompute
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "scenecode_graph" / "models" / "default.pt"
@@ -33,5 +34,5 @@ def load_model(path=None) -> SceneCodeNet:
     return model
 
 
-__all__ = ["NetworkConfig", "TrainConfig", "SceneCodeNet", "load_model", "precompute",
+__all__ = ["NetworkConfig", "TrainConfig", "SceneCodeNet", "load_model", "precompute", "evaluate",
            "DEFAULT_MODEL"]

@@ -67,10 +67,11 @@ def precompute(model, images: Union[torch.Tensor, Sequence[Frame]], levels: int 
     try:
         for i in range(0, rgb.shape[0], batch_size):
             chunk = rgb[i:i + batch_size]
-            p0, jp, s0, js, b = (t.double().cpu().numpy()
-                                 for t in model.linearise(chunk.to(device)))
-            s0 = s0.transpose(0, 2, 3, 1)  # BxHxWxC
-            js = js.transpose(0, 2, 3, 1, 4)  # BxHxWxCxK
+            p0, jp, s0, js, b = model.linearise(chunk.to(device))
+            # to the factors' layout (channels last) while still float32, then float64 once
+            s0, js = s0.permute(0, 2, 3, 1), js.permute(0, 2, 3, 1, 4)  # BxHxWxC(xK)
+            p0, jp, s0, js, b = (t.contiguous().cpu().double().numpy()
+                                 for t in (p0, jp, s0, js, b))
             inten = (chunk.double().permute(0, 2, 3, 1) @ grey).numpy()
             for j in range(chunk.shape[0]):
                 top = LinearDecoding(cams[i + j], inten[j], p0[j], jp[j], s0[j], js[j], b[j], 0)
