@@ -387,8 +387,6 @@ class DenseResidual:
         """(H, g, E) at ``variables`` (key order): for a caller's own Gauss-Newton,
         solve H dx = -g and retract each variable by its slice of dx."""
         lin = self.linearization(self.check_variables(variables), jacobians=True)
-        if lin.H is None:
-            lin = self._reduce(self.check_variables(variables), True, full=False)
         return lin.H, lin.g, lin.cost
 
     def linearize_arrays(self, *variables) -> Tuple[np.ndarray, List[np.ndarray], float]:

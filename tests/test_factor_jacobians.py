@@ -106,3 +106,19 @@ def test_code_prior_matches_gtsam_prior():
     A2, b2 = ref.linearize(values).jacobian()
     np.testing.assert_allclose(A1.T @ A1, A2.T @ A2, rtol=1e-12)
     np.testing.assert_allclose(A1.T @ b1, A2.T @ b2, rtol=1e-12)
+
+
+def test_depth_measurement_turns_lm_into_rgbd():
+    """The worked example end to end: measured depth from a known code, LM recovers the code."""
+    kf_a, _, _, _ = two_views(3)
+    rng = np.random.default_rng(51)
+    truth = rng.normal(size=8)
+    f = DepthMeasurementFactor(kf_a, D(0), kf_a.depth(truth))
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(f)
+    graph.add(CodePriorFactor(D(0), 8, 100.0))  # weak: only fixes what the data cannot
+    values = gtsam.Values()
+    values.insert(D(0), np.zeros(8))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    np.testing.assert_allclose(result.atVector(D(0)), truth, atol=1e-3)
+    assert f.evaluate(result).cost < 1e-6 and f.kind == "depth"
