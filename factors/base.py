@@ -115,7 +115,10 @@ class Rows(NamedTuple):
     """What ``DenseResidual.rows`` returns for k points with m residual rows each."""
 
     r: np.ndarray  # k x m raw (unwhitened) residuals, finite everywhere
-    blocks: Optional[List[np.ndarray]]  # per key: k x m x dof (or k x dof when m == 1)
+    # per key: k x m x dof (or k x dof when m == 1), or a factored block (coeff, matrix)
+    # meaning coeff[..., None] * matrix, coeff k or k x m, matrix k x dof or k x m x dof
+    # (e.g. (dr/dd, Jp[u]) for a depth code: saves forming the product)
+    blocks: Optional[List]
     weight: np.ndarray  # k static weights >= 0 (0 = invalid point, dropped)
 
 
@@ -275,11 +278,17 @@ class DenseResidual:
             if jacobians:
                 buf = self._buffer(k, m, n + 1)
                 col = 0
+                sc = scale[:, None, None]
                 for blk, dof in zip(rows.blocks, self.dofs):
-                    buf[:, :, col:col + dof] = blk.reshape(k, m, dof)
+                    # scaled straight into the buffer: one pass, no temporaries
+                    if isinstance(blk, tuple):  # (coeff, matrix): coeff[..., None] * matrix
+                        coeff, mat = blk
+                        np.multiply(coeff.reshape(k, -1, 1) * sc, mat.reshape(k, -1, dof),
+                                    out=buf[:, :, col:col + dof])
+                    else:
+                        np.multiply(blk.reshape(k, m, dof), sc, out=buf[:, :, col:col + dof])
                     col += dof
-                buf[:, :, n] = r
-                buf *= scale[:, None, None]
+                np.multiply(r, scale[:, None], out=buf[:, :, n])
                 buf = buf.reshape(k * m, n + 1)
                 M += buf.T @ buf
                 if full:

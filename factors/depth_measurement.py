@@ -27,13 +27,14 @@ class DepthMeasurementResidual(DenseResidual):
         self.measured = measured.reshape(-1)[index]
 
     def prepare(self, variables, jacobians):
-        depth, ok, jd = self.decoder.at(variables[0], jacobians)
-        return depth, jd, ok & (self.measured > 0)
+        depth, ok, ddp = self.decoder.at(variables[0], jacobians)
+        return depth, ddp, ok & (self.measured > 0)
 
     def rows(self, state, sl, jacobians):
-        depth, jd, ok = state
+        depth, ddp, ok = state
         r = (depth[sl] - self.measured[sl])[:, None]
-        return Rows(r, [jd[sl]] if jacobians else None, ok[sl].astype(float))
+        blocks = [(ddp[sl], self.decoder.jp[sl])] if jacobians else None  # dd/dp * Jp
+        return Rows(r, blocks, ok[sl].astype(float))
 
 
 class DepthMeasurementFactor(DenseFactor):

@@ -34,15 +34,15 @@ class GeometricResidual(DenseResidual):
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_a, code_b = variables
-        depth, ok, jd = self.decoder.at(code_a, jacobians)
+        depth, ok, ddp_a = self.decoder.at(code_a, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
         weight = (ok & w.valid) * self.decoder.slant_weight(code_a, self.config.slant_max_deg)
         prox_b = self.p0_b + self.jp_b @ code_b
-        return w, jd, weight, prox_b
+        return w, ddp_a, weight, prox_b
 
     def rows(self, state, sl, jacobians):
-        w, jd, weight, prox_b = state
+        w, ddp_a, weight, prox_b = state
         uv, z = w.uv[sl], w.z[sl]
         p, pu, pv = bilinear(prox_b, uv)
         ok = (p > MIN_PROXIMITY) & (p < 1.0)
@@ -58,8 +58,8 @@ class GeometricResidual(DenseResidual):
         dr_dp = w.point_gradient(ddp * pu, ddp * pv, sl)
         dr_dp[:, 2] -= 1.0  # - z_B
         j_a, j_b, dr_dd = w.chain(dr_dp, sl)
-        j_cb = ddp[:, None] * gather_bilinear(self.jp_b, uv)
-        return Rows(r, [j_a, j_b, dr_dd[:, None] * jd[sl], j_cb], weight)
+        j_da = (dr_dd * ddp_a[sl], self.decoder.jp[sl])
+        return Rows(r, [j_a, j_b, j_da, (ddp, gather_bilinear(self.jp_b, uv))], weight)
 
 
 class GeometricFactor(DenseFactor):

@@ -53,7 +53,7 @@ class PhotometricResidual(DenseResidual):
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code = variables
-        depth, ok, jd = self.decoder.at(code, jacobians)
+        depth, ok, ddp = self.decoder.at(code, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
         weight = (ok & w.valid) * self.decoder.slant_weight(code, self.config.slant_max_deg)
@@ -61,16 +61,16 @@ class PhotometricResidual(DenseResidual):
             db, _, _ = bilinear(self.depth_b, w.uv)
             weight = weight * occlusion_weight(w.z, db, self.config.occlusion_threshold,
                                                self.config.occlusion_weight)
-        return w, jd, weight
+        return w, ddp, weight
 
     def rows(self, state, sl, jacobians):
-        w, jd, weight = state
+        w, ddp, weight = state
         val, gu, gv = bilinear(self.i_b, w.uv[sl])
         r = (self.i_a[sl] - val)[:, None]
         if not jacobians:
             return Rows(r, None, weight[sl])
         j_a, j_b, dr_dd = w.chain(-w.point_gradient(gu, gv, sl), sl)
-        return Rows(r, [j_a, j_b, dr_dd[:, None] * jd[sl]], weight[sl])
+        return Rows(r, [j_a, j_b, (dr_dd * ddp[sl], self.decoder.jp[sl])], weight[sl])
 
 
 class PhotometricFactor(DenseFactor):

@@ -66,13 +66,13 @@ class SemanticResidual(_SemanticBase):
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_d, code_a, code_b = variables
-        depth, ok, jd = self.decoder.at(code_d, jacobians)
+        depth, ok, ddp = self.decoder.at(code_d, jacobians)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
         weight = (ok & w.valid) * self.decoder.slant_weight(code_d, self.config.slant_max_deg)
         logits_a = self._logits_a(code_a)
         logits_b = self.l0_b + self.js_b @ code_b
-        return w, jd, weight, logits_a, logits_b
+        return w, ddp, weight, logits_a, logits_b
 
     def _logits_a(self, code_a):
         out = self.l0_a.copy()
@@ -83,7 +83,7 @@ class SemanticResidual(_SemanticBase):
         return out
 
     def rows(self, state, sl, jacobians):
-        w, jd, weight, logits_a, logits_b = state
+        w, ddp, weight, logits_a, logits_b = state
         uv = w.uv[sl]
         p_a = softmax(logits_a[sl])
         lb, gu, gv = bilinear(logits_b, uv)
@@ -95,7 +95,7 @@ class SemanticResidual(_SemanticBase):
         j_sb = -softmax_jvp(p_b, gather_bilinear(self.js_b, uv))
         duv = -softmax_jvp(p_b, np.stack([gu, gv], -1))  # k x C x 2
         j_a, j_b, dr_dd = w.chain(w.point_gradient(duv[..., 0], duv[..., 1], sl), sl)
-        j_d = dr_dd[:, :, None] * jd[sl][:, None, :]
+        j_d = (dr_dd * ddp[sl, None], self.decoder.jp[sl][:, None, :])
         return Rows(r, [j_a, j_b, j_d, j_sa, j_sb], weight[sl])
 
 

@@ -169,15 +169,17 @@ class DepthDecoder:
         self.rays, self.neighbour_rays = rays[index], rays[self.neighbours]
 
     def at(self, code: np.ndarray, jacobians: bool):
-        """(depth N, valid N, dd/dc N x Cd or None); depth is 1 where invalid."""
+        """(depth N, valid N, dd/dp N or None); depth is 1 and dd/dp 0 where invalid.
+
+        The code Jacobian is dd/dp[:, None] * self.jp: factors hand it to the base factored,
+        as (dr/dd * dd/dp, self.jp[sl]), so the N x Cd product is formed once, in the buffer.
+        """
         p = self.p0 + self.jp @ code
         valid = (p > MIN_PROXIMITY) & (p < 1.0)
         ps = np.where(valid, p, 0.5)
         depth = np.where(valid, proximity_to_depth(ps), 1.0)
-        jd = None
-        if jacobians:
-            jd = (np.where(valid, depth_derivative(ps), 0.0))[:, None] * self.jp
-        return depth, valid, jd
+        ddp = np.where(valid, depth_derivative(ps), 0.0) if jacobians else None
+        return depth, valid, ddp
 
     def image(self, code: np.ndarray) -> np.ndarray:
         """H x W depth, clipped to valid proximities."""
