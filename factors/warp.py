@@ -160,13 +160,17 @@ class DepthDecoder:
         self.index = index
         self.p0 = prox0.reshape(-1)[index]
         self.jp = prox_jacobian.reshape(-1, prox_jacobian.shape[-1])[index]
-        # the 4 neighbours (u-1, u+1, v-1, v+1; clamped at the border) for surface normals
+        # the 4 neighbours (u-1, u+1, v-1, v+1; clamped at the border) for surface normals,
+        # and their pixel offsets (1, or 0 where clamped)
         h, w = camera.shape
         v, u = np.divmod(index, w)
-        self.neighbours = np.stack([v * w + np.maximum(u - 1, 0), v * w + np.minimum(u + 1, w - 1),
-                                    np.maximum(v - 1, 0) * w + u, np.minimum(v + 1, h - 1) * w + u])
-        rays = camera.rays().reshape(-1, 3)
-        self.rays, self.neighbour_rays = rays[index], rays[self.neighbours]
+        um, up = np.maximum(u - 1, 0), np.minimum(u + 1, w - 1)
+        vm, vp = np.maximum(v - 1, 0), np.minimum(v + 1, h - 1)
+        self.neighbours = np.stack([v * w + um, v * w + up, vm * w + u, vp * w + u])
+        self.offsets = np.stack([u - um, up - u, v - vm, vp - v]).astype(np.float64)
+        rays = camera.rays().reshape(-1, 3)[index]
+        self.ray_x, self.ray_y = rays[:, 0], rays[:, 1]
+        self.ray_norm = np.linalg.norm(rays, axis=1)
 
     def at(self, code: np.ndarray, jacobians: bool):
         """(depth N, valid N, dd/dp N or None); depth is 1 and dd/dp 0 where invalid.
@@ -196,12 +200,16 @@ class DepthDecoder:
         """
         if max_angle_deg is None:
             return np.ones(len(self.index))
-        depth = self.image(code).reshape(-1)
-        pts = self.neighbour_rays * depth[self.neighbours][..., None]  # 4 x N x 3
-        normal = cross(pts[1] - pts[0], pts[3] - pts[2])
-        nn = np.linalg.norm(normal, axis=1) * np.linalg.norm(self.rays, axis=1)
-        cos = np.abs((normal * self.rays).sum(1)) / np.where(nn > 0, nn, 1.0)
-        cos = np.where(nn > 0, cos, 1.0)
+        d = self.image(code).reshape(-1)[self.neighbours]  # 4 x N
+        o = self.offsets
+        # X = d ray, rays of horizontal neighbours differ by (offset / fx) e_x (vertical: e_y), so
+        # dX/du ~ a ray + b e_x and dX/dv ~ c ray + e e_y; their cross product in closed form:
+        a, b = d[1] - d[0], (o[1] * d[1] + o[0] * d[0]) / self.camera.fx
+        c, e = d[3] - d[2], (o[3] * d[3] + o[2] * d[2]) / self.camera.fy
+        ae, bc, be = a * e, b * c, b * e
+        n_norm = np.sqrt(ae * ae + bc * bc + (ae * self.ray_x + bc * self.ray_y + be) ** 2)
+        nn = n_norm * self.ray_norm
+        cos = np.where(nn > 0, np.abs(be) / np.where(nn > 0, nn, 1.0), 1.0)  # n . ray = b e
         return np.minimum(cos / np.cos(np.deg2rad(max_angle_deg)), 1.0)
 
 

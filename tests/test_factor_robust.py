@@ -121,3 +121,18 @@ def test_slant_and_occlusion_down_weight():
     w_flat, w_sl = flat.residual.point_weights(same), slanted.residual.point_weights(same)
     assert np.all(w_flat[w_flat > 0] == 1.0)
     assert w_sl[w_sl > 0].min() < 0.7 and np.all(w_sl <= w_flat)
+
+
+def test_slant_weight_closed_form_matches_the_cross_product_of_neighbour_points():
+    from factors.warp import DepthDecoder, cross, strided_pixels
+    kf, _, _, _ = two_views(14)
+    index, rays = strided_pixels(kf.camera, 1)
+    dec = DepthDecoder(kf.camera, kf.prox0, kf.prox_jacobian, index)
+    code = np.random.default_rng(0).normal(size=8)
+    got = dec.slant_weight(code, 30.0)
+    depth = dec.image(code).reshape(-1)
+    pts = kf.camera.rays().reshape(-1, 3)[dec.neighbours] * depth[dec.neighbours][..., None]
+    n = cross(pts[1] - pts[0], pts[3] - pts[2])
+    cos = np.abs((n * rays).sum(1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(rays, axis=1))
+    np.testing.assert_allclose(got, np.minimum(cos / np.cos(np.deg2rad(30.0)), 1.0), atol=1e-12)
+    assert 0.1 < (got < 1).mean() < 0.99
