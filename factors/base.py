@@ -28,7 +28,8 @@ under-report the cost. The remainder row carries the difference, with a zero Jac
 
 so 0.5|e|^2 = E exactly, GTSAM forms the same system (H, g) in both forms, and the linear model
 GTSAM builds agrees with E in value and gradient at the linearisation point. R comes from a
-Cholesky factor of H, or where H is (near) singular from its eigen-decomposition: directions with eigenvalue <= rank_tol * max eigenvalue are dropped
+Cholesky factor of H, or where H is (near) singular from its eigen-decomposition:
+directions with eigenvalue <= rank_tol * max eigenvalue are dropped
 (zero rows), so no overlap or a textureless view gives a zero factor, not an exception.
 
 Error-only calls (LM's trial points) skip the Jacobians: the compressed vector is then
@@ -48,6 +49,7 @@ from scenecode_graph.geometry import PinholeCamera
 from scenecode_graph.keys import describe
 
 from .robust import huber
+from .warp import DepthDecoder
 
 POSE = "pose"  # variable kind of a gtsam.Pose3 key; an int kind is a vector of that size
 
@@ -80,7 +82,8 @@ class ResidualConfig:
 
     def __post_init__(self):
         if not (np.isfinite(self.sigma) and self.sigma > 0):
-            raise FactorError(f"ResidualConfig: sigma must be positive and finite, got {self.sigma}")
+            raise FactorError(f"ResidualConfig: sigma must be positive and finite, "
+                              f"got {self.sigma}")
         if self.huber is not None and not (np.isfinite(self.huber) and self.huber > 0):
             raise FactorError(f"ResidualConfig: huber must be positive or None, got {self.huber}")
         if int(self.stride) != self.stride or self.stride < 1:
@@ -215,6 +218,10 @@ class DenseResidual:
         p0 = self.check_array(f"{label} prox0", getattr(kf, "prox0", None), cam.shape)
         jp = self.check_array(f"{label} prox_jacobian", jp, cam.shape + (cd,))
         return p0, jp
+
+    def depth_decoder(self, kf, label: str, index: np.ndarray) -> DepthDecoder:
+        """The checked depth decoder of a LinearDecoding at flat pixel ``index``."""
+        return DepthDecoder(kf.camera, *self.check_depth_decoding(kf, label), index)
 
     def check_semantic_decoding(self, kf, label: str) -> Tuple[np.ndarray, np.ndarray]:
         """(logits0 H x W x C, logits_jacobian H x W x C x Cs) of a LinearDecoding, checked."""

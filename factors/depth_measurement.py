@@ -10,7 +10,7 @@ from typing import Optional
 import numpy as np
 
 from .base import DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import DepthDecoder, strided_pixels
+from .warp import strided_pixels
 
 
 class DepthMeasurementResidual(DenseResidual):
@@ -22,7 +22,7 @@ class DepthMeasurementResidual(DenseResidual):
         cd = int(np.shape(kf_a.prox_jacobian)[-1])
         index, _ = strided_pixels(kf_a.camera, config.stride)
         super().__init__([key_depth_a], [cd], len(index), 1, config)
-        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe"), index)
+        self.decoder = self.depth_decoder(kf_a, "keyframe", index)
         measured = self.check_array("measured depth", measured_depth, kf_a.camera.shape)
         self.measured = measured.reshape(-1)[index]
 

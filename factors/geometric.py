@@ -1,4 +1,5 @@
-"""Geometric factor (paper eq. 7): r_z = D_B[w] - [T_BA pi^-1(u, D_A[u])]_Z on X(a), X(b), D(a), D(b).
+"""Geometric factor (paper eq. 7): r_z = D_B[w] - [T_BA pi^-1(u, D_A[u])]_Z
+on X(a), X(b), D(a), D(b).
 
 D_B[w] is depth(P_B[w]) with the proximity P_B = P0_B + Jp_B c_B interpolated bilinearly
 (the decoder is linear in proximity, so dP_B[w]/dc_B is the interpolated Jp_B).
@@ -13,7 +14,7 @@ from scenecode_graph.geometry import bilinear, relative_pose
 from scenecode_graph.linear_decoding import MIN_PROXIMITY, depth_derivative, proximity_to_depth
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import DepthDecoder, gather_bilinear, occlusion_weight, strided_pixels, warp
+from .warp import gather_bilinear, occlusion_weight, strided_pixels, warp
 
 
 class GeometricResidual(DenseResidual):
@@ -29,7 +30,7 @@ class GeometricResidual(DenseResidual):
                          [POSE, POSE, cd_a, cd_b], len(index), 1, config)
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
-        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.p0_b, self.jp_b = self.check_depth_decoding(kf_b, "keyframe B")
 
     def prepare(self, variables, jacobians):

@@ -9,7 +9,7 @@ import numpy as np
 from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import DepthDecoder, occlusion_weight, strided_pixels, warp
+from .warp import occlusion_weight, strided_pixels, warp
 
 
 @dataclass
@@ -41,7 +41,7 @@ class PhotometricResidual(DenseResidual):
         i_a = self.check_image(kf_a, "keyframe A")
         self.i_b = self.check_image(kf_b, "view B")
         self.check_cameras(kf_a.camera, kf_b.camera)
-        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.i_a = i_a.reshape(-1)[index]
         self.depth_b = None
         if depth_b is not None:

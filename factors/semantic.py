@@ -18,7 +18,7 @@ import numpy as np
 from scenecode_graph.geometry import bilinear, relative_pose
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import (DepthDecoder, bilinear_corners, gather_bilinear, gather_corners,
+from .warp import (bilinear_corners, gather_bilinear, gather_corners,
                    occlusion_weight, strided_pixels, warp)
 
 
@@ -62,7 +62,7 @@ class SemanticResidual(_SemanticBase):
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
         self._semantic_inputs(kf_a, kf_b, index)
-        self.decoder = DepthDecoder(kf_a.camera, *self.check_depth_decoding(kf_a, "keyframe A"), index)
+        self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_d, code_a, code_b = variables

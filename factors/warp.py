@@ -7,7 +7,8 @@ and with respect to the scalar depth D_A[u]; a factor chains the latter with
 dD/dc = dd/dp * Jp[u] itself, so the (N x Cd) code block is formed once, by one outer product.
 
 First order, with p_A = D_A[u] K^-1 [u; 1] and p_B = R_BA p_A + t_BA:
-    T_wA Exp(xi_A):  p_B -> T_BA Exp(xi_A) p_A   => dp_B/dxi_A = R_BA [-[p_A]x, I] = [-[q]x R_BA, R_BA]
+    T_wA Exp(xi_A):  p_B -> T_BA Exp(xi_A) p_A   => dp_B/dxi_A = R_BA [-[p_A]x, I]
+                                                                  = [-[q]x R_BA, R_BA]
                       with q = R_BA p_A (since R [p]x = [R p]x R)
     T_wB Exp(xi_B):  p_B -> Exp(-xi_B) p_B       => dp_B/dxi_B = [[p_B]x, -I]
     depth d:                                      dp_B/dd    = R_BA K^-1 [u; 1]

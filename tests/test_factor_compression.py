@@ -133,3 +133,13 @@ def test_stride_subsamples_pixels():
         cfg = ResidualConfig.default("semantic").with_(stride=stride)
         f = SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), config=cfg)
         assert f.residual.num_points == n and f.residual.rows_per_point == 4
+
+
+def test_pyramid_level_is_the_decoding_given():
+    kf_a, kf_b, T_a, T_b = two_views(9)
+    f0 = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0))
+    f1 = PhotometricFactor(kf_a.downsampled(), kf_b.downsampled(), X(0), X(1), D(0))
+    assert f1.residual.num_points * 4 == f0.residual.num_points
+    H0, g0, E0 = f0.normal_equations(T_a, T_b, np.zeros(8))
+    H1, g1, E1 = f1.normal_equations(T_a, T_b, np.zeros(8))
+    assert H1.shape == H0.shape and 0 < E1 < E0  # same variables, a quarter of the pixels
