@@ -95,6 +95,11 @@ def _run(graph, values, config, callback) -> SolveResult:
         params = gtsam.LevenbergMarquardtParams()
         params.setlambdaInitial(config.lambda_initial)
         params.setMaxIterations(config.max_iterations)
+        # damping proportional to diag(H): pose, depth-code and semantic-code directions have
+        # curvatures 1e2..1e7 apart, so lambda * I cannot shrink the stiff pose steps enough
+        # before lambda hits its bound, and LM would stall on the piecewise-smooth dense cost
+        params.setDiagonalDamping(True)
+        params.setlambdaUpperBound(1e10)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         step = lambda: (opt.iterate(), opt.values())[1]  # noqa: E731
     else:

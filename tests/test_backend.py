@@ -1,0 +1,160 @@
+"""Backend on known truth: oracle decoders reproduce the truth at known codes (scenecode_graph.oracle)."""
+import warnings
+
+import gtsam
+import numpy as np
+import pytest
+
+from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.graph_builder import GraphConfig, build_graph, overlapping_pairs
+from scenecode_graph.keyframes import KeyframeMap
+from scenecode_graph.keys import S, X
+from scenecode_graph.label_fusion import FusionConfig, FusionView, code_fusion, fuse_all
+from scenecode_graph.mapping import MappingConfig, optimise_map
+from scenecode_graph.metrics import SemanticAccumulator, depth_metrics
+from scenecode_graph.oracle import oracle_decoding
+from scenecode_graph.solver import SolverConfig, solve
+
+W, H = 64, 48
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(SyntheticSequence(seed=5, num_frames=4, width=W, height=H, baseline="small"))
+
+
+def two_view_map(frames, rng, cd=8, cs=4, true_scale=1.0, perturb=True):
+    kmap = KeyframeMap()
+    truths = []
+    for i, f in enumerate(frames[:2]):
+        c_d = true_scale * rng.normal(size=cd)
+        c_s = true_scale * rng.normal(size=cs)
+        kmap.add(f, oracle_decoding(f, rng, c_d, c_s), f.pose, index=i)
+        truths.append((c_d, c_s))
+    if perturb:  # start keyframe 1 away from the truth
+        kmap.values.update(X(1), frames[1].pose.retract(np.r_[0.01, -0.01, 0.01, 0.02, -0.02, 0.01]))
+    return kmap, truths
+
+
+def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
+    rng = np.random.default_rng(0)
+    kmap, truths = two_view_map(frames, rng)
+    f1 = frames[1]
+    zero = depth_metrics(kmap.depth(1, zero_code=True), f1.depth)["abs_rel"]
+    pairs = overlapping_pairs(kmap)
+    assert set(pairs) == {(0, 1), (1, 0)}
+    config = MappingConfig(graph=GraphConfig(level=1, depth_prior_sigma=10.0,
+                                             semantic_prior_sigma=10.0),
+                           solver=SolverConfig(max_iterations=20))
+    reports = optimise_map(kmap, pairs, config, gauge=0)
+    assert [r.stage for r in reports] == ["geometry", "semantics", "joint"]
+    for r in reports:
+        assert r.errors[-1] < r.errors[0], r.stage
+    # the start was 3 cm / 1 deg off; bilinear sampling of a 32x24 level across depth edges
+    # keeps the optimum a few mm from the rendered truth
+    err = kmap.pose(1).between(f1.pose)
+    assert np.linalg.norm(err.translation()) < 0.015
+    assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 0.5
+    assert list(reports[0].graph.kinds).count("photometric") == 2
+    optimised = depth_metrics(kmap.depth(1), f1.depth)["abs_rel"]
+    assert optimised < 0.5 * zero
+
+
+def test_isam2_and_lm_reach_the_same_optimum(frames):
+    rng = np.random.default_rng(1)
+    kmap, _ = two_view_map(frames, rng)
+    graph = build_graph(kmap, [(0, 1), (1, 0)], "geometry", GraphConfig(level=2), gauge=0)
+    lm = solve(graph, kmap.values, SolverConfig("lm", max_iterations=30, relative_tolerance=1e-9))
+    isam = solve(graph, kmap.values, SolverConfig("isam2", max_iterations=30,
+                                                  relative_tolerance=1e-9))
+    assert lm.errors[-1] < 0.05 * lm.errors[0]
+    # the dense cost is only piecewise smooth (bilinear cells, pixels entering the view), so
+    # the two optimisers stop a little apart: within 5% in cost and 3 mm / 0.2 deg in pose
+    assert isam.errors[-1] == pytest.approx(lm.errors[-1], rel=0.05)
+    d = lm.values.atPose3(X(1)).localCoordinates(isam.values.atPose3(X(1)))
+    assert np.abs(d[:3]).max() < np.deg2rad(0.2) and np.abs(d[3:]).max() < 3e-3
+
+
+def test_isam2_and_lm_agree_exactly_on_the_smooth_semantic_stage(frames):
+    rng = np.random.default_rng(4)
+    kmap, _ = two_view_map(frames, rng, perturb=False)
+    graph = build_graph(kmap, [(0, 1), (1, 0)], "semantics", GraphConfig(level=2))
+    lm = solve(graph, kmap.values, SolverConfig("lm", max_iterations=50, relative_tolerance=1e-12))
+    isam = solve(graph, kmap.values, SolverConfig("isam2", max_iterations=50,
+                                                  relative_tolerance=1e-12))
+    assert lm.errors[-1] < 0.5 * lm.errors[0]
+    assert isam.errors[-1] == pytest.approx(lm.errors[-1], rel=1e-4)
+    for i in (0, 1):
+        np.testing.assert_allclose(isam.values.atVector(S(i)), lm.values.atVector(S(i)), atol=1e-3)
+
+
+def _corrupted_pair(frames, rng, cs=6):
+    """View 0's zero code is wrong in a smooth region that view 1 predicts correctly."""
+    views = []
+    for i, f in enumerate(frames[:2]):
+        c_s = rng.normal(size=cs) if i == 0 else np.zeros(cs)
+        levels = oracle_decoding(f, rng, np.zeros(4), c_s, logit_scale=1.5)
+        views.append(FusionView(levels, f.depth.astype(float), f.pose))
+    return views
+
+
+def test_code_fusion_raises_miou_over_single_view(frames):
+    rng = np.random.default_rng(2)
+    views = _corrupted_pair(frames, rng)
+    fused = fuse_all(views, FusionConfig(level=1, prior_sigma=3.0))
+    gt = frames[0].labels
+    scores = {}
+    for m, prob in fused.items():
+        acc = SemanticAccumulator().update(gt, (prob.argmax(-1) + 1).astype(np.uint8))
+        scores[m] = acc.scores()["miou"]
+    assert scores["code"] > scores["single"] + 0.02, scores
+    # the element-wise baselines only see the other view where it is visible
+    assert scores["multiplication"] >= scores["single"] - 1e-9
+
+
+def test_pairs_without_overlap_are_not_linked(frames):
+    rng = np.random.default_rng(3)
+    kmap, _ = two_view_map(frames, rng, perturb=False)
+    turned = kmap.pose(1).compose(gtsam.Pose3(gtsam.Rot3.Ry(np.pi), np.zeros(3)))
+    kmap.values.update(X(1), turned)
+    assert overlapping_pairs(kmap) == []
+
+
+def test_indeterminate_system_falls_back_and_reports():
+    # a semantic code that no factor constrains: iSAM2 raises "Indeterminate linear system"
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    values.insert(S(0), np.zeros(3))
+    values.insert(S(1), np.ones(3))
+
+    def zero_information(this, v, Hs):
+        if Hs is not None:
+            Hs[0] = np.zeros((1, 3))
+        return np.zeros(1)
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], zero_information))
+    graph.add(gtsam.PriorFactorVector(S(1), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
+    result = solve(graph, values, SolverConfig("isam2", max_iterations=3))
+    assert result.faults and "indeterminate system near s0" in result.faults[0]
+    # the fallback anchors every variable weakly at its start: s1 moves half way to its prior
+    np.testing.assert_allclose(result.values.atVector(S(1)), 0.5, atol=1e-6)
+    np.testing.assert_allclose(result.values.atVector(S(0)), 0.0, atol=1e-9)
+    assert result.errors[-1] < result.errors[0]
+
+
+def test_divergence_returns_last_good_estimate():
+    # a factor whose error explodes away from the start: the solver must not return NaN/inf
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    values.insert(S(0), np.array([1.0]))
+
+    def explode(this, v, Hs):
+        x = v.atVector(S(0))[0]
+        if Hs is not None:
+            Hs[0] = np.array([[1.0]])  # wrong Jacobian: the step overshoots wildly
+        return np.array([np.exp(min(50 * abs(x - 1), 700)) - 1 + 0.5])
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], explode))
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig("isam2", max_iterations=5, isam2_dogleg=False))
+    assert any("diverged" in f for f in result.faults)
+    assert result.values.atVector(S(0))[0] == pytest.approx(1.0)
