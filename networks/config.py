@@ -38,7 +38,7 @@ class NetworkConfig:
     height: int = 96
     code_size: int = 32  # per task (depth and semantics); 0 = discriminative baseline
     num_classes: int = NUM_CLASSES
-    decoder_width: int = 64  # channels of the RefineNet features the linear decoders read
+    decoder_width: int = 32  # channels of the RefineNet features the linear decoders read
     recognition_width: int = 16  # channels of the first recognition conv (doubled per stage)
     proximity_a: float = PROXIMITY_A
     uncertainty_eps: float = 1e-3  # floor of the proximity uncertainty b
@@ -80,7 +80,7 @@ class NetworkConfig:
 class TrainConfig:
     """How a model is trained (section 3.1); saved with checkpoints so a resume can check it."""
 
-    epochs: int = 10
+    epochs: int = 20
     batch_size: int = 8
     lr: float = 1e-4
     weight_decay: float = 1e-4

@@ -35,7 +35,7 @@ def parse_args(argv=None):
     p.add_argument("--data", choices=("synthetic", "folder", "toy"), default="synthetic")
     p.add_argument("--path", help="dataset root for --data folder")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--num-frames", type=int, default=2000, help="synthetic/toy training frames")
+    p.add_argument("--num-frames", type=int, default=3000, help="synthetic/toy training frames")
     p.add_argument("--val-frames", type=int, default=100, help="synthetic/toy validation frames")
     p.add_argument("--sequence-length", type=int, default=20,
                    help="synthetic frames per generated sequence (more sequences = more rooms)")
