@@ -94,6 +94,12 @@ class Trainer:
         if "train" not in data:
             raise ModelError(f"{path}: has no training state (a model file, not a checkpoint)")
         tr = data["train"]
+        saved = TrainConfig.from_dict(tr["train_config"], f"{path} (train config)")
+        for name, value in saved.to_dict().items():
+            # only the epoch count may change: anything else would not continue the same run
+            if name != "epochs" and getattr(self.cfg, name) != value:
+                raise ModelError(f"{path}: checkpoint was trained with {name}={value!r}, "
+                                 f"this run asks for {name}={getattr(self.cfg, name)!r}")
         load_state(self.model, data, str(path))
         self.opt.load_state_dict(tr["optimizer"])
         self.epoch, self.step_in_epoch, self.step = tr["epoch"], tr["step_in_epoch"], tr["step"]

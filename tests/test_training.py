@@ -49,7 +49,7 @@ def test_short_training_run_loss_falls():
     assert history[-1]["val"]["encoded"]["proximity_l1"] < history[0]["val"]["encoded"]["proximity_l1"]
 
 
-def test_resume_after_kill_mid_epoch_is_exact(tmp_path):
+def test_resume_after_kill_mid_epoch_is_exact(tmp_path, capsys):
     full, killed = tmp_path / "full", tmp_path / "killed"
     r = run_cli(TINY + ["--out", str(full)])
     assert r.returncode == 0, r.stderr
@@ -59,6 +59,8 @@ def test_resume_after_kill_mid_epoch_is_exact(tmp_path):
     # 6 steps per epoch: killed right after the checkpoint at step 4, in the middle of epoch 1
     assert (state["epoch"], state["step_in_epoch"], state["step"]) == (0, 4, 4)
     assert not (killed / "model.pt").exists()
+    assert main(TINY + ["--out", str(killed), "--resume", "--lr", "1"]) == 2  # refused
+    assert "trained with lr=0.0001, this run asks for lr=1.0" in capsys.readouterr().err
     r = run_cli(TINY + ["--out", str(killed), "--resume"])
     assert r.returncode == 0, r.stderr
     assert "resumed from" in (killed / "train.log").read_text()
