@@ -6,7 +6,10 @@ from typing import Optional
 
 import numpy as np
 
+import gtsam
+
 from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
+from scenecode_graph.keys import D, X, describe
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
 from .warp import occlusion_weight, strided_pixels, warp
@@ -80,3 +83,38 @@ class PhotometricFactor(DenseFactor):
                  config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
         super().__init__(PhotometricResidual(kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a,
                                              config, depth_b))
+
+
+class TrackingResidual(PhotometricResidual):
+    """The photometric residual with the keyframe's pose and depth code held fixed: only the
+    frame's pose X(b) varies (6 dof). Tracking (frame to keyframe) solves this many times per
+    frame, so the keyframe's depth and slant weights (which depend only on the held code) are
+    computed once, and the reduction is 7 columns wide instead of 6 + 6 + Cd + 1.
+    """
+
+    def __init__(self, kf_a, kf_b, keyframe_pose: gtsam.Pose3, depth_code: np.ndarray,
+                 key_pose_b: int = X(1), config: Optional[ResidualConfig] = None):
+        super().__init__(kf_a, kf_b, X(0), key_pose_b, D(0), config)
+        held = self.check_variables([keyframe_pose, keyframe_pose, depth_code])
+        self.keyframe_pose, self.depth_code = held[0], held[2]
+        self.keys, self.var_kinds, self.dofs, self.num_dof = [int(key_pose_b)], [POSE], [6], 6
+        self.dim = 7 if self.config.compress else self.num_points + 1
+        self.name = f"{self.kind} tracking factor ({describe(key_pose_b)})"
+        self._depth = self.decoder.at(self.depth_code, True)
+        self._slant = self.decoder.slant_weight(self.depth_code, self.config.slant_max_deg)
+
+    def prepare(self, variables, jacobians):
+        (T_b,) = variables
+        depth, ok, ddp = self._depth
+        w = warp(self.camera, self.rays, depth, relative_pose(self.keyframe_pose, T_b),
+                 self.config.min_depth, jacobians)
+        return w, ddp, (ok & w.valid) * self._slant
+
+    def rows(self, state, sl, jacobians):
+        w, _, weight = state
+        val, gu, gv = bilinear(self.i_b, w.uv[sl])
+        r = (self.i_a[sl] - val)[:, None]
+        if not jacobians:
+            return Rows(r, None, weight[sl])
+        _, j_b, _ = w.chain(-w.point_gradient(gu, gv, sl), sl)
+        return Rows(r, [j_b], weight[sl])

@@ -43,7 +43,7 @@ def _default_mapping() -> MappingConfig:
 
 @dataclass
 class SlamConfig:
-    pyramid_levels: int = 3
+    pyramid_levels: int = 4
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=_default_mapping)
     window: int = 4  # keyframes optimised together

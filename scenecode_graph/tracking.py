@@ -3,8 +3,9 @@
 The keyframe's depth is its current code depth; the frame's pose is estimated alone (the
 keyframe's pose and code stay fixed), coarse to fine over the pyramid levels of the keyframe's
 precomputed outputs, by Levenberg-Marquardt on the photometric factor's own normal equations
-(``PhotometricFactor.residual.normal_equations``: the same residual, robust weights and
-Jacobians as the mapping graph, without building a GTSAM graph per frame).
+(``factors.TrackingResidual``: the mapping graph's photometric residual, robust weights and
+Jacobians, with the keyframe's pose and code held; its own normal equations, no GTSAM graph
+per frame).
 
 A frame is rejected (``TrackingResult.ok`` False, with the reason) when too few pixels land in
 the frame or too few of those are inliers of the Huber threshold: the caller skips it and
@@ -18,20 +19,17 @@ from typing import List, Optional, Sequence, Tuple
 import gtsam
 import numpy as np
 
-from factors import ImageView, PhotometricFactor, ResidualConfig
+from factors import ImageView, ResidualConfig, TrackingResidual
 
 from .data.frame import Frame
 from .geometry import image_pyramid
-from .keys import D, X
 from .linear_decoding import LinearDecoding
-
-POSE_B = slice(6, 12)  # the frame's pose block in the factor's (X(a), X(b), D(a)) variables
 
 
 @dataclass
 class TrackingConfig:
-    levels: Tuple[int, ...] = (2, 1)  # coarse to fine
-    iterations: int = 8  # per level
+    levels: Tuple[int, ...] = (3, 2, 1, 0)  # coarse to fine (level 3 catches ~10 deg turns)
+    iterations: int = 10  # per level
     photometric: ResidualConfig = field(
         default_factory=lambda: ResidualConfig.default("photometric"))
     min_valid_fraction: float = 0.25  # of keyframe pixels landing in the frame
@@ -66,8 +64,8 @@ class Tracker:
         for lv in cfg.levels:
             kf = keyframe[lv]
             view = ImageView(kf.camera, grey[lv])
-            residual = PhotometricFactor(kf, view, X(0), X(1), D(0), config=cfg.photometric).residual
-            pose, it, stats = self._align(residual, keyframe_pose, depth_code, pose)
+            residual = TrackingResidual(kf, view, keyframe_pose, depth_code, config=cfg.photometric)
+            pose, it, stats = self._align(residual, pose)
             total_it += it
         valid_fraction = stats.num_valid / max(stats.num_points, 1)
         reason = ""
@@ -80,17 +78,17 @@ class Tracker:
         return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, stats.cost,
                               total_it, reason)
 
-    def _align(self, residual, keyframe_pose, code, pose):
+    def _align(self, residual, pose):
         lam = 1e-4
-        H, g, cost = residual.normal_equations(keyframe_pose, pose, code)
+        H, g, cost = residual.normal_equations(pose)
         it = 0
         for it in range(1, self.config.iterations + 1):
-            Hb, gb = H[POSE_B, POSE_B], g[POSE_B]
+            Hb, gb = H, g
             if not np.any(Hb):
                 break
             step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
             candidate = pose.retract(step)
-            H2, g2, cost2 = residual.normal_equations(keyframe_pose, candidate, code)
+            H2, g2, cost2 = residual.normal_equations(candidate)
             if cost2 < cost:
                 pose, H, g, cost = candidate, H2, g2, cost2
                 lam = max(lam / 10, 1e-7)
@@ -100,6 +98,5 @@ class Tracker:
                 lam *= 10
                 if lam > 1e4:
                     break
-        stats = residual.linearization(residual.check_variables([keyframe_pose, pose, code]),
-                                       jacobians=False).stats
+        stats = residual.linearization(residual.check_variables([pose]), jacobians=False).stats
         return pose, it, stats

@@ -1,0 +1,58 @@
+"""Tracking on known truth: a keyframe with oracle decoders (true depth at its true code)."""
+import gtsam
+import numpy as np
+import pytest
+
+from factors import ImageView, PhotometricFactor, TrackingResidual
+from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.geometry import image_pyramid
+from scenecode_graph.keys import D, X
+from scenecode_graph.oracle import oracle_decoding
+from scenecode_graph.tracking import Tracker
+
+
+@pytest.fixture(scope="module")
+def scene():
+    frames = list(SyntheticSequence(seed=11, num_frames=4, width=128, height=96, baseline="small"))
+    rng = np.random.default_rng(0)
+    code = 0.5 * rng.normal(size=8)
+    return frames, oracle_decoding(frames[0], rng, code, levels=4), code
+
+
+def test_tracking_residual_equals_the_photometric_factors_pose_block(scene):
+    frames, levels, code = scene
+    kf = levels[1]
+    view = ImageView(kf.camera, image_pyramid(frames[1].gray, 2)[1])
+    T_a = frames[0].pose
+    T_b = frames[1].pose.retract(np.r_[0.01, 0.0, -0.01, 0.01, 0.02, 0.0])
+    full = PhotometricFactor(kf, view, X(0), X(1), D(0)).residual
+    H, g, E = full.normal_equations(T_a, T_b, code)
+    track = TrackingResidual(kf, view, T_a, code)
+    Ht, gt, Et = track.normal_equations(T_b)
+    np.testing.assert_allclose(Ht, H[6:12, 6:12], rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(gt, g[6:12], rtol=1e-10, atol=1e-8)
+    assert Et == pytest.approx(E, rel=1e-12)
+
+
+def test_tracking_recovers_true_pose(scene):
+    frames, levels, code = scene
+    tracker = Tracker()
+    for k in (1, 2, 3):
+        start = frames[k - 1].pose  # the previous frame's pose, as SLAM's motion model gives
+        result = tracker.track(levels, frames[0].pose, code, frames[k], start)
+        assert result.ok, result.reason
+        # the photometric optimum itself sits a few mm to ~1.5 cm from the rendered truth at
+        # 128x96 (disocclusions pull on it; E(truth) > E(estimate) was checked by hand)
+        err = result.pose.between(frames[k].pose)
+        assert np.linalg.norm(err.translation()) < 0.02, k
+        assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 0.5, k
+        assert result.inlier_ratio > 0.9
+
+
+def test_black_frame_is_rejected_not_tracked(scene):
+    frames, levels, code = scene
+    black = frames[1]
+    black = type(black)(np.zeros_like(black.rgb), black.camera, source="black frame")
+    result = Tracker().track(levels, frames[0].pose, code, black, frames[0].pose)
+    assert not result.ok
+    assert "inliers" in result.reason or "lands" in result.reason
