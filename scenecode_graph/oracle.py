@@ -50,3 +50,22 @@ def oracle_decoding(frame: Frame, rng: np.random.Generator, depth_code: np.ndarr
         l0 = true_logits - js @ semantic_code
     base = LinearDecoding(frame.camera, frame.gray, prox0, jp, l0, js, None)
     return base.pyramid(levels)
+
+
+class OracleDecoder:
+    """A SLAM "decoder" (frame -> pyramid of LinearDecodings) built from the frame's ground truth.
+
+    Each keyframe gets random true codes (``code_std`` x standard normal, seeded by the frame
+    index), so its zero-code depth and labels are wrong and the optimiser has something to find.
+    """
+
+    def __init__(self, depth_code: int = 8, semantic_code: int = 8, levels: int = 4,
+                 code_std: float = 0.5, seed: int = 0):
+        self.depth_code, self.semantic_code = depth_code, semantic_code
+        self.levels, self.code_std, self.seed = levels, code_std, seed
+
+    def __call__(self, frame: Frame) -> List[LinearDecoding]:
+        rng = np.random.default_rng([self.seed, frame.index])
+        c_d = self.code_std * rng.normal(size=self.depth_code)
+        c_s = self.code_std * rng.normal(size=self.semantic_code)
+        return oracle_decoding(frame, rng, c_d, c_s, levels=self.levels)

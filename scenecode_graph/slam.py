@@ -8,10 +8,10 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
 2. **Keyframing**: a frame becomes a keyframe when its motion from the last keyframe passes a
    translation (relative to the keyframe's median depth) or rotation threshold, or when its
    overlap with the keyframe drops below a threshold. Its codes start at zero.
-3. **Mapping** links the new keyframe to its overlapping neighbours inside a sliding window and
-   optimises the window with the staged schedule (``mapping.optimise_map``); keyframes outside
-   the window that are linked to it are held fixed, so the cost of an update stays bounded as
-   the map grows.
+3. **Mapping** links every keyframe of the sliding window (the last ``window`` keyframes) to
+   its ``link_neighbours`` predecessors where they overlap, in both directions, and optimises
+   the window with the staged schedule (``mapping.optimise_map``); predecessors outside the
+   window are held fixed, so the cost of an update stays bounded as the map grows.
 
 Monocular initialisation needs no special case: the first keyframe's zero-code depth is a
 metric depth prior, so the second frame is tracked against it like any other, pure rotation
@@ -27,6 +27,8 @@ from typing import Callable, List, Optional
 import gtsam
 import numpy as np
 
+from factors import ResidualConfig
+
 from .data.frame import Frame
 from .geometry import correspondences, relative_pose
 from .graph_builder import GraphConfig, overlapping_pairs
@@ -37,8 +39,10 @@ from .tracking import Tracker, TrackingConfig, TrackingResult
 
 
 def _default_mapping() -> MappingConfig:
-    return MappingConfig(graph=GraphConfig(level=1),
-                         solver=SolverConfig(max_iterations=6, relative_tolerance=1e-3))
+    # the full semantic factor has 13 rows per pixel: every 2nd pixel keeps mapping affordable
+    semantic = ResidualConfig.default("semantic").with_(stride=2)
+    return MappingConfig(graph=GraphConfig(level=1, semantic=semantic),
+                         solver=SolverConfig(max_iterations=5, relative_tolerance=1e-3))
 
 
 @dataclass
@@ -47,6 +51,7 @@ class SlamConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=_default_mapping)
     window: int = 4  # keyframes optimised together
+    link_neighbours: int = 2  # each keyframe is linked to up to this many previous keyframes
     keyframe_translation: float = 0.12  # x the keyframe's median depth
     keyframe_rotation_deg: float = 12.0
     keyframe_min_overlap: float = 0.6
@@ -68,12 +73,29 @@ class FrameReport:
 MapCallback = Callable[["SemanticSlam", FrameReport], None]
 
 
+class NetworkDecoder:
+    """Keyframe outputs from the CVAE: ``decoder(frame) -> [LinearDecoding per pyramid level]``."""
+
+    def __init__(self, model, levels: int):
+        self.model, self.levels = model, levels
+
+    def __call__(self, frame: Frame):
+        from networks import precompute
+        return precompute(self.model, [frame], levels=self.levels)[0]
+
+
 class SemanticSlam:
-    """Feed frames (at the model's resolution) to ``process``; read ``kmap`` and ``trajectory``."""
+    """Feed frames (at the model's resolution) to ``process``; read ``kmap`` and ``trajectory``.
+
+    ``model`` is the CVAE, or any callable frame -> [LinearDecoding per level] (a "decoder",
+    e.g. ``oracle.OracleDecoder`` for tests on known truth).
+    """
 
     def __init__(self, model, config: SlamConfig = SlamConfig(),
                  on_frame: Optional[MapCallback] = None, stage_callback=None):
-        self.model = model
+        import torch
+        self.decoder = (NetworkDecoder(model, config.pyramid_levels)
+                        if isinstance(model, torch.nn.Module) else model)
         self.config = config
         self.tracker = Tracker(config.tracking)
         self.kmap = KeyframeMap()
@@ -84,7 +106,6 @@ class SemanticSlam:
         self._last_pose: Optional[gtsam.Pose3] = None
         self._velocity = gtsam.Pose3()
         if config.rgbd:
-            from factors import ResidualConfig
             config.mapping.graph.depth_measurement = ResidualConfig.default("depth")
 
     # -- the loop ------------------------------------------------------------------------
@@ -141,9 +162,7 @@ class SemanticSlam:
         return float(valid.mean()) < cfg.keyframe_min_overlap
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
-        from networks import precompute
-        levels = precompute(self.model, [frame], levels=self.config.pyramid_levels)[0]
-        kf = self.kmap.add(frame, levels, pose)
+        kf = self.kmap.add(frame, self.decoder(frame), pose)
         self.keyframe_frames[kf.index] = frame.index
         return self._map(kf.index)
 
@@ -152,9 +171,11 @@ class SemanticSlam:
         cfg = self.config
         indices = self.kmap.indices
         window = indices[-cfg.window:]
-        candidates = indices[-(cfg.window + 2):]  # the window plus two fixed neighbours
-        pairs = overlapping_pairs(self.kmap, candidates, cfg.mapping.graph.min_overlap)
-        pairs = [(a, b) for a, b in pairs if a in window or b in window]
+        pairs = []
+        for pos in range(max(0, len(indices) - cfg.window), len(indices)):
+            k = indices[pos]
+            for j in indices[max(0, pos - cfg.link_neighbours):pos]:
+                pairs += overlapping_pairs(self.kmap, [j, k], cfg.mapping.graph.min_overlap)
         if not pairs:
             if len(indices) > 1:
                 warnings.warn(f"keyframe {new} overlaps no keyframe of the window; not linked")
