@@ -9,14 +9,13 @@ A checkpoint is a dict of plain types and tensors:
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Optional
 
 import torch
 
 from scenecode_graph.errors import ModelError
+from scenecode_graph.outputs import atomic_open
 
 from .config import NetworkConfig
 
@@ -28,22 +27,13 @@ ARCH_FIELDS = ("backbone", "code_size", "num_classes", "decoder_width", "recogni
 
 def save_checkpoint(path, model, train_state: Optional[dict] = None) -> None:
     """Write model (+ training state) to ``path`` atomically (temp file, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     module = getattr(model, "module", model)  # unwrap DistributedDataParallel
     data = {"format": FORMAT, "config": module.config.to_dict(),
             "model": {k: v.detach().cpu() for k, v in module.state_dict().items()}}
     if train_state is not None:
         data["train"] = train_state
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(data, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as f:
+        torch.save(data, f)
 
 
 def read_checkpoint(path) -> dict:

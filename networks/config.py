@@ -6,14 +6,12 @@ config differs in a field that changes the architecture (see ``checkpoint.py``).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 from scenecode_graph.classes import NUM_CLASSES
 from scenecode_graph.errors import ModelError
 from scenecode_graph.linear_decoding import PROXIMITY_A
+from scenecode_graph.outputs import atomic_write_json
 
 BACKBONES = ("resnet50", "resnet34", "resnet18", "resnet_tiny")
 
@@ -119,18 +117,7 @@ class TrainConfig:
 
 
 def write_json_atomic(path, data) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_json(path, data)
 
 
 def read_json(path) -> dict:

@@ -1,9 +1,7 @@
 """Training-curve plot (matplotlib, Agg backend), written atomically."""
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
+from scenecode_graph.outputs import atomic_open
 
 
 def plot_history(history, path) -> None:
@@ -31,13 +29,8 @@ def plot_history(history, path) -> None:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)

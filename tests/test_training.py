@@ -119,7 +119,7 @@ def test_nan_batch_stops_with_the_step_and_keeps_the_last_checkpoint(tmp_path):
         trainer.run()
     state = read_checkpoint(tmp_path / "checkpoint.pt")["train"]
     assert state["step"] == 1  # the checkpoint of the last good step, intact
-    assert not list(tmp_path.glob("*.tmp"))
+    assert not [p for p in tmp_path.iterdir() if p.suffix == ".tmp"]
 
 
 def test_cli_bad_options_give_a_message(tmp_path, capsys):
