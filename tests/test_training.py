@@ -130,3 +130,16 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert "dataset.json" in capsys.readouterr().err
     assert main(TINY + ["--out", str(tmp_path / "r"), "--resume"]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
+    from scenecode_graph.data.folder_format import FolderWriter
+    writer = FolderWriter(tmp_path / "ds")
+    for s in range(3):
+        writer.write_sequence(f"seq_{s:03d}", toy_frames(4, 2 * W, 2 * H, seed=s))
+    args = TINY[TINY.index("--width"):]  # everything but --data toy
+    assert main(["--data", "folder", "--path", str(tmp_path / "ds"), "--epochs", "1",
+                 "--out", str(tmp_path / "out"), *args[:args.index("--epochs")]]) == 0
+    log = (tmp_path / "out" / "train.log").read_text()
+    assert "8 training images (8 per process), 4 validation" in log  # frames resized to 64x32
+    assert "val zero_code(" in log
