@@ -1,0 +1,116 @@
+"""Paper Figure 4: reconstruction and zero-code accuracy against code size.
+
+    python -m benchmarks.code_capacity [--sizes 0 8 16 32 64] [--epochs 4] [--num-frames 1500]
+
+For each code size, trains a model with the project's own training command (a reduced budget:
+see --epochs / --num-frames, recorded in the JSON) into ``runs/code_capacity/cs<K>`` (resumable:
+a finished size is not retrained), then evaluates on held-out synthetic scenes: depth error
+(proximity L1, depth abs-rel) and semantic pixel accuracy and mIoU for the discriminative
+baseline (code size 0), zero-code predictions and encoded predictions (code from the
+recognition models given the ground truth).
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .common import write_result
+
+TEST_SCENE_OFFSET = 900_000  # held-out scenes 900000.. (not used by other benchmarks)
+
+
+def test_frames(n: int, width: int, height: int, per_scene: int = 10):
+    from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+    out, s = [], 0
+    while len(out) < n:
+        out.extend(SyntheticSequence(seed=held_out_seed(TEST_SCENE_OFFSET + s),
+                                     num_frames=min(per_scene, n - len(out)), width=width,
+                                     height=height, baseline="large"))
+        s += 1
+    return out
+
+
+def train(size: int, args) -> Path:
+    out = Path(args.runs) / f"cs{size}"
+    if (out / "model.pt").is_file() and (out / "done").is_file():
+        return out
+    cmd = [sys.executable, "-m", "scenecode_graph.train", "--out", str(out), "--code-size",
+           str(size), "--epochs", str(args.epochs), "--num-frames", str(args.num_frames),
+           "--kl-start-epoch", str(args.kl_start_epoch), "--kl-ramp-epochs", "1",
+           "--no-progress"]
+    if (out / "checkpoint.pt").is_file():
+        cmd.append("--resume")
+    print(" ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+    (out / "done").write_text("trained\n")
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.code_capacity", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[0, 8, 16, 32, 64])
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--num-frames", type=int, default=1500)
+    p.add_argument("--kl-start-epoch", type=float, default=1.0)
+    p.add_argument("--test-frames", type=int, default=300)
+    p.add_argument("--runs", default="runs/code_capacity")
+    args = p.parse_args(argv)
+    from networks import load_model
+    from networks.metrics import evaluate
+    t0 = time.time()
+    results, data = {}, None
+    for size in args.sizes:
+        model = load_model(train(size, args) / "model.pt")
+        if data is None:
+            data = test_frames(args.test_frames, model.config.width, model.config.height)
+        results[str(size)] = evaluate(model, data)
+        print(size, results[str(size)], flush=True)
+    budget = {"epochs": args.epochs, "num_frames": args.num_frames,
+              "kl_start_epoch": args.kl_start_epoch, "test_frames": args.test_frames}
+    path = write_result("code_capacity", {"results": results, "budget": budget,
+                                          "seconds": time.time() - t0})
+    plot(results, Path("benchmarks/results/code_capacity.png"))
+    print(markdown_table(results))
+    print(f"wrote {path}")
+
+
+def markdown_table(results) -> str:
+    lines = ["| code size | mode | depth abs-rel | proximity L1 | pixel acc. | mIoU |",
+             "|---|---|---|---|---|---|"]
+    for size, modes in results.items():
+        for mode, r in modes.items():
+            lines.append(f"| {size} | {mode} | {r['depth_abs_rel']:.4f} | {r['proximity_l1']:.4f} "
+                         f"| {100 * r['pixel_acc']:.2f} | {100 * r['miou']:.2f} |")
+    return "\n".join(lines)
+
+
+def plot(results, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sizes = sorted(int(s) for s in results if int(s) > 0)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    for ax, key, label in ((axes[0], "depth_abs_rel", "depth abs-rel (lower is better)"),
+                           (axes[1], "miou", "mIoU (higher is better)")):
+        for mode in ("zero_code", "encoded"):
+            ax.plot(sizes, [results[str(s)][mode][key] for s in sizes], "o-", label=mode)
+        if "0" in results:
+            ax.axhline(results["0"]["discriminative"][key], color="k", ls="--",
+                       label="discriminative (code 0)")
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("code size")
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    main()

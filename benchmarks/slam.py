@@ -1,0 +1,130 @@
+"""Monocular (and RGB-D) dense semantic SLAM on held-out synthetic sequences (paper section 5).
+
+    python -m benchmarks.slam [--sequences 10] [--frames 100] [--modes mono rgbd] [--model PATH]
+
+Per sequence and mode: ATE RMSE (SE3 and Sim3 alignment), depth abs-rel and mIoU of zero-code and
+optimised keyframes, frames per second overall, tracking frames per second (frames that are not
+keyframes), and the time of each mapping update against the number of keyframes in its window
+and in the map (the sliding window keeps it bounded). Writes ``benchmarks/results/slam.json``
+and ``benchmarks/results/slam_mapping.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.evaluation import evaluate_run
+from scenecode_graph.metrics import trajectory_length
+from scenecode_graph.slam import SemanticSlam, SlamConfig
+
+from .common import write_result
+
+SCENE_OFFSET = 800_000  # held-out scenes 800000.. (not used by other benchmarks)
+KEYS = ("ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
+        "miou_zero_code", "miou_fused", "frames_per_second")
+
+
+def run_sequence(model, index, frames_n, baseline, rgbd):
+    seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + index), num_frames=frames_n,
+                            width=model.config.width, height=model.config.height,
+                            baseline=baseline)
+    frames = list(seq)
+    slam = SemanticSlam(model, SlamConfig(rgbd=rgbd))
+    track_s, mapping = [], []
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for f in frames:
+            r = slam.process(f)
+            if r.is_keyframe and r.mapping:
+                mapping.append((r.window_size, len(slam.kmap), 1000 * r.mapping_seconds))
+            elif not r.is_keyframe:
+                track_s.append(r.seconds)
+    seconds = time.perf_counter() - t0
+    m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in frames}, seconds, len(frames))
+    length = trajectory_length([f.pose for f in frames])
+    m.update({"trajectory_length_m": length,
+              "ate_percent_of_length": 100 * m["ate_rmse_m"] / length if m["ate_rmse_m"] else None,
+              "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
+              "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
+              "mapping": mapping})
+    return m
+
+
+def summarise(per_seq):
+    out = {}
+    for k in KEYS + ("ate_percent_of_length", "tracking_fps"):
+        vals = [s[k] for s in per_seq if s.get(k) is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+    by_window = defaultdict(list)
+    for s in per_seq:
+        for w, _, ms in s["mapping"]:
+            by_window[w].append(ms)
+    out["mapping_ms_by_window_size"] = {str(w): float(np.median(v)) for w, v in sorted(by_window.items())}
+    return out
+
+
+def plot(results, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3))
+    for mode, res in results.items():
+        pts = [(n, ms) for s in res["sequences"] for _, n, ms in s["mapping"]]
+        if pts:
+            n, ms = np.array(pts).T
+            ax.scatter(n, ms, s=6, label=mode, alpha=0.6)
+    ax.set_xlabel("keyframes in the map")
+    ax.set_ylabel("mapping update (ms)")
+    ax.set_title("sliding-window mapping cost as the map grows", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.slam", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sequences", type=int, default=10)
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--baseline", default="small")
+    p.add_argument("--modes", nargs="+", default=["mono", "rgbd"], choices=["mono", "rgbd"])
+    p.add_argument("--model", default=None)
+    args = p.parse_args(argv)
+    from networks import load_model
+    model = load_model(args.model)
+    t0 = time.time()
+    results = {}
+    for mode in args.modes:
+        per_seq = []
+        for i in range(args.sequences):
+            m = run_sequence(model, i, args.frames, args.baseline, mode == "rgbd")
+            per_seq.append(m)
+            f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
+                 if not isinstance(v, list)}
+            print(f"{mode} seq {i}: ATE {f['ate_rmse_m']} m ({f['ate_percent_of_length']}% of "
+                  f"length), depth {f['depth_abs_rel_zero_code']} -> {f['depth_abs_rel_optimised']}"
+                  f", mIoU {f['miou_zero_code']} -> {f['miou_fused']}, {f['frames_per_second']} "
+                  f"fps, tracking {f['tracking_fps']} fps", flush=True)
+        results[mode] = {"sequences": per_seq, "summary": summarise(per_seq)}
+    out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
+           "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0}
+    out["summary"] = results[args.modes[0]]["summary"]
+    path = write_result("slam", out)
+    plot(results, Path("benchmarks/results/slam_mapping.png"))
+    for mode, r in results.items():
+        print(mode, r["summary"])
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
