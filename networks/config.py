@@ -78,7 +78,7 @@ class NetworkConfig:
 class TrainConfig:
     """How a model is trained (section 3.1); saved with checkpoints so a resume can check it."""
 
-    epochs: int = 20
+    epochs: int = 15
     batch_size: int = 8
     lr: float = 1e-4
     weight_decay: float = 1e-4
