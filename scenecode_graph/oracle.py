@@ -14,6 +14,7 @@ import numpy as np
 
 from .classes import NUM_CLASSES
 from .data.frame import Frame
+from .errors import DataError
 from .linear_decoding import LinearDecoding, depth_to_proximity
 
 
@@ -65,6 +66,8 @@ class OracleDecoder:
         self.levels, self.code_std, self.seed = levels, code_std, seed
 
     def __call__(self, frame: Frame) -> List[LinearDecoding]:
+        if frame.depth is None or frame.labels is None:
+            raise DataError("the oracle decoder needs ground-truth depth and labels", frame.source)
         rng = np.random.default_rng([self.seed, frame.index])
         c_d = self.code_std * rng.normal(size=self.depth_code)
         c_s = self.code_std * rng.normal(size=self.semantic_code)

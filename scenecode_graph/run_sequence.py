@@ -36,6 +36,10 @@ def parse_args(argv=None):
     p.add_argument("--baseline", choices=("small", "default", "large"), default="small",
                    help="synthetic: camera motion between frames")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--oracle", action="store_true",
+                   help="diagnostics: keyframe decoders built from ground-truth depth and labels "
+                        "(scenecode_graph.oracle) instead of the network: isolates tracking and "
+                        "mapping from the network's errors; needs depth and labels")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
     p.add_argument("--start", type=int, default=0, help="first frame")
     p.add_argument("--end", type=int, default=None, help="frame to stop before")
@@ -104,6 +108,10 @@ def run(args) -> dict:
 
     model = load_model(args.model)
     source, indices = open_frames(args, model)
+    decoder = model
+    if args.oracle:
+        from .oracle import OracleDecoder
+        decoder = OracleDecoder(levels=4)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     config = SlamConfig(window=args.window, rgbd=args.rgbd, mapping=MappingConfig(
@@ -134,7 +142,7 @@ def run(args) -> dict:
                                     slam.kmap.labels(kf.index), kf.semantic_entropy, kf.depth_std)
             write_outputs(out, slam, frames_by_index)
 
-    slam = SemanticSlam(model, config, on_frame=on_frame, stage_callback=on_stage)
+    slam = SemanticSlam(decoder, config, on_frame=on_frame, stage_callback=on_stage)
     progress = None
     if not args.quiet:
         from tqdm import tqdm
