@@ -34,7 +34,7 @@ METHODS = ("single", "multiplication", "average", "code", "code_no_prior")
 
 @dataclass
 class FusionConfig:
-    level: int = 1  # pyramid level the semantic factors work on
+    level: int = 2  # pyramid level the semantic factors work on (codes are smooth: coarse is enough)
     prior_sigma: float = 1.0
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05

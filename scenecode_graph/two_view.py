@@ -19,6 +19,7 @@ import gtsam
 import numpy as np
 
 from .data.frame import Frame
+from .errors import SceneCodeError
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
 
@@ -52,6 +53,14 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except SceneCodeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(argv=None) -> int:
     from networks import load_model
     from .data.image_io import read_rgb
     from .geometry import PinholeCamera
