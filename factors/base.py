@@ -177,8 +177,58 @@ class DenseResidual:
         raise NotImplementedError
 
     def rows(self, state, sl: slice, jacobians: bool) -> Rows:
-        """Residuals (and Jacobian blocks, in key order) of points ``sl``."""
+        """Residuals (and Jacobian blocks, in key order) of points ``sl``.
+
+        A residual with the fast path (``residuals`` + ``fill_jacobians``) gets this for free."""
+        if not self.fills:
+            raise NotImplementedError
+        r, weight, ctx = self.residuals(state, sl)
+        if not jacobians:
+            return Rows(r, None, weight)
+        k, m = len(weight), self.rows_per_point
+        T = self.column_map(state)
+        J = np.zeros((k * m, self.num_dof if T is None else T.shape[0]))
+        self.fill_jacobians(state, sl, ctx, np.ones(k), J)
+        if T is not None:
+            J = J @ T
+        shape = (k, m) if m > 1 else (k,)
+        return Rows(r, [b.reshape(shape + (b.shape[-1],)) for b in self._split(J)], weight)
+
+    # -- optional fast path: Jacobians written straight into the reduction buffer ----------
+    def residuals(self, state, sl: slice):
+        """(raw residuals k x m, static weights k, context for ``fill_jacobians``) of ``sl``."""
         raise NotImplementedError
+
+    def fill_jacobians(self, state, sl: slice, ctx, scale: np.ndarray, out: np.ndarray):
+        """Write every column of ``out`` (k*m x num_dof, key order; a reused buffer, not
+        zeroed): the Jacobian rows of points ``sl`` times their ``scale`` (k), the robust
+        row scale. Saves the per-block temporaries and the separate scaling pass.
+        With a ``column_map`` T, write the reduced rows J_red (k*m x T.shape[0]) instead."""
+        raise NotImplementedError
+
+    def column_map(self, state) -> Optional[np.ndarray]:
+        """Optional constant (at ``state``) T with J = J_red T, fewer columns in J_red than in
+        J: the chunks are reduced over J_red (the cost of a reduction grows with the columns
+        squared) and H, g recovered exactly as T^T (J_red^T J_red) T. E.g. both pose blocks of
+        a two-view residual are linear in 6 numbers per row (see ``Warp.pose_map``)."""
+        return None
+
+    @property
+    def fills(self) -> bool:
+        return type(self).fill_jacobians is not DenseResidual.fill_jacobians
+
+    def scratch(self, name: str, shape: Tuple, dtype=np.float64) -> np.ndarray:
+        """A reused work array of ``shape`` (contents undefined): the factor is linearised
+        many times with the same shapes, and fresh large arrays cost page faults each time."""
+        store = self.__dict__.setdefault("_scratch_arrays", {})
+        size = int(np.prod(shape))
+        a = store.get(name)
+        if a is None or a.size < size or a.dtype != dtype:
+            a = store[name] = np.empty(size, dtype)
+        return a[:size].reshape(shape)
+
+    def scratch_int(self, name: str, shape: Tuple) -> np.ndarray:
+        return self.scratch(name, shape, np.int64)
 
     # -- input checks --------------------------------------------------------------------
     def fail(self, message: str) -> FactorError:
@@ -267,39 +317,43 @@ class DenseResidual:
         cfg, m, n = self.config, self.rows_per_point, self.num_dof
         state = self.prepare(variables, jacobians)
         chunk = max(1, cfg.chunk_rows // m)
-        M = np.zeros((n + 1, n + 1)) if jacobians else None
+        fills = self.fills
+        T = self.column_map(state) if fills and jacobians else None
+        nr = n if T is None else T.shape[0]  # columns the chunks are reduced over
+        if T is not None:  # J = J_red T: [J r] = [J_red r] T1, T1 = diag(T, 1)
+            T1 = np.zeros((nr + 1, n + 1))
+            T1[:nr, :n], T1[nr, n] = T, 1.0
+        M = np.zeros((nr + 1, nr + 1)) if jacobians else None
         cost, valid, inliers, wrr = 0.0, 0, 0, 0.0
         full_rows, full_r = [], []
         for s in range(0, self.num_points, chunk):
-            rows = self.rows(state, slice(s, min(s + chunk, self.num_points)), jacobians)
-            k = len(rows.weight)
-            r = rows.r.reshape(k, m)
+            sl = slice(s, min(s + chunk, self.num_points))
+            if fills:
+                r, s_w, ctx = self.residuals(state, sl)
+            else:
+                rows = self.rows(state, sl, jacobians)
+                r, s_w = rows.r, rows.weight
+            k = len(s_w)
+            r = r.reshape(k, m)
             norm = np.sqrt(np.einsum("ij,ij->i", r, r)) / cfg.sigma
             rho, w = huber(norm, cfg.huber)
-            s_w = rows.weight
             cost += float(s_w @ rho)
             ok = s_w > 0
             valid += int(ok.sum())
             inliers += int((ok & (w >= 1.0)).sum())
             scale = np.sqrt(s_w * w) / cfg.sigma
             if jacobians:
-                buf = self._buffer(k, m, n + 1)
-                col = 0
-                sc = scale[:, None, None]
-                for blk, dof in zip(rows.blocks, self.dofs):
-                    # scaled straight into the buffer: one pass, no temporaries
-                    if isinstance(blk, tuple):  # (coeff, matrix): coeff[..., None] * matrix
-                        coeff, mat = blk
-                        np.multiply(coeff.reshape(k, -1, 1) * sc, mat.reshape(k, -1, dof),
-                                    out=buf[:, :, col:col + dof])
-                    else:
-                        np.multiply(blk.reshape(k, m, dof), sc, out=buf[:, :, col:col + dof])
-                    col += dof
-                np.multiply(r, scale[:, None], out=buf[:, :, n])
-                buf = buf.reshape(k * m, n + 1)
+                buf = self._buffer(k, m, nr + 1)
+                if fills:
+                    self.fill_jacobians(state, sl, ctx, scale,
+                                        buf.reshape(k * m, nr + 1)[:, :nr])
+                else:
+                    self._scaled_blocks(rows.blocks, scale, buf)
+                np.multiply(r, scale[:, None], out=buf[:, :, nr])
+                buf = buf.reshape(k * m, nr + 1)
                 M += buf.T @ buf
                 if full:
-                    full_rows.append(buf.copy())
+                    full_rows.append(buf.copy() if T is None else buf @ T1)
             elif full:
                 wr = (r * scale[:, None]).ravel()
                 wrr += float(wr @ wr)
@@ -312,6 +366,9 @@ class DenseResidual:
         if jacobians:
             if not np.all(np.isfinite(M)):
                 raise self.fail("the linearisation is not finite (check the inputs)")
+            if T is not None:
+                M = T1.T @ M @ T1
+                M = 0.5 * (M + M.T)  # exactly symmetric
             lin.H, lin.g, wrr = M[:n, :n], M[:n, n], M[n, n]
         if full:
             if jacobians:
@@ -358,6 +415,21 @@ class DenseResidual:
         R[:k] = sq[:, None] * V[:, keep].T
         y[:k] = (V[:, keep].T @ g) / sq
         return R, y
+
+    def _scaled_blocks(self, blocks: List, scale: np.ndarray, buf: np.ndarray):
+        """Blocks (see :class:`Rows`) times ``scale`` straight into ``buf`` (k x m x n + 1):
+        one pass, no temporaries."""
+        k, m = buf.shape[:2]
+        col = 0
+        sc = scale[:, None, None]
+        for blk, dof in zip(blocks, self.dofs):
+            if isinstance(blk, tuple):  # (coeff, matrix): coeff[..., None] * matrix
+                coeff, mat = blk
+                np.multiply(coeff.reshape(k, -1, 1) * sc, mat.reshape(k, -1, dof),
+                            out=buf[:, :, col:col + dof])
+            else:
+                np.multiply(blk.reshape(k, m, dof), sc, out=buf[:, :, col:col + dof])
+            col += dof
 
     def _buffer(self, k: int, m: int, cols: int) -> np.ndarray:
         """A reused chunk buffer: fresh multi-MB arrays cost page faults on every call."""

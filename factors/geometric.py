@@ -10,11 +10,11 @@ from typing import Optional
 
 import numpy as np
 
-from scenecode_graph.geometry import bilinear, relative_pose
+from scenecode_graph.geometry import relative_pose
 from scenecode_graph.linear_decoding import MIN_PROXIMITY, depth_derivative, proximity_to_depth
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import gather_bilinear, occlusion_weight, strided_pixels, warp
+from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
 
 
 class GeometricResidual(DenseResidual):
@@ -32,35 +32,66 @@ class GeometricResidual(DenseResidual):
         self.check_cameras(kf_a.camera, kf_b.camera)
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.p0_b, self.jp_b = self.check_depth_decoding(kf_b, "keyframe B")
+        h, w = self.camera.shape
+        self._jp_b_flat = np.ascontiguousarray(self.jp_b).reshape(h * w, cd_b)
+        self._p0_b_flat = self.p0_b.reshape(-1)
+        self._corner_offsets = np.array([0, 1, w, w + 1])
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_a, code_b = variables
-        depth, ok, ddp_a = self.decoder.at(code_a, jacobians)
+        depth, ok, ddp_a, slant = self.decoder.at_with_slant(code_a, jacobians,
+                                                             self.config.slant_max_deg)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * self.decoder.slant_weight(code_a, self.config.slant_max_deg)
-        prox_b = self.p0_b + self.jp_b @ code_b
-        return w, ddp_a, weight, prox_b
+        weight = (ok & w.valid) * slant
+        prox_b = self._p0_b_flat + self._jp_b_flat @ code_b
+        T = w.column_map(sum(self.dofs[2:])) if jacobians else None
+        return w, ddp_a, weight, prox_b, T
 
-    def rows(self, state, sl, jacobians):
-        w, ddp_a, weight, prox_b = state
-        uv, z = w.uv[sl], w.z[sl]
-        p, pu, pv = bilinear(prox_b, uv)
+    def column_map(self, state):
+        return state[4]
+
+    def residuals(self, state, sl):
+        w, _, weight, prox_b, _ = state
+        h, wd = self.camera.shape
+        z = w.z[sl]
+        p, pu, pv, i00, au, av = bilinear_grad(prox_b, h, wd, w.uv[sl])
         ok = (p > MIN_PROXIMITY) & (p < 1.0)
         p = np.where(ok, p, 0.5)
         d_b = proximity_to_depth(p)
         cfg = self.config
         weight = weight[sl] * ok * occlusion_weight(z, d_b, cfg.occlusion_threshold,
                                                     cfg.occlusion_weight)
-        r = (d_b - z)[:, None]
-        if not jacobians:
-            return Rows(r, None, weight)
+        r = np.subtract(d_b, z, out=d_b)[:, None]
+        return r, weight, (p, pu, pv, i00, au, av)
+
+    def fill_jacobians(self, state, sl, ctx, scale, out):
+        w, ddp_a = state[:2]
+        p, pu, pv, i00, au, av = ctx
+        k, (cd_a, cd_b) = len(scale), self.dofs[2:]
         ddp = depth_derivative(p)
-        dr_dp = w.point_gradient(ddp * pu, ddp * pv, sl)
-        dr_dp[:, 2] -= 1.0  # - z_B
-        j_a, j_b, dr_dd = w.chain(dr_dp, sl)
-        j_da = (dr_dd * ddp_a[sl], self.decoder.jp[sl])
-        return Rows(r, [j_a, j_b, j_da, (ddp, gather_bilinear(self.jp_b, uv))], weight)
+        ddp *= scale  # the scaled dr/dP_B[w]
+        # the reduced rows [point terms (6), code A, code B]
+        dr_dd = w.point_terms(np.multiply(ddp, pu, out=pu), np.multiply(ddp, pv, out=pv),
+                              -scale, sl, out[:, :6])  # - z_B
+        dr_dd *= ddp_a[sl]
+        np.multiply(self.decoder.jp[sl], dr_dd[:, None], out=out[:, 6:6 + cd_a])
+        # dr/dc_B = dr/dP_B[w] * (bilinear Jp_B at w): the 4 corner rows gathered at once,
+        # then one (1 x 4) (4 x Cd) product per point
+        wd = self.camera.width
+        idx = np.add(i00[:, None], self._corner_offsets, out=self.scratch_int("corners", (k, 4)))
+        corners = np.take(self._jp_b_flat, idx, axis=0, out=self.scratch("corner_rows",
+                                                                         (k, 4, cd_b)))
+        wts = self.scratch("corner_weights", (k, 1, 4))
+        bu = np.subtract(1.0, au)
+        bv = np.subtract(1.0, av)
+        bv *= ddp
+        av = av * ddp
+        np.multiply(bu, bv, out=wts[:, 0, 0])
+        np.multiply(au, bv, out=wts[:, 0, 1])
+        np.multiply(bu, av, out=wts[:, 0, 2])
+        np.multiply(au, av, out=wts[:, 0, 3])
+        np.matmul(wts, corners, out=out[:, None, 6 + cd_a:])
 
 
 class GeometricFactor(DenseFactor):

@@ -12,7 +12,7 @@ from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
 from scenecode_graph.keys import D, X, describe
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import occlusion_weight, strided_pixels, warp
+from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
 
 
 @dataclass
@@ -46,6 +46,7 @@ class PhotometricResidual(DenseResidual):
         self.check_cameras(kf_a.camera, kf_b.camera)
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.i_a = i_a.reshape(-1)[index]
+        self._i_b_flat = np.ascontiguousarray(self.i_b).reshape(-1)
         self.depth_b = None
         if depth_b is not None:
             self.set_depth_b(depth_b)
@@ -56,24 +57,38 @@ class PhotometricResidual(DenseResidual):
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code = variables
-        depth, ok, ddp = self.decoder.at(code, jacobians)
+        depth, ok, ddp, slant = self.decoder.at_with_slant(code, jacobians,
+                                                           self.config.slant_max_deg)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * self.decoder.slant_weight(code, self.config.slant_max_deg)
+        weight = (ok & w.valid) * slant
         if self.depth_b is not None:
             db, _, _ = bilinear(self.depth_b, w.uv)
             weight = weight * occlusion_weight(w.z, db, self.config.occlusion_threshold,
                                                self.config.occlusion_weight)
-        return w, ddp, weight
+        return w, ddp, weight, (w.column_map(self.dofs[2]) if jacobians else None)
 
-    def rows(self, state, sl, jacobians):
-        w, ddp, weight = state
-        val, gu, gv = bilinear(self.i_b, w.uv[sl])
-        r = (self.i_a[sl] - val)[:, None]
-        if not jacobians:
-            return Rows(r, None, weight[sl])
-        j_a, j_b, dr_dd = w.chain(-w.point_gradient(gu, gv, sl), sl)
-        return Rows(r, [j_a, j_b, (dr_dd * ddp[sl], self.decoder.jp[sl])], weight[sl])
+    def column_map(self, state):
+        return state[3]
+
+    def residuals(self, state, sl):
+        w, weight = state[0], state[2]
+        h, wd = self.camera.shape
+        val, gu, gv = bilinear_grad(self._i_b_flat, h, wd, w.uv[sl])[:3]
+        r = np.subtract(self.i_a[sl], val, out=val)[:, None]
+        return r, weight[sl], (gu, gv)
+
+    def fill_jacobians(self, state, sl, ctx, scale, out):
+        """The reduced rows [point terms (6), depth code]: dr/d(u, v) = -grad I_B."""
+        gu, gv = ctx
+        np.multiply(gu, scale, out=gu)
+        np.negative(gu, out=gu)
+        np.multiply(gv, scale, out=gv)
+        np.negative(gv, out=gv)
+        dr_dd = state[0].point_terms(gu, gv, None, sl, out[:, :6])
+        if out.shape[1] > 6:
+            dr_dd *= state[1][sl]
+            np.multiply(self.decoder.jp[sl], dr_dd[:, None], out=out[:, 6:])
 
 
 class PhotometricFactor(DenseFactor):
@@ -108,13 +123,4 @@ class TrackingResidual(PhotometricResidual):
         depth, ok, ddp = self._depth
         w = warp(self.camera, self.rays, depth, relative_pose(self.keyframe_pose, T_b),
                  self.config.min_depth, jacobians)
-        return w, ddp, (ok & w.valid) * self._slant
-
-    def rows(self, state, sl, jacobians):
-        w, _, weight = state
-        val, gu, gv = bilinear(self.i_b, w.uv[sl])
-        r = (self.i_a[sl] - val)[:, None]
-        if not jacobians:
-            return Rows(r, None, weight[sl])
-        _, j_b, _ = w.chain(-w.point_gradient(gu, gv, sl), sl)
-        return Rows(r, [j_b], weight[sl])
+        return w, ddp, (ok & w.valid) * self._slant, (w.pose_map(False) if jacobians else None)

@@ -33,6 +33,14 @@ def softmax_jvp(p: np.ndarray, x: np.ndarray) -> np.ndarray:
     return px - p[:, :, None] * px.sum(1, keepdims=True)
 
 
+def softmax_jvp_into(sp: np.ndarray, p: np.ndarray, x: np.ndarray, out: np.ndarray):
+    """``out`` = (diag(sp) - sp p^T) x, i.e. s (diag(p) - p p^T) x with sp = s p (k x C),
+    x (k x C x q); ``out`` may be ``x``."""
+    px = np.multiply(sp[:, :, None], x, out=out)
+    px -= p[:, :, None] * px.sum(1, keepdims=True)
+    return px
+
+
 class _SemanticBase(DenseResidual):
     kind = "semantic"
 
@@ -66,13 +74,15 @@ class SemanticResidual(_SemanticBase):
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_d, code_a, code_b = variables
-        depth, ok, ddp = self.decoder.at(code_d, jacobians)
+        depth, ok, ddp, slant = self.decoder.at_with_slant(code_d, jacobians,
+                                                           self.config.slant_max_deg)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * self.decoder.slant_weight(code_d, self.config.slant_max_deg)
+        weight = (ok & w.valid) * slant
         logits_a = self._logits_a(code_a)
         logits_b = self.l0_b + self.js_b @ code_b
-        return w, ddp, weight, logits_a, logits_b
+        T = w.column_map(sum(self.dofs[2:])) if jacobians else None
+        return w, ddp, weight, logits_a, logits_b, T
 
     def _logits_a(self, code_a):
         out = self.l0_a.copy()
@@ -82,21 +92,38 @@ class SemanticResidual(_SemanticBase):
             out[s:s + step] += self.js_a[idx] @ code_a
         return out
 
-    def rows(self, state, sl, jacobians):
-        w, ddp, weight, logits_a, logits_b = state
+    def column_map(self, state):
+        return state[5]
+
+    def residuals(self, state, sl):
+        w, weight, logits_a, logits_b = state[0], state[2], state[3], state[4]
         uv = w.uv[sl]
         p_a = softmax(logits_a[sl])
         lb, gu, gv = bilinear(logits_b, uv)
         p_b = softmax(lb)
-        r = p_a - p_b
-        if not jacobians:
-            return Rows(r, None, weight[sl])
-        j_sa = softmax_jvp(p_a, self.js_a[self.index[sl]])
-        j_sb = -softmax_jvp(p_b, gather_bilinear(self.js_b, uv))
-        duv = -softmax_jvp(p_b, np.stack([gu, gv], -1))  # k x C x 2
-        j_a, j_b, dr_dd = w.chain(w.point_gradient(duv[..., 0], duv[..., 1], sl), sl)
-        j_d = (dr_dd * ddp[sl, None], self.decoder.jp[sl][:, None, :])
-        return Rows(r, [j_a, j_b, j_d, j_sa, j_sb], weight[sl])
+        return p_a - p_b, weight[sl], (p_a, p_b, gu, gv, uv)
+
+    def fill_jacobians(self, state, sl, ctx, scale, out):
+        """The reduced rows [point terms (6), depth code, semantic codes A and B]."""
+        w, ddp = state[:2]
+        p_a, p_b, gu, gv, uv = ctx
+        k, c = p_a.shape
+        cd, cs_a, cs_b = self.dofs[2:]
+        out = out.reshape(k, c, -1)
+        sp_a = p_a * scale[:, None]  # the row scale, folded into the softmax Jacobians
+        sp_b = p_b * scale[:, None]
+        # dr/d(u, v) = -(diag(p_b) - p_b p_b^T) d logits_b / d(u, v)
+        duv = np.stack([gu, gv], -1)
+        duv = softmax_jvp_into(sp_b, p_b, duv, duv)
+        np.negative(duv, out=duv)
+        dr_dd = w.point_terms(duv[..., 0].copy(), duv[..., 1].copy(), None, sl, out[..., :6])
+        dr_dd *= ddp[sl, None]
+        np.multiply(dr_dd[:, :, None], self.decoder.jp[sl][:, None, :], out=out[..., 6:6 + cd])
+        o = 6 + cd
+        softmax_jvp_into(sp_a, p_a, self.js_a[self.index[sl]], out[..., o:o + cs_a])
+        dst = out[..., o + cs_a:]
+        softmax_jvp_into(sp_b, p_b, gather_bilinear(self.js_b, uv), dst)
+        np.negative(dst, out=dst)
 
 
 class FixedAssociationResidual(_SemanticBase):

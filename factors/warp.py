@@ -39,8 +39,8 @@ class Warp:
 
     Invalid points (behind B, invalid depth, outside B's image) have ``valid`` False and finite
     placeholder values (uv = 0, z = 1), so no NaN travels further. With Jacobians requested,
-    ``chain`` turns a residual's gradient with respect to the point p_B into its pose and depth
-    Jacobians, per chunk of points (no N x 2 x 6 arrays are kept).
+    ``chain`` (or ``fill_pose``) turns a residual's gradient with respect to the point p_B into
+    its pose and depth Jacobians, per chunk of points (no N x 2 x 6 arrays are kept).
     """
 
     uv: np.ndarray  # N x 2 pixel coordinates in B
@@ -48,12 +48,24 @@ class Warp:
     valid: np.ndarray  # N bool
     camera: Optional[PinholeCamera] = None
     R: Optional[np.ndarray] = None  # R_BA
-    q: Optional[np.ndarray] = None  # N x 3, R_BA p_A
-    p_b: Optional[np.ndarray] = None  # N x 3
-    ray_b: Optional[np.ndarray] = None  # N x 3, dp_B/dd
+    t: Optional[np.ndarray] = None  # t_BA
+    q3: Optional[np.ndarray] = None  # 3 x N, R_BA p_A (component rows: contiguous slices)
+    ray3: Optional[np.ndarray] = None  # 3 x N, dp_B/dd
     iz: Optional[np.ndarray] = None  # N, 1 / z (0 where invalid)
     xn: Optional[np.ndarray] = None  # N, x / z
     yn: Optional[np.ndarray] = None  # N, y / z
+
+    @property
+    def q(self) -> np.ndarray:  # N x 3 view
+        return self.q3.T
+
+    @property
+    def ray_b(self) -> np.ndarray:  # N x 3 view
+        return self.ray3.T
+
+    @property
+    def p_b(self) -> np.ndarray:  # N x 3
+        return (self.q3 + self.t[:, None]).T
 
     def point_gradient(self, gu: np.ndarray, gv: np.ndarray, sl: slice) -> np.ndarray:
         """d(.)/dp_B from d(.)/du, d(.)/dv (k or k x m each): k [x m] x 3, through pi."""
@@ -66,16 +78,70 @@ class Warp:
 
     def chain(self, dr_dp: np.ndarray, sl: slice):
         """(dr/dxi_A, dr/dxi_B (k [x m] x 6), dr/dd (k [x m])) from dr/dp_B (k [x m] x 3)."""
-        q, p_b, ray = self.q[sl], self.p_b[sl], self.ray_b[sl]
+        q, ray = self.q[sl], self.ray_b[sl]
         if dr_dp.ndim == 3:
-            q, p_b, ray = q[:, None], p_b[:, None], ray[:, None]
+            q, ray = q[:, None], ray[:, None]
+        c = cross(dr_dp, q)
         j_a = np.empty(dr_dp.shape[:-1] + (6,))
         j_b = np.empty(dr_dp.shape[:-1] + (6,))
-        j_a[..., :3] = -(cross(dr_dp, q) @ self.R)
+        j_a[..., :3] = -(c @ self.R)
         j_a[..., 3:] = dr_dp @ self.R
-        j_b[..., :3] = cross(dr_dp, p_b)
+        j_b[..., :3] = c + cross(dr_dp, self.t)  # dr_dp x p_B, p_B = q + t
         j_b[..., 3:] = -dr_dp
         return j_a, j_b, (dr_dp * ray).sum(-1)
+
+    def pose_map(self, pose_a: bool = True, pose_b: bool = True) -> np.ndarray:
+        """6 x (6 [+ 6]) constant B with [dr/dxi_A, dr/dxi_B] = [dr/dp_B x q, dr/dp_B] B
+        (the chain above: both pose blocks are linear in these 6 numbers per point)."""
+        R, t = self.R, self.t
+        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        eye, zero = np.eye(3), np.zeros((3, 3))
+        cols = []
+        if pose_a:
+            cols.append(np.block([[-R, zero], [zero, R]]))
+        if pose_b:
+            cols.append(np.block([[eye, zero], [tx, -eye]]))
+        return np.hstack(cols)
+
+    def column_map(self, codes: int, pose_a: bool = True, pose_b: bool = True) -> np.ndarray:
+        """T with [pose blocks, code blocks] = [point terms (6), code columns] T: the pose map
+        and the identity on ``codes`` code columns (see ``DenseResidual.column_map``)."""
+        B = self.pose_map(pose_a, pose_b)
+        T = np.zeros((6 + codes, B.shape[1] + codes))
+        T[:6, :B.shape[1]] = B
+        T[6:, B.shape[1]:] = np.eye(codes)
+        return T
+
+    def point_terms(self, gu: np.ndarray, gv: np.ndarray, gz, sl: slice, out: np.ndarray):
+        """Fill ``out`` (gu.shape x 6) with [dr/dp_B x q, dr/dp_B] for residual rows whose
+        gradient is (gu, gv) (k or k x m) in pixels plus ``gz`` (None, a number or like gu)
+        along z_B; returns dr/dd (like gu). One pass per column, no x 3 temporaries.
+        ``gu`` and ``gv`` are overwritten."""
+        cam = self.camera
+        per_point = (slice(None), None) if gu.ndim == 2 else slice(None)
+        iz = self.iz[sl][per_point]
+        a = np.multiply(gu, iz, out=out[..., 3])
+        a *= cam.fx
+        b = np.multiply(gv, iz, out=out[..., 4])
+        b *= cam.fy
+        c = np.multiply(a, self.xn[sl][per_point], out=out[..., 5])
+        c += np.multiply(b, self.yn[sl][per_point], out=gu)
+        np.negative(c, out=c)
+        if gz is not None:
+            c += gz
+        q0, q1, q2 = (self.q3[i, sl][per_point] for i in range(3))
+        tmp = gu
+        np.multiply(b, q2, out=out[..., 0])
+        out[..., 0] -= np.multiply(c, q1, out=tmp)
+        np.multiply(c, q0, out=out[..., 1])
+        out[..., 1] -= np.multiply(a, q2, out=tmp)
+        np.multiply(a, q1, out=out[..., 2])
+        out[..., 2] -= np.multiply(b, q0, out=tmp)
+        r0, r1, r2 = (self.ray3[i, sl][per_point] for i in range(3))
+        dd = np.multiply(a, r0, out=gv)
+        dd += np.multiply(b, r1, out=tmp)
+        dd += np.multiply(c, r2, out=tmp)
+        return dd
 
 
 def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba: gtsam.Pose3,
@@ -85,20 +151,26 @@ def warp(camera_b: PinholeCamera, rays_a: np.ndarray, depth_a: np.ndarray, T_ba:
     R, t = M[:3, :3], M[:3, 3]
     valid = np.isfinite(depth_a) & (depth_a > 0)
     d = np.where(valid, depth_a, 1.0)
-    ray_b = rays_a @ R.T  # dp_B/dd
-    q = ray_b * d[:, None]  # R p_A
-    p_b = q + t
-    z = p_b[:, 2]
+    ray3 = R @ rays_a.T  # 3 x N, dp_B/dd
+    q3 = ray3 * d  # R p_A
+    z = q3[2] + t[2]
     valid &= z > min_depth
     iz = 1.0 / np.where(valid, z, 1.0)
-    xn, yn = p_b[:, 0] * iz, p_b[:, 1] * iz
-    uv = np.stack([camera_b.fx * xn + camera_b.cx, camera_b.fy * yn + camera_b.cy], -1)
+    xn = q3[0] + t[0]
+    xn *= iz
+    yn = q3[1] + t[1]
+    yn *= iz
+    uv = np.empty((len(d), 2))
+    np.multiply(xn, camera_b.fx, out=uv[:, 0])
+    uv[:, 0] += camera_b.cx
+    np.multiply(yn, camera_b.fy, out=uv[:, 1])
+    uv[:, 1] += camera_b.cy
     valid &= camera_b.in_image(uv)
     uv[~valid] = 0.0
     out = Warp(uv, np.where(valid, z, 1.0), valid)
     if jacobians:
         iz[~valid] = 0.0  # zero Jacobians at invalid points
-        out.camera, out.R, out.q, out.p_b, out.ray_b = camera_b, R, q, p_b, ray_b
+        out.camera, out.R, out.t, out.q3, out.ray3 = camera_b, R, t, q3, ray3
         out.iz, out.xn, out.yn = iz, xn, yn
     return out
 
@@ -115,6 +187,37 @@ def bilinear_corners(uv: np.ndarray, h: int, w: int):
     idx = np.stack([i00, i00 + 1, i00 + w, i00 + w + 1], -1)
     wts = np.stack([(1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av], -1)
     return idx, wts
+
+
+def bilinear_grad(flat: np.ndarray, h: int, w: int, uv: np.ndarray):
+    """``geometry.bilinear`` of a flat (H*W) image at N x 2 in-image coordinates, by flat
+    indices: (values, d/du, d/dv, flat index of the top-left corner, au, av)."""
+    u = np.clip(uv[:, 0], 0, w - 1)
+    v = np.clip(uv[:, 1], 0, h - 1)
+    u0 = np.minimum(np.floor(u).astype(np.int64), w - 2)
+    v0 = np.minimum(np.floor(v).astype(np.int64), h - 2)
+    au, av = u - u0, v - v0
+    i00 = v0 * w
+    i00 += u0
+    f00 = np.take(flat, i00)
+    d_top = np.take(flat, i00 + 1)
+    d_top -= f00  # i01 - i00
+    i10 = i00 + w
+    f10 = np.take(flat, i10)
+    i10 += 1
+    d_bot = np.take(flat, i10)
+    d_bot -= f10  # i11 - i10
+    top = au * d_top
+    top += f00
+    bot = au * d_bot
+    bot += f10
+    dv = bot - top
+    val = av * dv
+    val += top
+    du = d_bot - d_top
+    du *= av
+    du += d_top  # (1 - av) d_top + av d_bot
+    return val, du, dv, i00, au, av
 
 
 def gather_corners(flat: np.ndarray, idx: np.ndarray, wts: np.ndarray) -> np.ndarray:
@@ -172,6 +275,15 @@ class DepthDecoder:
         rays = camera.rays().reshape(-1, 3)[index]
         self.ray_x, self.ray_y = rays[:, 0], rays[:, 1]
         self.ray_norm = np.linalg.norm(rays, axis=1)
+        # the pixels that depth and slant need together, so one product Jp c serves both
+        needed = np.unique(np.concatenate([index, self.neighbours.ravel()]))
+        if np.array_equal(needed, index):  # stride 1: the sampled pixels are all of them
+            self._pos_index, self._p0_n, self._jp_n = None, self.p0, self.jp
+        else:
+            self._pos_index = np.searchsorted(needed, index)
+            self._p0_n = prox0.reshape(-1)[needed]
+            self._jp_n = prox_jacobian.reshape(-1, prox_jacobian.shape[-1])[needed]
+        self._pos_neighbours = np.searchsorted(needed, self.neighbours)
 
     def at(self, code: np.ndarray, jacobians: bool):
         """(depth N, valid N, dd/dp N or None); depth is 1 and dd/dp 0 where invalid.
@@ -179,7 +291,19 @@ class DepthDecoder:
         The code Jacobian is dd/dp[:, None] * self.jp: factors hand it to the base factored,
         as (dr/dd * dd/dp, self.jp[sl]), so the N x Cd product is formed once, in the buffer.
         """
-        p = self.p0 + self.jp @ code
+        return self._depth(self.p0 + self.jp @ code, jacobians)
+
+    def at_with_slant(self, code: np.ndarray, jacobians: bool, max_angle_deg: Optional[float]):
+        """(depth, valid, dd/dp, slant weight): ``at`` and ``slant_weight`` from one product."""
+        if max_angle_deg is None:
+            return self.at(code, jacobians) + (np.ones(len(self.index)),)
+        pn = self._p0_n + self._jp_n @ code
+        p = pn if self._pos_index is None else pn[self._pos_index]
+        d = proximity_to_depth(np.clip(pn, MIN_PROXIMITY, 1.0))[self._pos_neighbours]
+        return self._depth(p, jacobians) + (self._slant(d, max_angle_deg),)
+
+    @staticmethod
+    def _depth(p: np.ndarray, jacobians: bool):
         valid = (p > MIN_PROXIMITY) & (p < 1.0)
         ps = np.where(valid, p, 0.5)
         depth = np.where(valid, proximity_to_depth(ps), 1.0)
@@ -201,7 +325,10 @@ class DepthDecoder:
         """
         if max_angle_deg is None:
             return np.ones(len(self.index))
-        d = self.image(code).reshape(-1)[self.neighbours]  # 4 x N
+        return self._slant(self.image(code).reshape(-1)[self.neighbours], max_angle_deg)
+
+    def _slant(self, d: np.ndarray, max_angle_deg: float) -> np.ndarray:
+        """The slant weight from the 4 x N neighbour depths."""
         o = self.offsets
         # X = d ray, rays of horizontal neighbours differ by (offset / fx) e_x (vertical: e_y), so
         # dX/du ~ a ray + b e_x and dX/dv ~ c ray + e e_y; their cross product in closed form:
