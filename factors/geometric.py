@@ -17,6 +17,9 @@ from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
 from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
 
 
+CORNER_ROWS = 1024  # points per gather of Jp_B's corner rows (4 x 1024 x Cd: ~1 MB at Cd 32)
+
+
 class GeometricResidual(DenseResidual):
     kind = "geometric"
 
@@ -80,8 +83,6 @@ class GeometricResidual(DenseResidual):
         # then one (1 x 4) (4 x Cd) product per point
         wd = self.camera.width
         idx = np.add(i00[:, None], self._corner_offsets, out=self.scratch_int("corners", (k, 4)))
-        corners = np.take(self._jp_b_flat, idx, axis=0, out=self.scratch("corner_rows",
-                                                                         (k, 4, cd_b)))
         wts = self.scratch("corner_weights", (k, 1, 4))
         bu = np.subtract(1.0, au)
         bv = np.subtract(1.0, av)
@@ -91,7 +92,13 @@ class GeometricResidual(DenseResidual):
         np.multiply(au, bv, out=wts[:, 0, 1])
         np.multiply(bu, av, out=wts[:, 0, 2])
         np.multiply(au, av, out=wts[:, 0, 3])
-        np.matmul(wts, corners, out=out[:, None, 6 + cd_a:])
+        dst = out[:, None, 6 + cd_a:]
+        step = CORNER_ROWS  # the gathered rows stay in cache until the product reads them
+        for s in range(0, k, step):
+            e = min(s + step, k)
+            corners = np.take(self._jp_b_flat, idx[s:e], axis=0,
+                              out=self.scratch("corner_rows", (e - s, 4, cd_b)))
+            np.matmul(wts[s:e], corners, out=dst[s:e])
 
 
 class GeometricFactor(DenseFactor):

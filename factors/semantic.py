@@ -18,7 +18,7 @@ import numpy as np
 from scenecode_graph.geometry import bilinear, relative_pose
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import (bilinear_corners, gather_bilinear, gather_corners,
+from .warp import (bilinear_corners, gather_corners,
                    occlusion_weight, strided_pixels, warp)
 
 
@@ -33,12 +33,14 @@ def softmax_jvp(p: np.ndarray, x: np.ndarray) -> np.ndarray:
     return px - p[:, :, None] * px.sum(1, keepdims=True)
 
 
-def softmax_jvp_into(sp: np.ndarray, p: np.ndarray, x: np.ndarray, out: np.ndarray):
-    """``out`` = (diag(sp) - sp p^T) x, i.e. s (diag(p) - p p^T) x with sp = s p (k x C),
-    x (k x C x q); ``out`` may be ``x``."""
-    px = np.multiply(sp[:, :, None], x, out=out)
-    px -= p[:, :, None] * px.sum(1, keepdims=True)
-    return px
+def softmax_jvp_into(sp: np.ndarray, p: np.ndarray, x: np.ndarray, out: np.ndarray,
+                     tmp: Optional[np.ndarray] = None):
+    """``out`` = s (diag(p) - p p^T) x = sp * (x - p^T x), sp = s p (k x C), x (k x C x q):
+    one pass over ``out`` (typically a strided slice of the reduction buffer); ``out`` may be
+    ``x``; ``tmp`` (like ``x``) a work array."""
+    ptx = np.matmul(p[:, None, :], x)  # k x 1 x q
+    d = np.subtract(x, ptx, out=tmp)
+    return np.multiply(d, sp[:, :, None], out=out)
 
 
 class _SemanticBase(DenseResidual):
@@ -54,6 +56,13 @@ class _SemanticBase(DenseResidual):
         self.l0_a = l0_a.reshape(h * w, c)[index]
         self.js_a = js_a.reshape(h * w, c, -1)  # gathered per chunk: no N x C x Cs copy
         self.l0_b, self.js_b = l0_b, js_b
+        self._all_pixels = np.array_equal(index, np.arange(h * w))
+        self._js_b_flat = np.ascontiguousarray(js_b).reshape(h * w, -1)
+        self._corner_offsets = np.array([0, 1, w, w + 1])
+
+    def js_a_at(self, sl: slice) -> np.ndarray:
+        """Js_A at the sampled points ``sl`` (a view where every pixel is sampled)."""
+        return self.js_a[sl] if self._all_pixels else self.js_a[self.index[sl]]
 
 
 class SemanticResidual(_SemanticBase):
@@ -88,8 +97,7 @@ class SemanticResidual(_SemanticBase):
         out = self.l0_a.copy()
         step = max(1, self.config.chunk_rows)
         for s in range(0, len(self.index), step):
-            idx = self.index[s:s + step]
-            out[s:s + step] += self.js_a[idx] @ code_a
+            out[s:s + step] += self.js_a_at(slice(s, s + step)) @ code_a
         return out
 
     def column_map(self, state):
@@ -120,10 +128,27 @@ class SemanticResidual(_SemanticBase):
         dr_dd *= ddp[sl, None]
         np.multiply(dr_dd[:, :, None], self.decoder.jp[sl][:, None, :], out=out[..., 6:6 + cd])
         o = 6 + cd
-        softmax_jvp_into(sp_a, p_a, self.js_a[self.index[sl]], out[..., o:o + cs_a])
+        softmax_jvp_into(sp_a, p_a, self.js_a_at(sl), out[..., o:o + cs_a],
+                         self.scratch("jvp", (k, c, cs_a)))
         dst = out[..., o + cs_a:]
-        softmax_jvp_into(sp_b, p_b, gather_bilinear(self.js_b, uv), dst)
+        softmax_jvp_into(sp_b, p_b, self._js_b_at(uv, k, c, cs_b), dst,
+                         self.scratch("jvp", (k, c, cs_b)))
         np.negative(dst, out=dst)
+
+    def _js_b_at(self, uv, k, c, cs):
+        """Bilinear Js_B at ``uv`` (k x C x Cs): the 4 corner rows gathered per block of
+        points (kept in cache), one (1 x 4) (4 x C Cs) product per point."""
+        h, wd = self.camera.shape
+        idx, wts = bilinear_corners(uv, h, wd)
+        out = self.scratch("js_b", (k, 1, c * cs))
+        wts = wts[:, None, :]
+        step = max(1, 2 ** 17 // (c * cs))  # ~1 MB of gathered rows
+        for s in range(0, k, step):
+            e = min(s + step, k)
+            rows = np.take(self._js_b_flat, idx[s:e], axis=0,
+                           out=self.scratch("js_b_corners", (e - s, 4, c * cs)))
+            np.matmul(wts[s:e], rows, out=out[s:e])
+        return out.reshape(k, c, cs)
 
 
 class FixedAssociationResidual(_SemanticBase):
