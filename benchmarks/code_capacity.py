@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import write_result
+from .common import save_figure, write_result
 
 TEST_SCENE_OFFSET = 900_000  # held-out scenes 900000.. (not used by other benchmarks)
 
@@ -106,10 +106,7 @@ def plot(results, path: Path):
         ax.set_title(label, fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 if __name__ == "__main__":

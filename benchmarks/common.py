@@ -1,12 +1,12 @@
 """Shared helpers of the benchmark scripts: machine description and atomic JSON results."""
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
-import tempfile
 from pathlib import Path
+
+from scenecode_graph.atomic import atomic_open, atomic_write_json
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -33,17 +33,16 @@ def write_result(name: str, data: dict, results_dir: Path = None) -> Path:
     payload = dict(data)
     payload.setdefault("machine", machine_description())
     payload.setdefault("command", " ".join(["python -m", _module_name()] + sys.argv[1:]))
-    path = out_dir / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=str(out_dir))
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    return atomic_write_json(out_dir / f"{name}.json", payload)
+
+
+def save_figure(fig, path) -> Path:
+    """Save a matplotlib figure atomically and close it."""
+    import matplotlib.pyplot as plt
+    path = Path(path)
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110)
+    plt.close(fig)
     return path
 
 

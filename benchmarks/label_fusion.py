@@ -24,7 +24,7 @@ from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.label_fusion import FusionConfig, METHODS, fuse_all
 from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
 
-from .common import write_result
+from .common import save_figure, write_result
 
 BASELINES = ("small", "default", "large")
 REFS_PER_SEQUENCE = 2
@@ -50,10 +50,7 @@ def example_figure(path: Path, frames, fused_by_n, views):
         ax.axis("off")
     fig.suptitle(f"{len(frames)}-view label fusion", fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 def main(argv=None):

@@ -23,7 +23,7 @@ from scenecode_graph.evaluation import evaluate_run
 from scenecode_graph.metrics import trajectory_length
 from scenecode_graph.slam import SemanticSlam, SlamConfig
 
-from .common import write_result
+from .common import save_figure, write_result
 
 SCENE_OFFSET = 800_000  # held-out scenes 800000.. (not used by other benchmarks)
 KEYS = ("ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
@@ -85,10 +85,7 @@ def plot(results, path: Path):
     ax.set_title("sliding-window mapping cost as the map grows", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 def main(argv=None):

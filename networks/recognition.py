@@ -5,7 +5,6 @@ channels); both only exist during training (paper Fig. 2, dashed boxes).
 """
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 

@@ -29,3 +29,15 @@ class ModelError(SceneCodeError, ValueError):
 
 class FactorError(SceneCodeError, ValueError):
     """Bad input to a factor; the message names the factor and its keys."""
+
+
+def run_cli(body, argv=None) -> int:
+    """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
+    status 2 (a clear message naming the file or value, not a traceback)."""
+    import sys
+    try:
+        status = body(argv)
+    except SceneCodeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return status if isinstance(status, int) else 0

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Dict, Optional
 
-import numpy as np
 
 from .keyframes import KeyframeMap
 from .metrics import DepthAccumulator, SemanticAccumulator, ate_rmse

@@ -19,7 +19,7 @@ from typing import List, Sequence
 import numpy as np
 
 from .data.frame import Frame
-from .errors import DataError, SceneCodeError
+from .errors import DataError, run_cli
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
 
@@ -35,11 +35,7 @@ def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[F
 
 
 def main(argv=None) -> int:
-    try:
-        return _main(argv)
-    except SceneCodeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(_main, argv)
 
 
 def _main(argv=None) -> int:

@@ -16,10 +16,9 @@ The graph is a plain ``gtsam.NonlinearFactorGraph``: users may add their own fac
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Iterable, List, Optional, Sequence, Tuple
 
 import gtsam
-import numpy as np
 
 from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
                      GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)

@@ -8,7 +8,7 @@ stage per iteration is returned, so callers (benchmarks, rerun) can show what ea
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Callable, Iterable, List, Optional, Sequence, Tuple
 
 import gtsam
 

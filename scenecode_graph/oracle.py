@@ -12,24 +12,12 @@ from typing import List, Optional
 
 import numpy as np
 
+from factors.scene import smooth_fields
+
 from .classes import NUM_CLASSES
 from .data.frame import Frame
 from .errors import DataError
 from .linear_decoding import LinearDecoding, depth_to_proximity
-
-
-def smooth_basis(rng: np.random.Generator, h: int, w: int, n: int, freq: float = 2.0,
-                 waves: int = 3) -> np.ndarray:
-    """H x W x n fields, each a sum of random low-frequency sinusoids with amplitude ~1."""
-    v, u = np.mgrid[0:h, 0:w]
-    x, y = u / w, v / h
-    out = np.zeros((h, w, n))
-    for _ in range(waves):
-        fx, fy = rng.uniform(-freq, freq, (2, n))
-        ph = rng.uniform(0, 2 * np.pi, n)
-        out += rng.normal(size=n) / np.sqrt(waves) * np.sin(
-            2 * np.pi * (x[..., None] * fx + y[..., None] * fy) + ph)
-    return out
 
 
 def oracle_decoding(frame: Frame, rng: np.random.Generator, depth_code: np.ndarray,
@@ -39,7 +27,7 @@ def oracle_decoding(frame: Frame, rng: np.random.Generator, depth_code: np.ndarr
     """Pyramid of LinearDecodings that equal the truth at (depth_code, semantic_code)."""
     h, w = frame.camera.shape
     cd = len(depth_code)
-    jp = prox_scale * smooth_basis(rng, h, w, cd)
+    jp = prox_scale * smooth_fields(rng, h, w, cd, 3, 2.0)
     p_true = depth_to_proximity(frame.depth.astype(np.float64))
     prox0 = p_true - jp @ depth_code
     l0 = js = None
@@ -47,7 +35,8 @@ def oracle_decoding(frame: Frame, rng: np.random.Generator, depth_code: np.ndarr
         cs = len(semantic_code)
         onehot = np.eye(NUM_CLASSES + 1)[frame.labels][..., 1:]  # unknown -> all zero
         true_logits = confidence * onehot
-        js = logit_scale * smooth_basis(rng, h, w, NUM_CLASSES * cs).reshape(h, w, NUM_CLASSES, cs)
+        js = logit_scale * smooth_fields(rng, h, w, NUM_CLASSES * cs, 3, 2.0).reshape(
+            h, w, NUM_CLASSES, cs)
         l0 = true_logits - js @ semantic_code
     base = LinearDecoding(frame.camera, frame.gray, prox0, jp, l0, js, None)
     return base.pyramid(levels)

@@ -1,9 +1,7 @@
 """Result files, all written atomically: trajectories, depth / label / entropy PNGs, metrics.json.
 
-Every writer goes through ``atomic_open``: the data goes to a temp file in the target's folder,
-is flushed to disk, and only then replaces the target with ``os.replace``. An exception or a
-kill mid-write leaves the previous file (or none) in place, never half a file; the temp file is
-removed on an exception (a killed process can leave a hidden ``.NAME.*.tmp`` beside it).
+Every writer goes through ``scenecode_graph.atomic`` (temp file beside the target, fsync,
+``os.replace``): a kill mid-write leaves the previous file (or none), never half a file.
 
 Formats
   * trajectory: TUM RGB-D, one line per pose ``timestamp tx ty tz qx qy qz qw`` (T_world_cam,
@@ -20,13 +18,9 @@ Formats
 """
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
 import numpy as np
@@ -35,89 +29,15 @@ from .classes import NUM_CLASSES, colourise
 from .data import image_io
 from .data.folder_format import DEPTH_FACTOR
 from .errors import DataError
+from .atomic import (FILE_MODE, PathLike, atomic_open, atomic_write_bytes, atomic_write_json,  # noqa: F401
+                     atomic_write_text, make_temp_beside, to_jsonable)
 from .geometry import pose_from_tum, pose_to_tum
-
-PathLike = Union[str, Path]
 
 METRIC_KEYS = (
     "ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
     "miou_zero_code", "miou_fused", "frames_per_second",
 )
 MAX_ENTROPY = math.log(NUM_CLASSES)
-
-
-def _read_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-# mkstemp makes 0600 files; results get the mode an ordinary open() would give them
-FILE_MODE = 0o666 & ~_read_umask()
-
-
-def make_temp_beside(path: Path) -> Tuple[int, str]:
-    """A temp file (fd, name) in ``path``'s folder, hidden, with the usual file mode."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    os.chmod(tmp, FILE_MODE)
-    return fd, tmp
-
-
-# -- atomic writing ------------------------------------------------------------------------
-@contextmanager
-def atomic_open(path: PathLike, mode: str = "w") -> Iterator:
-    """Open a temp file beside ``path`` for writing; it replaces ``path`` only on success."""
-    if mode not in ("w", "wb"):
-        raise ValueError(f"atomic_open writes whole files: mode 'w' or 'wb', not {mode!r}")
-    fd, tmp = make_temp_beside(Path(path))
-    try:
-        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, Path(path))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
-    with atomic_open(path, "wb") as f:
-        f.write(data)
-    return Path(path)
-
-
-def atomic_write_text(path: PathLike, text: str) -> Path:
-    with atomic_open(path, "w") as f:
-        f.write(text)
-    return Path(path)
-
-
-def to_jsonable(obj):
-    """numpy scalars/arrays to Python, NaN/inf to None, Paths to str (recursively)."""
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
-def atomic_write_json(path: PathLike, obj, indent: int = 2) -> Path:
-    """JSON of ``obj`` (through ``to_jsonable``: strict JSON, NaN becomes null)."""
-    text = json.dumps(to_jsonable(obj), indent=indent, allow_nan=False, sort_keys=False)
-    return atomic_write_text(path, text + "\n")
 
 
 def _png_bytes(img: np.ndarray, path: PathLike) -> bytes:

@@ -18,9 +18,8 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 
-from .errors import DataError, SceneCodeError
+from .errors import DataError, run_cli
 
 DATASETS = ("synthetic", "folder", "tum", "7scenes", "scenenet")
 
@@ -212,12 +211,7 @@ def summary(m, frames, keyframes, skipped, out) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    try:
-        run(args)
-    except SceneCodeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(lambda _: run(args))
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ tracks the next frame against the keyframe again, so a bad frame never enters th
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import Sequence, Tuple
 
 import gtsam
 import numpy as np

@@ -24,7 +24,7 @@ from networks.data import TensorData
 from networks.plot import plot_history
 from networks.training import Trainer
 
-from .errors import SceneCodeError
+from .errors import run_cli
 
 log = logging.getLogger("scenecode_graph.train")
 
@@ -118,12 +118,7 @@ def setup_distributed(device_arg):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    try:
-        run(args)
-        return 0
-    except SceneCodeError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_cli(lambda _: run(args))
 
 
 def run(args) -> Trainer:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 
 from .data.frame import Frame
-from .errors import SceneCodeError
+from .errors import run_cli
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
 
@@ -53,11 +53,7 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
 
 
 def main(argv=None) -> int:
-    try:
-        return _main(argv)
-    except SceneCodeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(_main, argv)
 
 
 def _main(argv=None) -> int:

@@ -9,7 +9,7 @@ from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.graph_builder import GraphConfig, build_graph, overlapping_pairs
 from scenecode_graph.keyframes import KeyframeMap
 from scenecode_graph.keys import S, X
-from scenecode_graph.label_fusion import FusionConfig, FusionView, code_fusion, fuse_all
+from scenecode_graph.label_fusion import FusionConfig, FusionView, fuse_all
 from scenecode_graph.mapping import MappingConfig, optimise_map
 from scenecode_graph.metrics import SemanticAccumulator, depth_metrics
 from scenecode_graph.oracle import oracle_decoding

@@ -3,11 +3,7 @@ import json
 
 import cv2
 import numpy as np
-import pytest
-import torch
 
-from networks import NetworkConfig, SceneCodeNet
-from networks.checkpoint import save_checkpoint
 from scenecode_graph import fuse_labels, two_view
 from scenecode_graph.data.folder_format import FolderWriter
 from scenecode_graph.data.frame import Frame
@@ -15,18 +11,10 @@ from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.label_fusion import METHODS
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "model.pt"
-    save_checkpoint(path, SceneCodeNet(NetworkConfig()).eval())
-    return path
-
-
-def test_fuse_labels_writes_every_method(tmp_path, model_path):
+def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     out = tmp_path / "fusion"
     rc = fuse_labels.main(["--dataset", "synthetic", "--frames", "0", "1", "2", "--model",
-                           str(model_path), "--out", str(out)])
+                           str(untrained_model_path), "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "fusion.json").read_text())
     assert set(summary["methods"]) == set(METHODS)
@@ -35,18 +23,18 @@ def test_fuse_labels_writes_every_method(tmp_path, model_path):
         assert 0 <= summary["methods"][m]["miou"] <= 1
 
 
-def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, model_path, capsys):
+def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_model_path, capsys):
     frames = [Frame(f.rgb, f.camera, labels=f.labels) for f in
               SyntheticSequence(seed=2, num_frames=2, width=128, height=96)]
     seq = FolderWriter(tmp_path / "d").write_sequence("s", frames)
     rc = fuse_labels.main(["--dataset", "folder", "--path", str(seq), "--frames", "0", "1",
-                           "--model", str(model_path), "--out", str(tmp_path / "o")])
+                           "--model", str(untrained_model_path), "--out", str(tmp_path / "o")])
     assert rc == 2
     err = capsys.readouterr().err
     assert "needs a depth image and a pose" in err and "000000.png" in err
 
 
-def test_two_view_cli_from_two_image_files(tmp_path, model_path):
+def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
     paths = []
     for i in (0, 2):
@@ -54,7 +42,7 @@ def test_two_view_cli_from_two_image_files(tmp_path, model_path):
         cv2.imwrite(str(p), (seq[i].rgb[..., ::-1] * 255).astype(np.uint8))
         paths.append(str(p))
     out = tmp_path / "tv"
-    rc = two_view.main(paths + ["--model", str(model_path), "--out", str(out)])
+    rc = two_view.main(paths + ["--model", str(untrained_model_path), "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "two_view.json").read_text())
     assert np.allclose(np.array(summary["T_ba_matrix"])[3], [0, 0, 0, 1])

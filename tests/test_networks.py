@@ -1,5 +1,4 @@
 """The multitask CVAE: exact linear decoders, precompute shapes, configs, checkpoints, losses."""
-import json
 
 import numpy as np
 import pytest

@@ -4,6 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from scenecode_graph import atomic
 from scenecode_graph import outputs as O
 from scenecode_graph.classes import colourise
 from scenecode_graph.data import image_io
@@ -34,7 +35,7 @@ def test_failing_writer_keeps_old_png_and_json(tmp_path, monkeypatch):
 
     def boom(*a, **k):
         raise OSError("disk full")
-    monkeypatch.setattr(O.os, "fsync", boom)  # fails after the bytes went to the temp file
+    monkeypatch.setattr(atomic.os, "fsync", boom)  # fails after the bytes went to the temp file
     with pytest.raises(OSError):
         O.write_depth_png(png, np.full((3, 4), 2.0))
     with pytest.raises(OSError):

@@ -5,7 +5,7 @@ import pytest
 from scenecode_graph.data.frame import Frame
 from scenecode_graph.errors import DataError
 from scenecode_graph.geometry import PinholeCamera
-from scenecode_graph.keys import D, S, X
+from scenecode_graph.keys import D, X
 from scenecode_graph.rerun_log import RerunLogger, graph_elements, read_rrd_entities
 
 

@@ -3,12 +3,8 @@ import json
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
 
-from networks import NetworkConfig, SceneCodeNet
-from networks.checkpoint import save_checkpoint
 from scenecode_graph import run_sequence
 from scenecode_graph.data.folder_format import FolderWriter
 from scenecode_graph.data.synthetic import SyntheticSequence
@@ -18,19 +14,10 @@ METRICS = {"ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_ab
            "miou_zero_code", "miou_fused", "frames_per_second"}
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    """An untrained model: gives the resolution; --oracle replaces its predictions."""
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "model.pt"
-    save_checkpoint(path, SceneCodeNet(NetworkConfig()).eval())
-    return path
-
-
-def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, model_path):
+def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_model_path):
     out = tmp_path / "out"
     rrd = tmp_path / "run.rrd"
-    rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(model_path), "--out",
+    rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path), "--out",
                             str(out), "--rerun", f"save:{rrd}", "--quiet"])
     assert rc == 0
     traj = [l for l in (out / "trajectory.txt").read_text().splitlines() if not l.startswith("#")]
@@ -57,13 +44,13 @@ def _write_folder(root: Path, n=6):
     return FolderWriter(root).write_sequence("seq", frames), frames
 
 
-def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, model_path):
+def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_path):
     seq, _ = _write_folder(tmp_path / "data")
     (seq / "rgb" / "000002.png").write_bytes(b"not a png")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
-                                str(model_path), "--out", str(tmp_path / "out"), "--quiet"])
+                                str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
     assert rc == 0
     assert any("frame 2 skipped" in str(w.message) and "000002.png" in str(w.message)
                for w in caught)
@@ -71,28 +58,28 @@ def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, model_path):
     assert len([l for l in traj if not l.startswith("#")]) == 5
 
 
-def test_missing_frame_in_a_folder_is_a_clear_error(tmp_path, model_path, capsys):
+def test_missing_frame_in_a_folder_is_a_clear_error(tmp_path, untrained_model_path, capsys):
     seq, _ = _write_folder(tmp_path / "data")
     (seq / "rgb" / "000004.png").unlink()
     rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--model",
-                            str(model_path), "--out", str(tmp_path / "out"), "--quiet"])
+                            str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
     assert rc == 2
     assert "000004.png" in capsys.readouterr().err
 
 
-def test_too_short_a_sequence_is_refused_clearly(tmp_path, model_path, capsys):
+def test_too_short_a_sequence_is_refused_clearly(tmp_path, untrained_model_path, capsys):
     seq, _ = _write_folder(tmp_path / "data", n=2)
     rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--end", "1", "--model",
-                            str(model_path), "--out", str(tmp_path / "out"), "--quiet"])
+                            str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
     assert rc == 2
     assert "at least two are needed" in capsys.readouterr().err
 
 
-def test_unknown_format_and_missing_path_are_refused(tmp_path, model_path, capsys):
+def test_unknown_format_and_missing_path_are_refused(tmp_path, untrained_model_path, capsys):
     with pytest.raises(SystemExit):
         run_sequence.main(["--dataset", "bogus"])
-    rc = run_sequence.main(["--dataset", "tum", "--model", str(model_path), "--quiet"])
+    rc = run_sequence.main(["--dataset", "tum", "--model", str(untrained_model_path), "--quiet"])
     assert rc == 2 and "needs --path" in capsys.readouterr().err
     rc = run_sequence.main(["--dataset", "tum", "--path", str(tmp_path / "nowhere"), "--model",
-                            str(model_path), "--quiet"])
+                            str(untrained_model_path), "--quiet"])
     assert rc == 2 and "nowhere" in capsys.readouterr().err

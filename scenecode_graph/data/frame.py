@@ -12,7 +12,7 @@ A ``Frame`` holds
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Iterator, Optional
 
 import gtsam

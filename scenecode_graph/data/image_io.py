@@ -14,14 +14,13 @@ Writers encode in memory and replace the target atomically (temp file in the sam
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Iterable, Optional, Union
 
 import numpy as np
 
 from ..classes import NUM_CLASSES
+from ..atomic import atomic_write_bytes
 from ..errors import DataError
 
 PathLike = Union[str, Path]
@@ -127,18 +126,8 @@ def check_same_size(image_shape, other: np.ndarray, what: str, path: PathLike):
 
 # -- writing ---------------------------------------------------------------------------------
 def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temp file in the same folder and ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write ``data`` to ``path`` atomically (``scenecode_graph.atomic``)."""
+    return atomic_write_bytes(path, data)
 
 
 def _write_png(path: PathLike, img: np.ndarray) -> Path:
