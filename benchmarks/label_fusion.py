@@ -27,6 +27,7 @@ from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statist
 from .common import save_figure, write_result
 
 BASELINES = ("small", "default", "large")
+SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the first held-out ones)
 REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
 
@@ -73,8 +74,9 @@ def main(argv=None):
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
     done, t0 = 0, time.time()
     for s in range(n_seq):
-        seq = SyntheticSequence(seed=held_out_seed(s), num_frames=FRAMES_PER_SEQUENCE, width=W,
-                                height=H, baseline=BASELINES[s % len(BASELINES)])
+        seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + s),
+                                num_frames=FRAMES_PER_SEQUENCE, width=W, height=H,
+                                baseline=BASELINES[s % len(BASELINES)])
         frames = list(seq)
         poses_all.append([f.pose for f in frames])
         for r in range(REFS_PER_SEQUENCE):
