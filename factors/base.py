@@ -9,6 +9,11 @@ A factor type is two small classes (see docs/adding_a_factor.md):
   the points ``sl`` (the base walks the points in chunks, so no N x n matrix is ever formed);
 * a :class:`DenseFactor` subclass (a ``gtsam.CustomFactor``) that builds the core.
 
+Optional fast path (the built-in two-view factors use it): instead of ``rows``, implement
+``residuals`` and ``fill_jacobians``, which writes the robustly scaled Jacobian rows straight
+into the reduction buffer, and optionally ``column_map`` (J = J_red T with fewer columns in
+J_red, so the per-chunk reduction is narrower; H and g follow as T^T (J_red^T [J_red r])).
+
 The core, not the factor, is what GTSAM's callback holds: the Python factor object may die
 after ``graph.add(f)`` without harm, and no reference cycle keeps a removed factor alive.
 

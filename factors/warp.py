@@ -12,6 +12,11 @@ First order, with p_A = D_A[u] K^-1 [u; 1] and p_B = R_BA p_A + t_BA:
                       with q = R_BA p_A (since R [p]x = [R p]x R)
     T_wB Exp(xi_B):  p_B -> Exp(-xi_B) p_B       => dp_B/dxi_B = [[p_B]x, -I]
     depth d:                                      dp_B/dd    = R_BA K^-1 [u; 1]
+
+So for a residual row with gradient g = dr/dp_B, both pose blocks are one constant map of six
+numbers per row (row vectors; g x p_B = g x q + g [t]x):
+    [dr/dxi_A, dr/dxi_B] = [g x q, g] [[-R_BA, 0, I, 0], [0, R_BA, [t_BA]x, -I]]
+which is what lets a factor reduce 6 pose columns per row instead of 12 (``pose_map``).
 """
 from __future__ import annotations
 
@@ -39,8 +44,9 @@ class Warp:
 
     Invalid points (behind B, invalid depth, outside B's image) have ``valid`` False and finite
     placeholder values (uv = 0, z = 1), so no NaN travels further. With Jacobians requested,
-    ``chain`` (or ``fill_pose``) turns a residual's gradient with respect to the point p_B into
-    its pose and depth Jacobians, per chunk of points (no N x 2 x 6 arrays are kept).
+    ``point_terms`` turns a residual's pixel gradient into the 6 numbers per row that both
+    pose Jacobians are a constant linear map of (``pose_map``), and its depth Jacobian, per
+    chunk of points (no N x 2 x 6 arrays are kept).
     """
 
     uv: np.ndarray  # N x 2 pixel coordinates in B
@@ -54,41 +60,6 @@ class Warp:
     iz: Optional[np.ndarray] = None  # N, 1 / z (0 where invalid)
     xn: Optional[np.ndarray] = None  # N, x / z
     yn: Optional[np.ndarray] = None  # N, y / z
-
-    @property
-    def q(self) -> np.ndarray:  # N x 3 view
-        return self.q3.T
-
-    @property
-    def ray_b(self) -> np.ndarray:  # N x 3 view
-        return self.ray3.T
-
-    @property
-    def p_b(self) -> np.ndarray:  # N x 3
-        return (self.q3 + self.t[:, None]).T
-
-    def point_gradient(self, gu: np.ndarray, gv: np.ndarray, sl: slice) -> np.ndarray:
-        """d(.)/dp_B from d(.)/du, d(.)/dv (k or k x m each): k [x m] x 3, through pi."""
-        iz, xn, yn = self.iz[sl], self.xn[sl], self.yn[sl]
-        if gu.ndim == 2:
-            iz, xn, yn = iz[:, None], xn[:, None], yn[:, None]
-        a = gu * (self.camera.fx * iz)
-        b = gv * (self.camera.fy * iz)
-        return np.stack([a, b, -(a * xn + b * yn)], -1)
-
-    def chain(self, dr_dp: np.ndarray, sl: slice):
-        """(dr/dxi_A, dr/dxi_B (k [x m] x 6), dr/dd (k [x m])) from dr/dp_B (k [x m] x 3)."""
-        q, ray = self.q[sl], self.ray_b[sl]
-        if dr_dp.ndim == 3:
-            q, ray = q[:, None], ray[:, None]
-        c = cross(dr_dp, q)
-        j_a = np.empty(dr_dp.shape[:-1] + (6,))
-        j_b = np.empty(dr_dp.shape[:-1] + (6,))
-        j_a[..., :3] = -(c @ self.R)
-        j_a[..., 3:] = dr_dp @ self.R
-        j_b[..., :3] = c + cross(dr_dp, self.t)  # dr_dp x p_B, p_B = q + t
-        j_b[..., 3:] = -dr_dp
-        return j_a, j_b, (dr_dp * ray).sum(-1)
 
     def pose_map(self, pose_a: bool = True, pose_b: bool = True) -> np.ndarray:
         """6 x (6 [+ 6]) constant B with [dr/dxi_A, dr/dxi_B] = [dr/dp_B x q, dr/dp_B] B
@@ -230,17 +201,6 @@ def gather_corners(flat: np.ndarray, idx: np.ndarray, wts: np.ndarray) -> np.nda
         tmp *= wts[:, k].reshape(shape)
         out += tmp
     return out
-
-
-def gather_bilinear(array: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear values (no derivatives) of an H x W x ... array at N x 2 in-image coordinates.
-
-    Used for Jacobian tensors (H x W x Cd, or H x W x C x Cs), where the derivatives that
-    ``geometry.bilinear`` also forms would triple the cost.
-    """
-    h, w = array.shape[:2]
-    idx, wts = bilinear_corners(uv, h, w)
-    return gather_corners(array.reshape(h * w, *array.shape[2:]), idx, wts)
 
 
 def strided_pixels(camera: PinholeCamera, stride: int):
