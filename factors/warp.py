@@ -292,13 +292,33 @@ class DepthDecoder:
         o = self.offsets
         # X = d ray, rays of horizontal neighbours differ by (offset / fx) e_x (vertical: e_y), so
         # dX/du ~ a ray + b e_x and dX/dv ~ c ray + e e_y; their cross product in closed form:
-        a, b = d[1] - d[0], (o[1] * d[1] + o[0] * d[0]) / self.camera.fx
-        c, e = d[3] - d[2], (o[3] * d[3] + o[2] * d[2]) / self.camera.fy
-        ae, bc, be = a * e, b * c, b * e
-        n_norm = np.sqrt(ae * ae + bc * bc + (ae * self.ray_x + bc * self.ray_y + be) ** 2)
-        nn = n_norm * self.ray_norm
-        cos = np.where(nn > 0, np.abs(be) / np.where(nn > 0, nn, 1.0), 1.0)  # n . ray = b e
-        return np.minimum(cos / np.cos(np.deg2rad(max_angle_deg)), 1.0)
+        # (in place: this runs on every linearisation)
+        ae = d[1] - d[0]  # a
+        b = o[1] * d[1]
+        b += o[0] * d[0]
+        b /= self.camera.fx
+        bc = d[3] - d[2]  # c
+        e = o[3] * d[3]
+        e += o[2] * d[2]
+        e /= self.camera.fy
+        ae *= e
+        bc *= b
+        be = np.multiply(b, e, out=b)
+        n = ae * self.ray_x  # the normal's z component (ae, bc, n) . e_z
+        n += bc * self.ray_y
+        n += be
+        n *= n
+        nn = np.multiply(ae, ae, out=e)
+        nn += bc * bc
+        nn += n
+        np.sqrt(nn, out=nn)
+        nn *= self.ray_norm
+        cos = np.abs(be, out=be)  # n . ray = b e
+        pos = nn > 0
+        np.divide(cos, nn, out=cos, where=pos)
+        cos[~pos] = 1.0
+        cos /= np.cos(np.deg2rad(max_angle_deg))
+        return np.minimum(cos, 1.0, out=cos)
 
 
 def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optional[float],
