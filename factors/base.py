@@ -71,7 +71,9 @@ class ResidualConfig:
     occlusion_threshold / occlusion_weight: weight of points lying behind the target view's
         surface by more than this relative depth (where that depth is known).
     compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
-    chunk_rows: rows reduced per BLAS call. rank_tol: relative eigenvalue cut-off of H.
+    chunk_rows: rows reduced per BLAS call (4096: the chunk buffer stays near the cache,
+        measured faster than 8192 and 2048 on 256x192 and 128x96). rank_tol: relative
+        eigenvalue cut-off of H.
     """
 
     sigma: float = 1.0
@@ -82,7 +84,7 @@ class ResidualConfig:
     occlusion_threshold: Optional[float] = None
     occlusion_weight: float = 0.1
     compress: bool = True
-    chunk_rows: int = 8192
+    chunk_rows: int = 4096
     rank_tol: float = 1e-12
 
     def __post_init__(self):
