@@ -65,14 +65,15 @@ class Warp:
         """6 x (6 [+ 6]) constant B with [dr/dxi_A, dr/dxi_B] = [dr/dp_B x q, dr/dp_B] B
         (the chain above: both pose blocks are linear in these 6 numbers per point)."""
         R, t = self.R, self.t
-        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-        eye, zero = np.eye(3), np.zeros((3, 3))
-        cols = []
+        B = np.zeros((6, 6 * (pose_a + pose_b)))
         if pose_a:
-            cols.append(np.block([[-R, zero], [zero, R]]))
+            B[:3, :3], B[3:, 3:6] = -R, R
         if pose_b:
-            cols.append(np.block([[eye, zero], [tx, -eye]]))
-        return np.hstack(cols)
+            o = 6 if pose_a else 0
+            B[[0, 1, 2], [o, o + 1, o + 2]] = 1.0
+            B[[3, 4, 5], [o + 3, o + 4, o + 5]] = -1.0
+            B[3:, o:o + 3] = [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]  # [t]x
+        return B
 
     def column_map(self, codes: int, pose_a: bool = True, pose_b: bool = True) -> np.ndarray:
         """T with [pose blocks, code blocks] = [point terms (6), code columns] T: the pose map
