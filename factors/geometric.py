@@ -13,7 +13,7 @@ import numpy as np
 from scenecode_graph.geometry import relative_pose
 from scenecode_graph.linear_decoding import MIN_PROXIMITY, depth_derivative, proximity_to_depth
 
-from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
+from .base import POSE, DenseFactor, DenseResidual, ResidualConfig
 from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
 
 
@@ -79,9 +79,8 @@ class GeometricResidual(DenseResidual):
                               -scale, sl, out[:, :6])  # - z_B
         dr_dd *= ddp_a[sl]
         np.multiply(self.decoder.jp[sl], dr_dd[:, None], out=out[:, 6:6 + cd_a])
-        # dr/dc_B = dr/dP_B[w] * (bilinear Jp_B at w): the 4 corner rows gathered at once,
-        # then one (1 x 4) (4 x Cd) product per point
-        wd = self.camera.width
+        # dr/dc_B = dr/dP_B[w] * (bilinear Jp_B at w): the 4 corner rows gathered per block
+        # of points, then one (1 x 4) (4 x Cd) product per point
         idx = np.add(i00[:, None], self._corner_offsets, out=self.scratch_int("corners", (k, 4)))
         wts = self.scratch("corner_weights", (k, 1, 4))
         bu = np.subtract(1.0, au)

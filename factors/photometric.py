@@ -11,7 +11,7 @@ import gtsam
 from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
 from scenecode_graph.keys import D, X, describe
 
-from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
+from .base import POSE, DenseFactor, DenseResidual, ResidualConfig
 from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
 
 
