@@ -89,6 +89,8 @@ class TrainConfig:
     jitter: float = 0.2  # brightness / contrast jitter amplitude (0 = off)
     seed: int = 0
     checkpoint_every: int = 50  # steps (plus one at the end of every epoch)
+    # weight of the zero-code reconstruction loss (0 = the paper's losses only); see losses.py
+    zero_code_weight: float = 0.0
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1:

@@ -107,22 +107,23 @@ class SceneCodeNet(nn.Module):
 
     def forward(self, rgb, code_d: Optional[torch.Tensor] = None,
                 code_s: Optional[torch.Tensor] = None, *targets,
-                train: bool = False) -> Dict[str, torch.Tensor]:
+                train: bool = False, **options) -> Dict[str, torch.Tensor]:
         """Predictions for given codes (zero codes where None).
 
         ``train=True`` is ``forward_train(rgb, code_d, code_s, *targets)`` (prox, labels,
         noise_d, noise_s): DistributedDataParallel only synchronises gradients through forward.
         """
         if train:
-            return self.forward_train(rgb, code_d, code_s, *targets)
+            return self.forward_train(rgb, code_d, code_s, *targets, **options)
         fd, fs, b = self.features(rgb)
         zero = self.zero_code(rgb.shape[0], rgb)
         prox, logits = self.decode(fd, fs, zero if code_d is None else code_d,
                                    zero if code_s is None else code_s, rgb.shape[-2:])
         return {"proximity": prox, "logits": logits, "uncertainty": b}
 
-    def forward_train(self, rgb, prox, labels, noise_d=None, noise_s=None):
-        """Training pass: encode the targets, sample codes (reparameterisation) and decode.
+    def forward_train(self, rgb, prox, labels, noise_d=None, noise_s=None, zero_code=False):
+        """Training pass: encode the targets, sample codes (reparameterisation) and decode;
+        with ``zero_code`` also decode the zero code (for ``TrainConfig.zero_code_weight``).
 
         ``noise_d``/``noise_s`` are the standard-normal draws (BxK), passed in so a run is
         reproducible from its step number alone; None decodes the means.
@@ -138,6 +139,10 @@ class SceneCodeNet(nn.Module):
         cs = mu_s if noise_s is None else mu_s + torch.exp(0.5 * lv_s) * noise_s
         out["proximity"], out["logits"] = self.decode(fd, fs, cd, cs, rgb.shape[-2:])
         out.update(mu_d=mu_d, logvar_d=lv_d, mu_s=mu_s, logvar_s=lv_s)
+        if zero_code:  # the prior-mean prediction too (the image features are shared)
+            zero = self.zero_code(rgb.shape[0], rgb)
+            out["proximity_zero"], out["logits_zero"] = self.decode(fd, fs, zero, zero,
+                                                                    rgb.shape[-2:])
         return out
 
     @torch.no_grad()

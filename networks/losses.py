@@ -36,12 +36,24 @@ def _masked_mean(term, valid):
     return (term * valid).sum() / valid.sum().clamp(min=1.0)
 
 
-def total_loss(out, prox, valid, labels, semantic_log_var, kl_beta: float):
-    """(loss, dict of float parts) for one batch of ``SceneCodeNet.forward_train`` output."""
+def total_loss(out, prox, valid, labels, semantic_log_var, kl_beta: float,
+               zero_code_weight: float = 0.0):
+    """(loss, dict of float parts) for one batch of ``SceneCodeNet.forward_train`` output.
+
+    ``zero_code_weight`` > 0 adds the reconstruction loss of the zero-code prediction (present in
+    ``out`` as proximity_zero / logits_zero), which makes P0 and S0, the prior-mean prediction
+    that factors start from, a good monocular prediction in its own right (not in the paper:
+    see the model card).
+    """
     l_d = proximity_l1_uncertainty(out["proximity"], prox, out["uncertainty"], valid)
     l_s = masked_cross_entropy(out["logits"], labels)
     loss = l_d + torch.exp(-semantic_log_var) * l_s + semantic_log_var
     parts = {"depth": l_d.detach(), "semantic": l_s.detach()}
+    if zero_code_weight > 0 and "proximity_zero" in out:
+        z_d = proximity_l1_uncertainty(out["proximity_zero"], prox, out["uncertainty"], valid)
+        z_s = masked_cross_entropy(out["logits_zero"], labels)
+        loss = loss + zero_code_weight * (z_d + torch.exp(-semantic_log_var) * z_s)
+        parts.update(depth_zero=z_d.detach(), semantic_zero=z_s.detach())
     if "mu_d" in out:
         npix = float(prox.shape[-1] * prox.shape[-2])
         kl = (kl_standard_normal(out["mu_d"], out["logvar_d"])

@@ -119,9 +119,11 @@ class Trainer:
         rgb, prox, valid, labels, nd, ns = (t.to(self.device) for t in
                                             (rgb, prox, valid, labels, *noise))
         self.net.train()
-        out = self.net(rgb, prox, labels, nd, ns, train=True)
+        out = self.net(rgb, prox, labels, nd, ns, train=True,
+                       zero_code=cfg.zero_code_weight > 0 and k > 0)
         beta = cfg.kl_beta(self.epoch + self.step_in_epoch / self.steps_per_epoch)
-        loss, parts = total_loss(out, prox, valid, labels, self.model.semantic_log_var, beta)
+        loss, parts = total_loss(out, prox, valid, labels, self.model.semantic_log_var, beta,
+                                 cfg.zero_code_weight)
         finite = torch.tensor([float(torch.isfinite(loss))], device=self.device)
         if self.distributed:  # every rank must stop together, or the others hang
             dist.all_reduce(finite, op=dist.ReduceOp.MIN)

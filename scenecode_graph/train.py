@@ -54,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--kl-ramp-epochs", type=float, default=t.kl_ramp_epochs)
     p.add_argument("--kl-weight", type=float, default=t.kl_weight)
     p.add_argument("--jitter", type=float, default=t.jitter)
+    p.add_argument("--zero-code-weight", type=float, default=t.zero_code_weight,
+                   help="also train the zero-code prediction with this weight (0: the paper)")
     p.add_argument("--no-flip", action="store_true")
     p.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every, help="steps")
     p.add_argument("--seed", type=int, default=t.seed)
@@ -133,7 +135,8 @@ def run(args) -> Trainer:
                             weight_decay=args.weight_decay, kl_start_epoch=args.kl_start_epoch,
                             kl_ramp_epochs=args.kl_ramp_epochs, kl_weight=args.kl_weight,
                             flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
-                            checkpoint_every=args.checkpoint_every)
+                            checkpoint_every=args.checkpoint_every,
+                            zero_code_weight=args.zero_code_weight)
     handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)

@@ -184,3 +184,21 @@ def test_load_model_default_missing_gives_model_error(monkeypatch, tmp_path):
     monkeypatch.setattr(networks, "DEFAULT_MODEL", tmp_path / "default.pt")
     with pytest.raises(ModelError, match="default.pt: model file not found"):
         networks.load_model()
+
+
+def test_zero_code_weight_adds_the_zero_code_reconstruction(model):
+    from networks.losses import total_loss
+    frames = toy_frames(2, W, H, 0)
+    rgb = torch.from_numpy(np.stack([f.rgb.transpose(2, 0, 1) for f in frames])).float()
+    prox = torch.from_numpy(np.stack([2.0 / (2.0 + f.depth) for f in frames])).float()
+    labels = torch.from_numpy(np.stack([f.labels.astype(np.int64) - 1 for f in frames]))
+    valid = torch.ones_like(prox, dtype=torch.bool)
+    out = model.forward_train(rgb, prox, labels, zero_code=True)
+    base, parts = total_loss(out, prox, valid, labels, model.semantic_log_var, 0.0)
+    both, parts2 = total_loss(out, prox, valid, labels, model.semantic_log_var, 0.0, 0.5)
+    zero = model(rgb)  # the zero-code prediction, as the factors see it
+    torch.testing.assert_close(out["proximity_zero"], zero["proximity"])
+    extra = (proximity_l1_uncertainty(zero["proximity"], prox, zero["uncertainty"], valid)
+             + torch.exp(-model.semantic_log_var) * masked_cross_entropy(zero["logits"], labels))
+    assert both.item() == pytest.approx(base.item() + 0.5 * extra.item(), rel=1e-5)
+    assert "depth_zero" in parts2 and "depth_zero" not in parts
