@@ -2,9 +2,10 @@
 
     python -m benchmarks.code_capacity [--sizes 0 8 16 32 64] [--epochs 4] [--num-frames 1500]
 
-For each code size, trains a model with the project's own training command (a reduced budget:
-see --epochs / --num-frames, recorded in the JSON) into ``runs/code_capacity/cs<K>`` (resumable:
-a finished size is not retrained), then evaluates on held-out synthetic scenes: depth error
+For each code size, trains a model with the project's own training command and the paper's
+losses (a reduced budget: see --epochs / --num-frames, recorded in the JSON) into
+``runs/code_capacity/cs<K>`` (resumable: a finished size is not retrained), then evaluates on
+held-out synthetic scenes (and the shipped model on the same frames, for reference): depth error
 (proximity L1, depth abs-rel) and semantic pixel accuracy and mIoU for the discriminative
 baseline (code size 0), zero-code predictions and encoded predictions (code from the
 recognition models given the ground truth).
@@ -70,8 +71,11 @@ def main(argv=None):
         results[str(size)] = evaluate(model, data)
         print(size, results[str(size)], flush=True)
     budget = {"epochs": args.epochs, "num_frames": args.num_frames,
-              "kl_start_epoch": args.kl_start_epoch, "test_frames": args.test_frames}
-    path = write_result("code_capacity", {"results": results, "budget": budget,
+              "kl_start_epoch": args.kl_start_epoch, "test_frames": args.test_frames,
+              "zero_code_weight": 0.0}
+    # the shipped model (full budget, zero-code loss) on the same test frames, for reference
+    shipped = evaluate(load_model(), data)
+    path = write_result("code_capacity", {**results, "shipped_model": shipped, "budget": budget,
                                           "seconds": time.time() - t0})
     plot(results, Path("benchmarks/results/code_capacity.png"))
     print(markdown_table(results))

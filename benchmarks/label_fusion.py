@@ -107,7 +107,7 @@ def main(argv=None):
             table[str(n)][m] = {"pixel_acc": 100 * s["pixel_acc"], "class_acc": 100 * s["class_acc"],
                                 "miou": 100 * s["miou"], "mean_entropy": float(np.mean(ent[n][m]))}
     motion = _motion_statistics(poses_all)
-    result = {"table": table, "references": done, "resolution": f"{W}x{H}",
+    result = {**table, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "seconds": time.time() - t0,
               "config": {"level": config.level, "prior_sigma": config.prior_sigma}}
     path = write_result("label_fusion", result)

@@ -115,6 +115,8 @@ def main(argv=None):
         results[mode] = {"sequences": per_seq, "summary": summarise(per_seq)}
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0}
+    # the first mode (monocular by default) also at the top level: per sequence and summary
+    out["sequences"] = results[args.modes[0]]["sequences"]
     out["summary"] = results[args.modes[0]]["summary"]
     path = write_result("slam", out)
     plot(results, Path("benchmarks/results/slam_mapping.png"))
