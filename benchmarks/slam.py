@@ -88,6 +88,25 @@ def plot(results, path: Path):
     save_figure(fig, path)
 
 
+def merge(names):
+    """One slam.json from runs of single modes (each run's command is kept)."""
+    import json
+    from .common import RESULTS_DIR
+    parts = [json.loads((RESULTS_DIR / f"{n}.json").read_text()) for n in names]
+    out = {"modes": {}, "runs": {n: p["command"] for n, p in zip(names, parts)}}
+    for p in parts:
+        out["modes"].update(p["modes"])
+        for k in ("frames", "baseline", "resolution"):
+            out[k] = p[k]
+    first = "mono" if "mono" in out["modes"] else next(iter(out["modes"]))
+    out["sequences"] = out["modes"][first]["sequences"]
+    out["summary"] = out["modes"][first]["summary"]
+    path = write_result("slam", out)
+    plot(out["modes"], RESULTS_DIR / "slam_mapping.png")
+    print(f"wrote {path}")
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.slam", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -96,7 +115,13 @@ def main(argv=None):
     p.add_argument("--baseline", default="small")
     p.add_argument("--modes", nargs="+", default=["mono", "rgbd"], choices=["mono", "rgbd"])
     p.add_argument("--model", default=None)
+    p.add_argument("--result-name", default="slam",
+                   help="results/<name>.json (run modes in parallel processes, then --merge)")
+    p.add_argument("--merge", nargs="+", metavar="NAME",
+                   help="combine results/<NAME>.json of single-mode runs into results/slam.json")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args.merge)
     from networks import load_model
     model = load_model(args.model)
     t0 = time.time()
@@ -118,7 +143,7 @@ def main(argv=None):
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]
     out["summary"] = results[args.modes[0]]["summary"]
-    path = write_result("slam", out)
+    path = write_result(args.result_name, out)
     plot(results, Path("benchmarks/results/slam_mapping.png"))
     for mode, r in results.items():
         print(mode, r["summary"])

@@ -35,7 +35,7 @@ METHODS = ("single", "multiplication", "average", "code", "code_no_prior")
 @dataclass
 class FusionConfig:
     level: int = 2  # pyramid level the semantic factors work on (codes are smooth: coarse is enough)
-    prior_sigma: float = 1.0
+    prior_sigma: float = 0.5  # tuned on training-range scenes (seeds 500000+), 2 views
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=10))
