@@ -35,8 +35,11 @@ class GraphConfig:
     photometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("photometric"))
     geometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("geometric"))
     semantic: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("semantic"))
-    depth_prior_sigma: float = 1.0
-    semantic_prior_sigma: float = 1.0
+    # zero-code prior sigmas, chosen on training-range scenes (seeds 500100+, two-view and SLAM):
+    # many dense pixels outweigh a unit prior and pull codes to locally consistent but wrong
+    # solutions (depth got worse with sigma 1; 0.1 / 0.5 improve pose and depth)
+    depth_prior_sigma: float = 0.1
+    semantic_prior_sigma: float = 0.5
     gauge_sigma: float = 1e-6
     fixed_sigma: float = 1e-6
     min_overlap: float = 0.25  # fraction of pixels of A that land in B

@@ -63,7 +63,8 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
 def test_isam2_and_lm_reach_the_same_optimum(frames):
     rng = np.random.default_rng(1)
     kmap, _ = two_view_map(frames, rng)
-    graph = build_graph(kmap, [(0, 1), (1, 0)], "geometry", GraphConfig(level=2), gauge=0)
+    graph = build_graph(kmap, [(0, 1), (1, 0)], "geometry",
+                        GraphConfig(level=2, depth_prior_sigma=10.0), gauge=0)
     lm = solve(graph, kmap.values, SolverConfig("lm", max_iterations=30, relative_tolerance=1e-9))
     isam = solve(graph, kmap.values, SolverConfig("isam2", max_iterations=30,
                                                   relative_tolerance=1e-9))
