@@ -87,7 +87,9 @@ def main(argv=None):
             gt = group[0].labels
             fused_by_n = {}
             for n in range(1, 5):
-                fused = fuse_all(views[:n], config)
+                # as the paper's Table 2: without the prior only at 2 views
+                methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
+                fused = fuse_all(views[:n], config, methods)
                 fused_by_n[n] = fused
                 for m, prob in fused.items():
                     acc[n][m].update(gt, (prob.argmax(-1) + 1).astype(np.uint8))

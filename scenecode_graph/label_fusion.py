@@ -38,7 +38,7 @@ class FusionConfig:
     prior_sigma: float = 0.5  # tuned on training-range scenes (seeds 500000+), 2 views
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
-    solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=10))
+    solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
 
 
 @dataclass
@@ -111,14 +111,19 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
     return views[0].levels[0].logits(codes[0]), codes, result
 
 
-def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig()
-             ) -> Dict[str, np.ndarray]:
-    """Reference-view probabilities for every method of Table 2 (``single`` is the zero code)."""
+def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
+             methods: Sequence[str] = METHODS) -> Dict[str, np.ndarray]:
+    """Reference-view probabilities for ``methods`` of Table 2 (``single`` is the zero code)."""
     out = {"single": softmax(views[0].levels[0].logits0)}
     if len(views) == 1:
         return out
-    out["multiplication"] = elementwise_fusion(views, "multiplication", config.occlusion_tolerance)
-    out["average"] = elementwise_fusion(views, "average", config.occlusion_tolerance)
-    out["code"] = softmax(code_fusion(views, config, use_prior=True)[0])
-    out["code_no_prior"] = softmax(code_fusion(views, config, use_prior=False)[0])
+    tol = config.occlusion_tolerance
+    if "multiplication" in methods:
+        out["multiplication"] = elementwise_fusion(views, "multiplication", tol)
+    if "average" in methods:
+        out["average"] = elementwise_fusion(views, "average", tol)
+    if "code" in methods:
+        out["code"] = softmax(code_fusion(views, config, use_prior=True)[0])
+    if "code_no_prior" in methods:
+        out["code_no_prior"] = softmax(code_fusion(views, config, use_prior=False)[0])
     return out

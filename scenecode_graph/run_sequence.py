@@ -75,7 +75,8 @@ def open_frames(args, model):
     return source, indices
 
 
-def write_outputs(out: Path, slam, frames_by_index, metrics=None):
+def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
+    """Trajectory, keyframe list and the PNGs of ``keyframes`` (default: all) in ``out``."""
     from .geometry import pose_to_tum
     from .outputs import (atomic_write_text, write_keyframe_pngs, write_metrics_json,
                           write_tum_trajectory)
@@ -87,9 +88,10 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None):
         lines.append(f"{kf.index} {slam.keyframe_frames[kf.index]} {kf.frame.timestamp:.6f} "
                      + " ".join(f"{x:.9f}" for x in v))
     atomic_write_text(out / "keyframes.txt", "\n".join(lines) + "\n")
-    for kf in slam.kmap:
-        write_keyframe_pngs(out / "keyframes", kf.index, depth=slam.kmap.depth(kf.index),
-                            labels=slam.kmap.labels(kf.index), entropy=kf.semantic_entropy,
+    for i in (slam.kmap.indices if keyframes is None else keyframes):
+        kf = slam.kmap[i]
+        write_keyframe_pngs(out / "keyframes", i, depth=slam.kmap.depth(i),
+                            labels=slam.kmap.labels(i), entropy=kf.semantic_entropy,
                             depth_std=kf.depth_std)
     if metrics is not None:
         write_metrics_json(out / "metrics.json", metrics)
@@ -129,17 +131,21 @@ def run(args) -> dict:
             logger.log_scalar("tracking/inlier_ratio", report.tracking.inlier_ratio)
         logger.log_scalar("timing/frame_ms", 1000 * report.seconds)
         if report.is_keyframe:
+            # only the keyframes this update moved (the window) are re-logged and re-written
+            changed = [slam.kmap.indices[-1]]
             if report.mapping:
                 final = report.mapping[-1].graph
-                window = sorted({k for a in report.mapping for k in _keyframes_of(a.graph)})
-                update_uncertainty(slam.kmap, final, window)
+                changed = sorted({k for a in report.mapping for k in _keyframes_of(a.graph)}
+                                 | set(changed))
+                update_uncertainty(slam.kmap, final, changed)
                 nodes, edges = graph_elements(final, final.kinds)
                 logger.log_graph(nodes, edges)
-            for kf in slam.kmap:
-                logger.log_keyframe(kf.index, kf.frame.rgb, kf.frame.camera,
-                                    slam.kmap.pose(kf.index), slam.kmap.depth(kf.index),
-                                    slam.kmap.labels(kf.index), kf.semantic_entropy, kf.depth_std)
-            write_outputs(out, slam, frames_by_index)
+            for i in changed:
+                kf = slam.kmap[i]
+                logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
+                                    slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
+                                    kf.depth_std)
+            write_outputs(out, slam, frames_by_index, keyframes=changed)
 
     slam = SemanticSlam(decoder, config, on_frame=on_frame, stage_callback=on_stage)
     progress = None
