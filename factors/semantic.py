@@ -16,15 +16,11 @@ import gtsam
 import numpy as np
 
 from scenecode_graph.geometry import bilinear, relative_pose
+from scenecode_graph.linear_decoding import softmax
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
 from .warp import (bilinear_corners, gather_corners,
                    occlusion_weight, strided_pixels, warp)
-
-
-def softmax(logits: np.ndarray) -> np.ndarray:
-    e = np.exp(logits - logits.max(-1, keepdims=True))
-    return e / e.sum(-1, keepdims=True)
 
 
 def softmax_jvp(p: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .data.frame import Frame
 from .errors import SceneCodeError
-from .keys import D, S, X
+from .keys import D, S, X, value_at
 from .linear_decoding import LinearDecoding, softmax
 
 
@@ -106,8 +106,7 @@ class KeyframeMap:
         for key in list(self.values.keys()):
             if values.exists(key):
                 self.values.erase(key)
-                self.values.insert(key, values.atPose3(key) if _is_pose_key(key)
-                                   else values.atVector(key))
+                self.values.insert(key, value_at(values, key))
 
     def depth(self, i: int, level: int = 0, zero_code: bool = False) -> np.ndarray:
         kf = self.keyframes[i]
@@ -125,7 +124,3 @@ class KeyframeMap:
     def labels(self, i: int, level: int = 0, zero_code: bool = False) -> np.ndarray:
         """HxW NYU13 ids (argmax channel + 1)."""
         return (self.logits(i, level, zero_code).argmax(-1) + 1).astype(np.uint8)
-
-
-def _is_pose_key(key: int) -> bool:
-    return chr(gtsam.Symbol(key).chr()) == "x"

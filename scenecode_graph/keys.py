@@ -21,3 +21,23 @@ def describe(key: int) -> str:
     """Human-readable name of a key, e.g. 'x3'."""
     sym = gtsam.Symbol(key)
     return f"{chr(sym.chr())}{sym.index()}"
+
+
+def is_pose_key(key: int) -> bool:
+    """True for a pose key X(i) (a gtsam.Pose3 value), False for a code key (a vector)."""
+    return chr(gtsam.Symbol(key).chr()) == "x"
+
+
+def value_at(values: gtsam.Values, key: int):
+    """The Pose3 or vector stored at ``key``."""
+    return values.atPose3(key) if is_pose_key(key) else values.atVector(key)
+
+
+def values_used_by(values: gtsam.Values, graph) -> gtsam.Values:
+    """The entries of ``values`` whose keys ``graph`` (a NonlinearFactorGraph) uses."""
+    used = set(graph.keyVector())
+    out = gtsam.Values()
+    for key in values.keys():
+        if key in used:
+            out.insert(key, value_at(values, key))
+    return out

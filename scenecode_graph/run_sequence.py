@@ -179,8 +179,7 @@ def run(args) -> dict:
     finally:
         if progress is not None:
             progress.close()
-    seconds = time.perf_counter() - t0
-    update_uncertainty(slam.kmap, _final_graph(slam), slam.kmap.indices)
+    seconds = time.perf_counter() - t0  # uncertainty maps were updated with each window
     metrics = evaluate_run(slam.kmap, slam.trajectory, frames_by_index, seconds,
                            len(frames_by_index))
     write_outputs(out, slam, frames_by_index, metrics)
@@ -192,14 +191,6 @@ def run(args) -> dict:
 def _keyframes_of(graph):
     import gtsam
     return {gtsam.Symbol(k).index() for k in graph.keyVector()}
-
-
-def _final_graph(slam):
-    """The joint-stage graph over the last window (for the final uncertainty maps)."""
-    from .graph_builder import build_graph, overlapping_pairs
-    idx = slam.kmap.indices[-slam.config.window:]
-    pairs = overlapping_pairs(slam.kmap, idx, slam.config.mapping.graph.min_overlap)
-    return build_graph(slam.kmap, pairs, "joint", slam.config.mapping.graph, gauge=idx[0])
 
 
 def summary(m, frames, keyframes, skipped, out) -> str:

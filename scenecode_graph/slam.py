@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, List, Optional
 
 import gtsam
@@ -105,8 +105,10 @@ class SemanticSlam:
         self.stage_callback = stage_callback
         self._last_pose: Optional[gtsam.Pose3] = None
         self._velocity = gtsam.Pose3()
-        if config.rgbd:
-            config.mapping.graph.depth_measurement = ResidualConfig.default("depth")
+        if config.rgbd and config.mapping.graph.depth_measurement is None:
+            # a copy: the caller's config is not changed
+            graph = replace(config.mapping.graph, depth_measurement=ResidualConfig.default("depth"))
+            self.config = replace(config, mapping=replace(config.mapping, graph=graph))
 
     # -- the loop ------------------------------------------------------------------------
     def process(self, frame: Frame) -> FrameReport:

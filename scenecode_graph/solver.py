@@ -23,6 +23,8 @@ from typing import Callable, List, Optional
 import gtsam
 import numpy as np
 
+from .keys import is_pose_key, values_used_by
+
 
 @dataclass
 class SolverConfig:
@@ -58,7 +60,7 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
           config: SolverConfig = SolverConfig(),
           callback: Optional[IterationCallback] = None) -> SolveResult:
     """Optimise ``graph`` from ``values`` (only the keys the graph uses are optimised)."""
-    values = _restrict(values, graph)
+    values = values_used_by(values, graph)
     faults: List[str] = []
     for attempt in range(3):
         try:
@@ -80,7 +82,7 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                     break
                 faults.append(f"indeterminate system near {name}: dropped its factors")
                 graph = _without_key(graph, key)
-                values = _restrict(values, graph)
+                values = values_used_by(values, graph)
     warnings.warn("scenecode_graph.solver: optimisation failed; returning the initial estimate")
     faults.append("optimisation failed; initial estimate returned")
     return SolveResult(values, [_error(graph, values)], faults)
@@ -156,26 +158,10 @@ def _all_finite(values: gtsam.Values) -> bool:
     return True
 
 
-def _restrict(values: gtsam.Values, graph: gtsam.NonlinearFactorGraph) -> gtsam.Values:
-    used = set(graph.keyVector())
-    out = gtsam.Values()
-    for key in values.keys():
-        if key in used:
-            _copy(values, out, key)
-    return out
-
-
-def _copy(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
-    if chr(gtsam.Symbol(key).chr()) == "x":
-        dst.insert(key, src.atPose3(key))
-    else:
-        dst.insert(key, src.atVector(key))
-
-
 def _with_anchor_priors(graph, values, sigma) -> gtsam.NonlinearFactorGraph:
     g = gtsam.NonlinearFactorGraph(graph)
     for key in values.keys():
-        if chr(gtsam.Symbol(key).chr()) == "x":
+        if is_pose_key(key):
             g.add(gtsam.PriorFactorPose3(key, values.atPose3(key),
                                          gtsam.noiseModel.Isotropic.Sigma(6, sigma)))
         else:

@@ -14,6 +14,7 @@ import gtsam
 import numpy as np
 
 from .keyframes import KeyframeMap
+from .keys import values_used_by
 from .linear_decoding import MIN_PROXIMITY, depth_derivative
 from .metrics import entropy_from_logits
 
@@ -33,12 +34,7 @@ def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
     leaves the keyframe's previous maps in place, with a warning, instead of failing).
     """
     ok = {}
-    values = gtsam.Values()
-    used = set(graph.keyVector())
-    for key in kmap.values.keys():
-        if key in used:
-            values.insert(key, kmap.values.atPose3(key) if chr(gtsam.Symbol(key).chr()) == "x"
-                          else kmap.values.atVector(key))
+    values = values_used_by(kmap.values, graph)
     try:
         marginals = gtsam.Marginals(graph, values)
     except RuntimeError as exc:
