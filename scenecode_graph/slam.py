@@ -4,10 +4,13 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
 
 1. **Tracking** aligns the frame to the last keyframe photometrically (``tracking.Tracker``).
    A failed frame is skipped with a warning and the next one is tracked against the keyframe
-   again; nothing of a failed frame enters the map.
+   again, from the constant-velocity guess carried over the skipped frames (and, if that fails,
+   from the last good pose); nothing of a failed frame enters the map.
 2. **Keyframing**: a frame becomes a keyframe when its motion from the last keyframe passes a
-   translation (relative to the keyframe's median depth) or rotation threshold, or when its
-   overlap with the keyframe drops below a threshold. Its codes start at zero.
+   translation (relative to the keyframe's median depth) or rotation threshold, when its
+   overlap with the keyframe drops below a threshold, or when its photometric inlier ratio
+   falls below a threshold (tracking is getting weak: a new keyframe before it is lost).
+   Its codes start at zero.
 3. **Mapping** links every keyframe of the sliding window (the last ``window`` keyframes) to
    its ``link_neighbours`` predecessors where they overlap, in both directions, and optimises
    the window with the staged schedule (``mapping.optimise_map``); predecessors outside the
@@ -55,6 +58,7 @@ class SlamConfig:
     keyframe_translation: float = 0.12  # x the keyframe's median depth
     keyframe_rotation_deg: float = 12.0
     keyframe_min_overlap: float = 0.6
+    keyframe_min_inlier_ratio: float = 0.75  # weaker tracking than this makes a keyframe
     rgbd: bool = False
 
 
@@ -105,6 +109,7 @@ class SemanticSlam:
         self.stage_callback = stage_callback
         self._last_pose: Optional[gtsam.Pose3] = None
         self._velocity = gtsam.Pose3()
+        self._skipped = 0  # frames skipped since the last tracked one
         if config.rgbd and config.mapping.graph.depth_measurement is None:
             # a copy: the caller's config is not changed
             graph = replace(config.mapping.graph, depth_measurement=ResidualConfig.default("depth"))
@@ -118,10 +123,9 @@ class SemanticSlam:
             report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0)
         else:
             kf = self._last_keyframe()
-            guess = self._last_pose.compose(self._velocity)
-            result = self.tracker.track(kf.levels, self.kmap.pose(kf.index),
-                                        self.kmap.depth_code(kf.index), frame, guess)
+            result = self._track(kf, frame)
             if not result.ok:
+                self._skipped += 1
                 warnings.warn(f"tracking failed at frame {frame.index} ({frame.source}): "
                               f"{result.reason}; frame skipped")
                 report = FrameReport(frame.index, None, False, result, 0.0)
@@ -129,9 +133,10 @@ class SemanticSlam:
                 self._notify(report)
                 return report
             pose = result.pose
-            self._velocity = self._last_pose.between(pose)
+            self._velocity = _fraction(self._last_pose.between(pose), 1 + self._skipped)
+            self._skipped = 0
             report = FrameReport(frame.index, pose, False, result, 0.0)
-            if self._needs_keyframe(kf, pose):
+            if self._needs_keyframe(kf, pose, result):
                 report.is_keyframe = True
                 tm = time.perf_counter()
                 report.mapping, report.window_size = self._add_keyframe(frame, pose)
@@ -143,6 +148,18 @@ class SemanticSlam:
         self._notify(report)
         return report
 
+    def _track(self, kf: Keyframe, frame: Frame) -> TrackingResult:
+        """Track against ``kf`` from the constant-velocity guess (over any skipped frames);
+        if that fails, again from the last good pose (a stop or a reversal)."""
+        args = (kf.levels, self.kmap.pose(kf.index), self.kmap.depth_code(kf.index), frame)
+        guess = self._last_pose.compose(_power(self._velocity, 1 + self._skipped))
+        result = self.tracker.track(*args, guess)
+        if not result.ok:
+            retry = self.tracker.track(*args, self._last_pose)
+            if retry.ok or retry.cost < result.cost:
+                result = retry
+        return result
+
     def _notify(self, report):
         if self.on_frame is not None:
             self.on_frame(self, report)
@@ -150,8 +167,10 @@ class SemanticSlam:
     def _last_keyframe(self) -> Keyframe:
         return self.kmap[self.kmap.indices[-1]]
 
-    def _needs_keyframe(self, kf: Keyframe, pose: gtsam.Pose3) -> bool:
+    def _needs_keyframe(self, kf: Keyframe, pose: gtsam.Pose3, tracking: TrackingResult) -> bool:
         cfg = self.config
+        if tracking.inlier_ratio < cfg.keyframe_min_inlier_ratio:
+            return True
         rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
         depth = self.kmap.depth(kf.index, level=2)
         median = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
@@ -188,3 +207,13 @@ class SemanticSlam:
         reports = optimise_map(self.kmap, pairs, cfg.mapping, fixed=fixed, gauge=gauge,
                                callback=self.stage_callback)
         return reports, len(window)
+
+
+def _power(T: gtsam.Pose3, k: float) -> gtsam.Pose3:
+    """T^k on SE(3) (k may be fractional): Expmap(k Logmap(T))."""
+    return gtsam.Pose3.Expmap(k * gtsam.Pose3.Logmap(T))
+
+
+def _fraction(T: gtsam.Pose3, frames: int) -> gtsam.Pose3:
+    """The per-frame motion of ``T`` spread over ``frames`` frames."""
+    return T if frames == 1 else _power(T, 1.0 / frames)

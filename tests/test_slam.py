@@ -49,3 +49,49 @@ def test_black_frame_mid_sequence_is_skipped(frames):
     true_motion = seq[0].pose.between(seq[-1].pose)
     err = np.linalg.norm(slam.trajectory[-1][2].between(true_motion).translation())
     assert err < 0.05
+
+
+def test_motion_is_extrapolated_over_skipped_frames():
+    from scenecode_graph.slam import _fraction, _power
+    import gtsam
+    T = gtsam.Pose3(gtsam.Rot3.Rodrigues(0.02, -0.05, 0.1), np.array([0.1, -0.02, 0.05]))
+    assert _power(T, 2).equals(T.compose(T), 1e-9)
+    assert _fraction(T.compose(T).compose(T), 3).equals(T, 1e-9)
+    assert _power(T, 0).equals(gtsam.Pose3(), 1e-12)
+
+
+def test_weak_tracking_makes_a_keyframe(frames):
+    # motion and overlap thresholds out of reach: only the inlier-ratio rule can add keyframes
+    never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0)
+    counts = {}
+    for ratio in (0.0, 1.01):
+        slam = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_inlier_ratio=ratio, **never))
+        counts[ratio] = sum(slam.process(f).is_keyframe for f in frames[:4])
+    assert counts == {0.0: 1, 1.01: 4}
+
+
+def test_two_black_frames_in_a_row_are_skipped_and_tracking_resumes(frames):
+    def run(black):
+        seq = list(frames[:10])
+        for i in black:
+            seq[i] = Frame(np.zeros_like(seq[i].rgb), seq[i].camera, index=seq[i].index,
+                           source="black")
+        slam = SemanticSlam(OracleDecoder(), SlamConfig())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            reports = [slam.process(f) for f in seq]
+        return reports, {i: pose for i, _, pose in slam.trajectory}
+
+    reports, poses = run((4, 5))
+    assert reports[4].pose is None and reports[5].pose is None
+    assert all(r.tracking.ok for r in reports[6:])
+    # the velocity carried over the gap: after it, the error against the truth stays that of
+    # an unbroken run (SLAM starts at the identity: compare with the motion since frame 0)
+    _, clean = run(())
+
+    def error(estimate, i):
+        true_motion = frames[0].pose.between(frames[i].pose)
+        return np.linalg.norm(estimate[i].between(true_motion).translation())
+    for i in range(6, 10):
+        assert error(poses, i) < error(clean, i) + 0.02
+        assert error(poses, i) < 0.08
