@@ -60,7 +60,11 @@ def main(argv=None):
     p.add_argument("--references", type=int, default=500)
     p.add_argument("--model", default=None)
     p.add_argument("--figures", type=int, default=4, help="example figures to save")
-    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--out", default="benchmarks/results", help="folder of the example figures")
+    p.add_argument("--first-seed", type=int, default=held_out_seed(SCENE_OFFSET),
+                   help="seed of the first scene (default: held-out scenes; seeds below "
+                        "1000000 are the training range, e.g. 500000 for tuning)")
+    p.add_argument("--result-name", default="label_fusion", help="results/<name>.json")
     args = p.parse_args(argv)
     from networks import load_model
     model = load_model(args.model)
@@ -74,7 +78,7 @@ def main(argv=None):
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
     done, t0 = 0, time.time()
     for s in range(n_seq):
-        seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + s),
+        seq = SyntheticSequence(seed=args.first_seed + s,
                                 num_frames=FRAMES_PER_SEQUENCE, width=W, height=H,
                                 baseline=BASELINES[s % len(BASELINES)])
         frames = list(seq)
@@ -112,7 +116,7 @@ def main(argv=None):
     result = {**table, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "seconds": time.time() - t0,
               "config": {"level": config.level, "prior_sigma": config.prior_sigma}}
-    path = write_result("label_fusion", result)
+    path = write_result(args.result_name, result)
     print(markdown_table(table))
     print(f"wrote {path}")
     return result

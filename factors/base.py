@@ -112,8 +112,12 @@ class ResidualConfig:
 DEFAULTS = {
     # intensity in [0, 1]; Huber at 0.1 grey levels
     "photometric": ResidualConfig(sigma=0.05, huber=2.0, slant_max_deg=80.0),
-    # metres
-    "geometric": ResidualConfig(sigma=0.05, huber=2.0, slant_max_deg=80.0,
+    # metres. Both sides are *predicted* depths whose errors are correlated over the image and
+    # between views (one network), so thousands of pixels are far from independent evidence:
+    # a sensor-like 0.05 m let this term override the photometric one (mono SLAM on training
+    # rooms: ATE 10.7 / 11.0 % of length, depth abs-rel 0.19 -> 0.27 / 0.16 -> 0.38; with 0.5 m:
+    # 4.1 / 6.1 %, 0.19 -> 0.11 / 0.16 -> 0.17; two views at true poses: 0.217 -> 0.212 vs 0.147)
+    "geometric": ResidualConfig(sigma=0.5, huber=2.0, slant_max_deg=80.0,
                                 occlusion_threshold=0.1, occlusion_weight=0.1),
     # difference of softmax probabilities (norm <= sqrt 2)
     "semantic": ResidualConfig(sigma=0.2, huber=2.0, slant_max_deg=80.0),

@@ -5,6 +5,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from factors import ResidualConfig
 from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.graph_builder import GraphConfig, build_graph, overlapping_pairs
 from scenecode_graph.keyframes import KeyframeMap
@@ -16,6 +17,9 @@ from scenecode_graph.oracle import oracle_decoding
 from scenecode_graph.solver import SolverConfig, solve
 
 W, H = 64, 48
+# oracle depths agree exactly between views: the geometric residual gets a sensor-like sigma
+# here (the default is loose because two network predictions share their errors)
+ORACLE_GEOMETRIC = ResidualConfig.default("geometric").with_(sigma=0.05)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +48,7 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
     pairs = overlapping_pairs(kmap)
     assert set(pairs) == {(0, 1), (1, 0)}
     config = MappingConfig(graph=GraphConfig(level=1, depth_prior_sigma=10.0,
-                                             semantic_prior_sigma=10.0),
+                                             semantic_prior_sigma=10.0, geometric=ORACLE_GEOMETRIC),
                            solver=SolverConfig(max_iterations=20))
     reports = optimise_map(kmap, pairs, config, gauge=0)
     assert [r.stage for r in reports] == ["geometry", "semantics", "joint"]
@@ -64,7 +68,8 @@ def test_isam2_and_lm_reach_the_same_optimum(frames):
     rng = np.random.default_rng(1)
     kmap, _ = two_view_map(frames, rng)
     graph = build_graph(kmap, [(0, 1), (1, 0)], "geometry",
-                        GraphConfig(level=2, depth_prior_sigma=10.0), gauge=0)
+                        GraphConfig(level=2, depth_prior_sigma=10.0, geometric=ORACLE_GEOMETRIC),
+                        gauge=0)
     lm = solve(graph, kmap.values, SolverConfig("lm", max_iterations=30, relative_tolerance=1e-9))
     isam = solve(graph, kmap.values, SolverConfig("isam2", max_iterations=30,
                                                   relative_tolerance=1e-9))
