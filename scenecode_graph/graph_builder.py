@@ -37,9 +37,12 @@ class GraphConfig:
     semantic: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("semantic"))
     # zero-code prior sigmas, chosen on training-range scenes (seeds 500100+, two-view and SLAM):
     # many dense pixels outweigh a unit prior and pull codes to locally consistent but wrong
-    # solutions (depth got worse with sigma 1; 0.1 / 0.5 improve pose and depth)
+    # solutions (depth got worse with sigma 1; 0.1 improves pose and depth). The semantic
+    # residual is anchored to no measurement and its data association comes from estimated
+    # depth and poses: mono SLAM on 4 training rooms, fused minus zero-code mIoU (points):
+    # sigma 0.5: mean -3.0 (one room -11); 0.1: +0.05 (-7.3 .. +5.2); 0.05: +0.4 (-1.7 .. +1.8)
     depth_prior_sigma: float = 0.1
-    semantic_prior_sigma: float = 0.5
+    semantic_prior_sigma: float = 0.05
     gauge_sigma: float = 1e-6
     fixed_sigma: float = 1e-6
     min_overlap: float = 0.25  # fraction of pixels of A that land in B

@@ -84,7 +84,9 @@ def test_isam2_and_lm_reach_the_same_optimum(frames):
 def test_isam2_and_lm_agree_exactly_on_the_smooth_semantic_stage(frames):
     rng = np.random.default_rng(4)
     kmap, _ = two_view_map(frames, rng, perturb=False)
-    graph = build_graph(kmap, [(0, 1), (1, 0)], "semantics", GraphConfig(level=2))
+    # oracle codes are drawn from N(0, I): the unit prior is the right one for them
+    graph = build_graph(kmap, [(0, 1), (1, 0)], "semantics",
+                        GraphConfig(level=2, semantic_prior_sigma=1.0))
     lm = solve(graph, kmap.values, SolverConfig("lm", max_iterations=50, relative_tolerance=1e-12))
     isam = solve(graph, kmap.values, SolverConfig("isam2", max_iterations=50,
                                                   relative_tolerance=1e-12))

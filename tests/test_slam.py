@@ -33,22 +33,37 @@ def test_slam_tracks_maps_and_fuses(frames):
             assert stage.errors[-1] <= stage.errors[0]
 
 
-def test_black_frame_mid_sequence_is_skipped(frames):
+def run_with_black_frames(frames, black, n):
+    """SLAM on the first ``n`` frames with ``black`` ones blacked out: (reports, warnings,
+    {frame index: pose})."""
+    seq = list(frames[:n])
+    for i in black:
+        seq[i] = Frame(np.zeros_like(seq[i].rgb), seq[i].camera, index=seq[i].index,
+                       source="black")
     slam = SemanticSlam(OracleDecoder(), SlamConfig())
-    seq = list(frames[:8])
-    black = seq[4]
-    seq[4] = Frame(np.zeros_like(black.rgb), black.camera, index=black.index, source="black")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         reports = [slam.process(f) for f in seq]
+    return reports, [str(w.message) for w in caught], {i: p for i, _, p in slam.trajectory}
+
+
+def error_since_start(frames, poses, i):
+    """Translation error of frame i's pose (SLAM starts at the identity: compared with the
+    true motion since frame 0)."""
+    true_motion = frames[0].pose.between(frames[i].pose)
+    return np.linalg.norm(poses[i].between(true_motion).translation())
+
+
+def test_black_frame_mid_sequence_is_skipped(frames):
+    reports, messages, poses = run_with_black_frames(frames, (4,), 8)
     assert reports[4].pose is None and not reports[4].tracking.ok
-    assert any("tracking failed at frame 4" in str(w.message) for w in caught)
+    assert any("tracking failed at frame 4" in m for m in messages)
     assert all(r.tracking.ok for r in reports[5:])  # re-tracked against the keyframe
-    assert 4 not in [i for i, _, _ in slam.trajectory]
-    # SLAM starts at the identity: compare with the true motion since the first frame
-    true_motion = seq[0].pose.between(seq[-1].pose)
-    err = np.linalg.norm(slam.trajectory[-1][2].between(true_motion).translation())
-    assert err < 0.05
+    assert 4 not in poses
+    # the skipped frame leaves no mark: the error is that of an unbroken run
+    _, _, clean = run_with_black_frames(frames, (), 8)
+    assert error_since_start(frames, poses, 7) < error_since_start(frames, clean, 7) + 0.01
+    assert error_since_start(frames, poses, 7) < 0.08
 
 
 def test_motion_is_extrapolated_over_skipped_frames():
@@ -71,27 +86,11 @@ def test_weak_tracking_makes_a_keyframe(frames):
 
 
 def test_two_black_frames_in_a_row_are_skipped_and_tracking_resumes(frames):
-    def run(black):
-        seq = list(frames[:10])
-        for i in black:
-            seq[i] = Frame(np.zeros_like(seq[i].rgb), seq[i].camera, index=seq[i].index,
-                           source="black")
-        slam = SemanticSlam(OracleDecoder(), SlamConfig())
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            reports = [slam.process(f) for f in seq]
-        return reports, {i: pose for i, _, pose in slam.trajectory}
-
-    reports, poses = run((4, 5))
+    reports, _, poses = run_with_black_frames(frames, (4, 5), 10)
     assert reports[4].pose is None and reports[5].pose is None
     assert all(r.tracking.ok for r in reports[6:])
-    # the velocity carried over the gap: after it, the error against the truth stays that of
-    # an unbroken run (SLAM starts at the identity: compare with the motion since frame 0)
-    _, clean = run(())
-
-    def error(estimate, i):
-        true_motion = frames[0].pose.between(frames[i].pose)
-        return np.linalg.norm(estimate[i].between(true_motion).translation())
+    # the velocity carried over the gap: after it, the error stays that of an unbroken run
+    _, _, clean = run_with_black_frames(frames, (), 10)
     for i in range(6, 10):
-        assert error(poses, i) < error(clean, i) + 0.02
-        assert error(poses, i) < 0.08
+        assert error_since_start(frames, poses, i) < error_since_start(frames, clean, i) + 0.02
+        assert error_since_start(frames, poses, i) < 0.08
