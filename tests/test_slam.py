@@ -94,3 +94,26 @@ def test_two_black_frames_in_a_row_are_skipped_and_tracking_resumes(frames):
     for i in range(6, 10):
         assert error_since_start(frames, poses, i) < error_since_start(frames, clean, i) + 0.02
         assert error_since_start(frames, poses, i) < 0.08
+
+
+@pytest.mark.parametrize("decoder", ["oracle", "shipped model"])
+def test_monocular_initialisation_under_pure_rotation(decoder):
+    # the paper's claim: the depth prior lets a monocular map start from the first two frames,
+    # even when the camera only turns (no baseline to triangulate from)
+    import gtsam
+    from networks import load_model
+    seq = SyntheticSequence(seed=held_out_seed(2), num_frames=8, width=128, height=96)
+    p0 = seq.poses[0]
+    seq.poses = [p0.compose(gtsam.Pose3(gtsam.Rot3.Yaw(np.deg2rad(2.0 * i)), np.zeros(3)))
+                 for i in range(8)]
+    slam = SemanticSlam(OracleDecoder() if decoder == "oracle" else load_model(), SlamConfig())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reports = [slam.process(f) for f in seq]
+    assert all(r.tracking.ok for r in reports[1:])
+    assert sum(r.is_keyframe for r in reports) >= 2  # 14 degrees of turn make a second keyframe
+    for i, _, pose in slam.trajectory:
+        true = p0.between(seq.poses[i])
+        err = pose.between(true)
+        assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 1.0
+        assert np.linalg.norm(pose.translation()) < 0.05
