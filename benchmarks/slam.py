@@ -49,17 +49,26 @@ def run_sequence(model, index, frames_n, baseline, rgbd):
     seconds = time.perf_counter() - t0
     m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in frames}, seconds, len(frames))
     length = trajectory_length([f.pose for f in frames])
-    m.update({"trajectory_length_m": length,
-              "ate_percent_of_length": 100 * m["ate_rmse_m"] / length if m["ate_rmse_m"] else None,
-              "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
+    m["trajectory_length_m"] = length
+    add_percentages(m)
+    m.update({"tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
               "mapping": mapping})
     return m
 
 
+def add_percentages(m):
+    """ATE as a percentage of the trajectory length, rigid (SE3) and similarity (Sim3) aligned:
+    monocular scale is unobservable but for the network's depth prior, so the usual monocular
+    protocol is the Sim3 one; both are reported."""
+    for key, ate in (("ate_percent_of_length", "ate_rmse_m"),
+                     ("ate_sim3_percent_of_length", "ate_rmse_sim3_m")):
+        m[key] = 100 * m[ate] / m["trajectory_length_m"] if m.get(ate) is not None else None
+
+
 def summarise(per_seq):
     out = {}
-    for k in KEYS + ("ate_percent_of_length", "tracking_fps"):
+    for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps"):
         vals = [s[k] for s in per_seq if s.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
     by_window = defaultdict(list)
@@ -95,6 +104,10 @@ def merge(names):
     parts = [json.loads((RESULTS_DIR / f"{n}.json").read_text()) for n in names]
     out = {"modes": {}, "runs": {n: p["command"] for n, p in zip(names, parts)}}
     for p in parts:
+        for res in p["modes"].values():  # derived figures, for runs that predate them
+            for seq in res["sequences"]:
+                add_percentages(seq)
+            res["summary"] = summarise(res["sequences"])
         out["modes"].update(p["modes"])
         for k in ("frames", "baseline", "resolution"):
             out[k] = p[k]
@@ -144,7 +157,8 @@ def main(argv=None):
     out["sequences"] = results[args.modes[0]]["sequences"]
     out["summary"] = results[args.modes[0]]["summary"]
     path = write_result(args.result_name, out)
-    plot(results, Path("benchmarks/results/slam_mapping.png"))
+    from .common import RESULTS_DIR
+    plot(results, RESULTS_DIR / f"{args.result_name}_mapping.png")
     for mode, r in results.items():
         print(mode, r["summary"])
     print(f"wrote {path}")
