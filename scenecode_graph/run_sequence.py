@@ -16,6 +16,7 @@ import argparse
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -97,14 +98,20 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
         write_metrics_json(out / "metrics.json", metrics)
 
 
+def slam_config(args):
+    """The library's SlamConfig (as the benchmarks use it), changed only where an option says."""
+    from .slam import SlamConfig
+    base = SlamConfig()
+    mapping = replace(base.mapping, graph=replace(base.mapping.graph, level=args.mapping_level),
+                      solver=replace(base.mapping.solver, method=args.solver))
+    return replace(base, window=args.window, rgbd=args.rgbd, mapping=mapping)
+
+
 def run(args) -> dict:
     from networks import load_model
     from .evaluation import evaluate_run
-    from .graph_builder import GraphConfig
-    from .mapping import MappingConfig
     from .rerun_log import RerunLogger, graph_elements
-    from .slam import SemanticSlam, SlamConfig
-    from .solver import SolverConfig
+    from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
 
     model = load_model(args.model)
@@ -115,9 +122,7 @@ def run(args) -> dict:
         decoder = OracleDecoder(levels=4)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = SlamConfig(window=args.window, rgbd=args.rgbd, mapping=MappingConfig(
-        graph=GraphConfig(level=args.mapping_level),
-        solver=SolverConfig(method=args.solver, max_iterations=6, relative_tolerance=1e-3)))
+    config = slam_config(args)
     logger = RerunLogger(args.rerun)
     frames_by_index = {}
 

@@ -83,3 +83,15 @@ def test_unknown_format_and_missing_path_are_refused(tmp_path, untrained_model_p
     rc = run_sequence.main(["--dataset", "tum", "--path", str(tmp_path / "nowhere"), "--model",
                             str(untrained_model_path), "--quiet"])
     assert rc == 2 and "nowhere" in capsys.readouterr().err
+
+
+def test_options_change_only_what_they_name_in_the_library_config():
+    from scenecode_graph.slam import SlamConfig
+    assert run_sequence.slam_config(run_sequence.parse_args([])) == SlamConfig()
+    cfg = run_sequence.slam_config(run_sequence.parse_args(
+        ["--solver", "isam2", "--window", "3", "--mapping-level", "2", "--rgbd"]))
+    default = SlamConfig()
+    assert (cfg.mapping.solver.method, cfg.window, cfg.mapping.graph.level, cfg.rgbd) == \
+        ("isam2", 3, 2, True)
+    assert cfg.mapping.graph.semantic == default.mapping.graph.semantic  # stride kept
+    assert cfg.mapping.solver.max_iterations == default.mapping.solver.max_iterations
