@@ -21,13 +21,16 @@ import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.fuse_labels import views_from_frames
-from scenecode_graph.label_fusion import FusionConfig, METHODS, fuse_all
+from scenecode_graph.geometry import image_pyramid
+from scenecode_graph.label_fusion import FusionConfig, METHODS, fit_code, fuse_all
+from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
 
 from .common import save_figure, write_result
 
 BASELINES = ("small", "default", "large")
 SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the first held-out ones)
+BOUNDS = ("code_fit_truth", "code_fit_multiplication")  # with --bounds, 2 views only
 REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
 
@@ -65,13 +68,17 @@ def main(argv=None):
                    help="seed of the first scene (default: held-out scenes; seeds below "
                         "1000000 are the training range, e.g. 500000 for tuning)")
     p.add_argument("--result-name", default="label_fusion", help="results/<name>.json")
+    p.add_argument("--bounds", action="store_true",
+                   help="also, at 2 views: the reference code fitted to the ground truth and to "
+                        "the multiplication result (what a code could reach; fit_code)")
     args = p.parse_args(argv)
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
     config = FusionConfig()
-    acc = {n: {m: SemanticAccumulator() for m in METHODS} for n in range(1, 5)}
-    ent = {n: {m: [] for m in METHODS} for n in range(1, 5)}
+    methods_all = METHODS + (BOUNDS if args.bounds else ())
+    acc = {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
+    ent = {n: {m: [] for m in methods_all} for n in range(1, 5)}
     poses_all = []
     fig_dir = Path(args.out) / "label_fusion_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -94,6 +101,8 @@ def main(argv=None):
                 # as the paper's Table 2: without the prior only at 2 views
                 methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
                 fused = fuse_all(views[:n], config, methods)
+                if n == 2 and args.bounds:
+                    fused.update(code_bounds(views, fused["multiplication"], gt, config))
                 fused_by_n[n] = fused
                 for m, prob in fused.items():
                     acc[n][m].update(gt, (prob.argmax(-1) + 1).astype(np.uint8))
@@ -106,7 +115,7 @@ def main(argv=None):
     table = {}
     for n in range(1, 5):
         table[str(n)] = {}
-        for m in METHODS:
+        for m in methods_all:
             if not ent[n][m]:
                 continue
             s = acc[n][m].scores()
@@ -120,6 +129,25 @@ def main(argv=None):
     print(markdown_table(table))
     print(f"wrote {path}")
     return result
+
+
+def code_bounds(views, multiplication, gt, config):
+    """Reference-view probabilities of its code fitted (at the fusion level, with the fusion
+    prior) to the one-hot ground truth (labelled pixels) and to the multiplication result."""
+    L = config.level
+    c = views[0].levels[0].num_classes
+    valid = gt > 0
+    onehot = np.zeros(gt.shape + (c,))
+    onehot[valid, gt[valid] - 1] = 1.0
+    labelled = image_pyramid(valid.astype(float), L + 1)[L] > 0.999
+    targets = {"code_fit_truth": (image_pyramid(onehot, L + 1)[L], labelled),
+               "code_fit_multiplication": (image_pyramid(multiplication, L + 1)[L], None)}
+    out = {}
+    for name, (target, mask) in targets.items():
+        code = fit_code(views[0].levels[L], target, mask, config.prior_sigma,
+                        config.semantic.sigma)
+        out[name] = softmax(views[0].levels[0].logits(code))
+    return out
 
 
 def _motion_statistics(poses_by_sequence):

@@ -17,12 +17,13 @@ All methods start from the zero-code (monocular) predictions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import gtsam
 import numpy as np
 
 from factors import CodePriorFactor, FixedAssociationSemanticFactor, ResidualConfig
+from factors.semantic import softmax_jvp
 
 from .geometry import bilinear, correspondences, downsample_depth, relative_pose
 from .keys import S
@@ -109,6 +110,48 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
     result = solve(graph, values, config.solver)
     codes = [result.values.atVector(S(i)) for i in range(len(views))]
     return views[0].levels[0].logits(codes[0]), codes, result
+
+
+def fit_code(decoding: LinearDecoding, target: np.ndarray, mask: Optional[np.ndarray] = None,
+             prior_sigma: float = 0.5, sigma: float = 0.2, iterations: int = 10) -> np.ndarray:
+    """The semantic code whose softmax best matches ``target`` probabilities (HxWxC at the
+    decoding's resolution) in least squares, with the zero-code prior, over ``mask`` pixels.
+
+    A diagnostic bound for code-based fusion: fitted to the one-hot ground truth it measures
+    what the code can represent; fitted to an element-wise fusion result, whether the code can
+    represent that. Gauss-Newton on the same residual and weights as the semantic factor.
+    """
+    c_n = decoding.logits0.shape[-1]
+    l0 = decoding.logits0.reshape(-1, c_n)
+    js = decoding.logits_jacobian.reshape(l0.shape[0], c_n, -1)
+    t = np.asarray(target, dtype=float).reshape(-1, c_n)
+    if t.shape[0] != l0.shape[0]:
+        raise ValueError(f"target has {t.shape[0]} pixels, the decoding {l0.shape[0]}")
+    if mask is not None:
+        keep = np.asarray(mask, bool).reshape(-1)
+        l0, js, t = l0[keep], js[keep], t[keep]
+    code = np.zeros(js.shape[-1])
+
+    def cost(c):
+        return float(np.sum((softmax(l0 + js @ c) - t) ** 2) / sigma ** 2
+                     + np.sum(c ** 2) / prior_sigma ** 2)
+
+    current = cost(code)
+    for _ in range(iterations):
+        p = softmax(l0 + js @ code)
+        jr = softmax_jvp(p, js).reshape(-1, code.size) / sigma
+        r = (p - t).reshape(-1) / sigma
+        H = jr.T @ jr + np.eye(code.size) / prior_sigma ** 2
+        step = -np.linalg.solve(H, jr.T @ r + code / prior_sigma ** 2)
+        while True:  # Gauss-Newton with step halving: the cost never goes up
+            candidate = cost(code + step)
+            if candidate < current or np.linalg.norm(step) < 1e-9:
+                break
+            step = step / 2
+        if candidate >= current:
+            break
+        code, current = code + step, candidate
+    return code
 
 
 def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),

@@ -10,7 +10,8 @@ from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.graph_builder import GraphConfig, build_graph, overlapping_pairs
 from scenecode_graph.keyframes import KeyframeMap
 from scenecode_graph.keys import S, X
-from scenecode_graph.label_fusion import FusionConfig, FusionView, fuse_all
+from scenecode_graph.label_fusion import FusionConfig, FusionView, fit_code, fuse_all
+from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.mapping import MappingConfig, optimise_map
 from scenecode_graph.metrics import SemanticAccumulator, depth_metrics
 from scenecode_graph.oracle import oracle_decoding
@@ -118,6 +119,21 @@ def test_code_fusion_raises_miou_over_single_view(frames):
     assert scores["code"] > scores["single"] + 0.02, scores
     # the element-wise baselines only see the other view where it is visible
     assert scores["multiplication"] >= scores["single"] - 1e-9
+
+
+def test_fit_code_recovers_the_code_of_known_probabilities(frames):
+    # oracle decoding: the truth is the softmax at a known code; fitting to it finds that code
+    rng = np.random.default_rng(5)
+    c_true = rng.normal(size=6)
+    dec = oracle_decoding(frames[0], rng, np.zeros(4), c_true)[1]
+    target = softmax(dec.logits(c_true))
+    c = fit_code(dec, target, prior_sigma=1e3)
+    np.testing.assert_allclose(c, c_true, atol=1e-3)
+    # a strong prior holds the fit near zero; a mask restricts the pixels used
+    assert np.linalg.norm(fit_code(dec, target, prior_sigma=1e-3)) < 1e-2
+    mask = np.zeros(target.shape[:2], bool)
+    mask[: target.shape[0] // 2] = True
+    np.testing.assert_allclose(fit_code(dec, target, mask, prior_sigma=1e3), c_true, atol=1e-3)
 
 
 def test_pairs_without_overlap_are_not_linked(frames):
