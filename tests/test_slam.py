@@ -18,8 +18,13 @@ def frames():
                                   baseline="small"))
 
 
-def test_slam_tracks_maps_and_fuses(frames):
-    slam = SemanticSlam(OracleDecoder(), SlamConfig())
+@pytest.mark.parametrize("method", ["lm", "isam2"])
+def test_slam_tracks_maps_and_fuses(frames, method):
+    from dataclasses import replace
+    config = SlamConfig()
+    config = replace(config, mapping=replace(
+        config.mapping, solver=replace(config.mapping.solver, method=method)))
+    slam = SemanticSlam(OracleDecoder(), config)
     reports = [slam.process(f) for f in frames]
     assert sum(r.is_keyframe for r in reports) >= 3
     assert all(r.tracking.ok for r in reports[1:])
