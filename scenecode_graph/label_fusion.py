@@ -121,6 +121,8 @@ def fit_code(decoding: LinearDecoding, target: np.ndarray, mask: Optional[np.nda
     what the code can represent; fitted to an element-wise fusion result, whether the code can
     represent that. Gauss-Newton on the same residual and weights as the semantic factor.
     """
+    if decoding.logits0 is None or decoding.logits_jacobian is None:
+        raise ValueError(f"fit_code: the level-{decoding.level} decoding has no semantic outputs")
     c_n = decoding.logits0.shape[-1]
     l0 = decoding.logits0.reshape(-1, c_n)
     js = decoding.logits_jacobian.reshape(l0.shape[0], c_n, -1)
