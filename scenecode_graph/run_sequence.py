@@ -7,8 +7,9 @@
 Shows progress (frame, keyframes, tracking quality, time per frame) and ends with a summary. Writes
 into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 ``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
-``metrics.json`` and, with ``--rerun save:FILE``, the rerun recording. Every file is written
-atomically and refreshed after each keyframe, so an interrupted run leaves complete files.
+``metrics.json`` and the rerun recording ``run.rrd`` (``--rerun`` chooses another target, ``off``
+none). Every file is written atomically and refreshed after each keyframe (the recording when the
+run ends), so an interrupted run leaves complete files.
 """
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def parse_args(argv=None):
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")
     p.add_argument("--rerun", default=None, metavar="TARGET",
-                   help="save:FILE.rrd | spawn | connect[:URL]")
+                   help="save:FILE.rrd | spawn | connect[:URL] | off "
+                        "(default: save:OUT/run.rrd)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -98,6 +100,13 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
         write_metrics_json(out / "metrics.json", metrics)
 
 
+def rerun_target(args):
+    """The rerun target: by default a recording beside the other outputs; ``off``: none."""
+    if args.rerun is None:
+        return f"save:{Path(args.out) / 'run.rrd'}"
+    return None if args.rerun == "off" else args.rerun
+
+
 def slam_config(args):
     """The library's SlamConfig (as the benchmarks use it), changed only where an option says."""
     from .slam import SlamConfig
@@ -123,7 +132,7 @@ def run(args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     config = slam_config(args)
-    logger = RerunLogger(args.rerun)
+    logger = RerunLogger(rerun_target(args))
     frames_by_index = {}
 
     def on_stage(stage, it, values, err, graph):

@@ -95,3 +95,10 @@ def test_options_change_only_what_they_name_in_the_library_config():
         ("isam2", 3, 2, True)
     assert cfg.mapping.graph.semantic == default.mapping.graph.semantic  # stride kept
     assert cfg.mapping.solver.max_iterations == default.mapping.solver.max_iterations
+
+
+def test_the_default_run_records_to_rerun_beside_its_outputs():
+    args = run_sequence.parse_args(["--out", "some/dir"])
+    assert run_sequence.rerun_target(args) == f"save:{Path('some/dir') / 'run.rrd'}"
+    assert run_sequence.rerun_target(run_sequence.parse_args(["--rerun", "off"])) is None
+    assert run_sequence.rerun_target(run_sequence.parse_args(["--rerun", "spawn"])) == "spawn"
