@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import warnings
 from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
@@ -326,7 +327,13 @@ class RerunLogger:
             return None
         rec, self.rec = self.rec, None
         atexit.unregister(self.close)
-        rec.flush()
+        try:
+            rec.flush()
+        except RuntimeError as err:  # spawn / connect: no viewer reachable
+            if self._tmp is not None:
+                raise
+            warnings.warn(f"rerun target {self.target!r}: the recording could not be delivered "
+                          f"({err}); everything else is unaffected")
         rec.disconnect()
         if self._tmp is not None:
             os.replace(self._tmp, self._final)

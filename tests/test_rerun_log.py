@@ -98,3 +98,10 @@ def test_disabled_and_bad_targets(tmp_path):
         RerunLogger("bogus")
     with pytest.raises(DataError, match="give a file"):
         RerunLogger("save:")
+
+
+def test_an_unreachable_viewer_warns_instead_of_failing_the_run():
+    logger = RerunLogger("connect:rerun+http://127.0.0.1:1/proxy")
+    logger.log_factor_errors(0, {"total": 1.0})
+    with pytest.warns(UserWarning, match="could not be delivered"):
+        logger.close()
