@@ -20,7 +20,7 @@ import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.evaluation import evaluate_run
-from scenecode_graph.metrics import trajectory_length
+from scenecode_graph.metrics import DepthAccumulator, median_scaled, trajectory_length
 from scenecode_graph.slam import SemanticSlam, SlamConfig
 
 from .common import save_figure, write_result
@@ -51,10 +51,26 @@ def run_sequence(model, index, frames_n, baseline, rgbd):
     length = trajectory_length([f.pose for f in frames])
     m["trajectory_length_m"] = length
     add_percentages(m)
+    m.update(median_scaled_depth(slam.kmap))
     m.update({"tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
               "mapping": mapping})
     return m
+
+
+def median_scaled_depth(kmap):
+    """Depth abs-rel of zero-code and optimised keyframes after per-keyframe median scaling: the
+    shape of the depth, apart from its (monocularly unobservable) scale."""
+    acc = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
+    for kf in kmap:
+        gt = kf.frame.depth
+        if gt is None:
+            continue
+        for name, zero in (("zero_code", True), ("optimised", False)):
+            pred = kmap.depth(kf.index, zero_code=zero)
+            acc[name].update(median_scaled(pred, gt, gt > 0), gt, gt > 0)
+    return {f"depth_abs_rel_{k}_median_scaled": (a.scores()["abs_rel"] if a.per_image else None)
+            for k, a in acc.items()}
 
 
 def add_percentages(m):
@@ -68,7 +84,9 @@ def add_percentages(m):
 
 def summarise(per_seq):
     out = {}
-    for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps"):
+    for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps",
+                     "depth_abs_rel_zero_code_median_scaled",
+                     "depth_abs_rel_optimised_median_scaled"):
         vals = [s[k] for s in per_seq if s.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
     by_window = defaultdict(list)

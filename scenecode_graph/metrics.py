@@ -153,6 +153,20 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] 
     }
 
 
+def median_scaled(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None
+                  ) -> np.ndarray:
+    """``pred`` scaled so that its median matches the ground truth's over the valid pixels (the
+    usual monocular protocol: it separates the shape of a depth map from its scale)."""
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    keep = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    if not keep.any():
+        return pred
+    return pred * (np.median(gt[keep]) / np.median(pred[keep]))
+
+
 @dataclass
 class DepthAccumulator:
     """Mean of per-image depth metrics (images without a valid pixel are left out)."""

@@ -146,3 +146,15 @@ def test_entropy():
     p /= p.sum(-1, keepdims=True)
     assert np.allclose(M.entropy_from_logits(logits), M.entropy(p), atol=1e-9)
     assert np.allclose(M.entropy(p.transpose(2, 0, 1), axis=0), M.entropy(p))
+
+
+def test_median_scaling_removes_a_global_scale_only():
+    median_scaled = M.median_scaled
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1, 5, (6, 8))
+    gt[0, 0] = 0  # unknown pixel, ignored
+    np.testing.assert_allclose(median_scaled(1.7 * gt, gt, gt > 0)[gt > 0], gt[gt > 0])
+    noisy = gt * rng.uniform(0.9, 1.1, gt.shape)
+    scaled = median_scaled(0.5 * noisy, gt, gt > 0)
+    assert M.depth_metrics(scaled, gt, gt > 0)["abs_rel"] == pytest.approx(
+        M.depth_metrics(median_scaled(noisy, gt, gt > 0), gt, gt > 0)["abs_rel"])
