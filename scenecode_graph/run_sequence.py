@@ -48,6 +48,9 @@ def parse_args(argv=None):
     p.add_argument("--mapping-level", type=int, default=1,
                    help="pyramid level of the mapping factors (0 = the model's resolution)")
     p.add_argument("--window", type=int, default=4, help="keyframes in the sliding window")
+    p.add_argument("--link-neighbours", type=int, default=2,
+                   help="previous keyframes each keyframe is linked to (3: slightly lower ATE "
+                        "on training rooms, ~1.6x the mapping time)")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")
@@ -113,7 +116,8 @@ def slam_config(args):
     base = SlamConfig()
     mapping = replace(base.mapping, graph=replace(base.mapping.graph, level=args.mapping_level),
                       solver=replace(base.mapping.solver, method=args.solver))
-    return replace(base, window=args.window, rgbd=args.rgbd, mapping=mapping)
+    return replace(base, window=args.window, link_neighbours=args.link_neighbours,
+                   rgbd=args.rgbd, mapping=mapping)
 
 
 def run(args) -> dict:

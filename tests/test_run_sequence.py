@@ -89,10 +89,11 @@ def test_options_change_only_what_they_name_in_the_library_config():
     from scenecode_graph.slam import SlamConfig
     assert run_sequence.slam_config(run_sequence.parse_args([])) == SlamConfig()
     cfg = run_sequence.slam_config(run_sequence.parse_args(
-        ["--solver", "isam2", "--window", "3", "--mapping-level", "2", "--rgbd"]))
+        ["--solver", "isam2", "--window", "3", "--mapping-level", "2", "--rgbd",
+         "--link-neighbours", "3"]))
     default = SlamConfig()
-    assert (cfg.mapping.solver.method, cfg.window, cfg.mapping.graph.level, cfg.rgbd) == \
-        ("isam2", 3, 2, True)
+    assert (cfg.mapping.solver.method, cfg.window, cfg.mapping.graph.level, cfg.rgbd,
+            cfg.link_neighbours) == ("isam2", 3, 2, True, 3)
     assert cfg.mapping.graph.semantic == default.mapping.graph.semantic  # stride kept
     assert cfg.mapping.solver.max_iterations == default.mapping.solver.max_iterations
 
