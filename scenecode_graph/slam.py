@@ -9,7 +9,9 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
 2. **Keyframing**: a frame becomes a keyframe when its motion from the last keyframe passes a
    translation (relative to the keyframe's median depth) or rotation threshold, when its
    overlap with the keyframe drops below a threshold, or when its photometric inlier ratio
-   falls below a threshold (tracking is getting weak: a new keyframe before it is lost).
+   falls below a fraction of that of the first frame tracked against the keyframe (tracking is
+   getting weak: a new keyframe before it is lost; relative, so that noisy real images with
+   lower ratios throughout do not make every frame a keyframe).
    Its codes start at zero.
 3. **Mapping** links every keyframe of the sliding window (the last ``window`` keyframes) to
    its ``link_neighbours`` predecessors where they overlap, in both directions, and optimises
@@ -58,7 +60,9 @@ class SlamConfig:
     keyframe_translation: float = 0.12  # x the keyframe's median depth
     keyframe_rotation_deg: float = 12.0
     keyframe_min_overlap: float = 0.6
-    keyframe_min_inlier_ratio: float = 0.75  # weaker tracking than this makes a keyframe
+    # a keyframe when the inlier ratio falls below this fraction of the ratio of the first frame
+    # tracked against the current keyframe
+    keyframe_inlier_drop: float = 0.8
     rgbd: bool = False
 
 
@@ -110,6 +114,7 @@ class SemanticSlam:
         self._last_pose: Optional[gtsam.Pose3] = None
         self._velocity = gtsam.Pose3()
         self._skipped = 0  # frames skipped since the last tracked one
+        self._reference_inliers = None  # inlier ratio of the first frame tracked to the keyframe
         if config.rgbd and config.mapping.graph.depth_measurement is None:
             # a copy: the caller's config is not changed
             graph = replace(config.mapping.graph, depth_measurement=ResidualConfig.default("depth"))
@@ -169,7 +174,9 @@ class SemanticSlam:
 
     def _needs_keyframe(self, kf: Keyframe, pose: gtsam.Pose3, tracking: TrackingResult) -> bool:
         cfg = self.config
-        if tracking.inlier_ratio < cfg.keyframe_min_inlier_ratio:
+        if self._reference_inliers is None:  # the first frame tracked against this keyframe
+            self._reference_inliers = tracking.inlier_ratio
+        if tracking.inlier_ratio < cfg.keyframe_inlier_drop * self._reference_inliers:
             return True
         rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
         depth = self.kmap.depth(kf.index, level=2)
@@ -183,6 +190,7 @@ class SemanticSlam:
         return float(valid.mean()) < cfg.keyframe_min_overlap
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
+        self._reference_inliers = None
         kf = self.kmap.add(frame, self.decoder(frame), pose)
         self.keyframe_frames[kf.index] = frame.index
         return self._map(kf.index)

@@ -85,9 +85,24 @@ def test_weak_tracking_makes_a_keyframe(frames):
     never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0)
     counts = {}
     for ratio in (0.0, 1.01):
-        slam = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_inlier_ratio=ratio, **never))
+        slam = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_inlier_drop=ratio, **never))
         counts[ratio] = sum(slam.process(f).is_keyframe for f in frames[:4])
     assert counts == {0.0: 1, 1.01: 4}
+
+
+def test_uniformly_noisy_images_do_not_make_every_frame_a_keyframe(frames):
+    # sensor noise lowers the inlier ratio of every frame (to ~0.6 here): the keyframe rule is
+    # relative to the first frame tracked against the keyframe, so only a drop counts
+    from dataclasses import replace
+    rng = np.random.default_rng(0)
+    noisy = [replace(f, rgb=np.clip(f.rgb + rng.normal(0, 0.15, f.rgb.shape), 0, 1
+                                    ).astype(f.rgb.dtype)) for f in frames[:6]]
+    never = {"keyframe_translation": 1e9, "keyframe_rotation_deg": 1e9,
+             "keyframe_min_overlap": 0.0}
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(**never))
+    reports = [slam.process(f) for f in noisy]
+    assert all(r.tracking.ok and r.tracking.inlier_ratio < 0.75 for r in reports[1:])
+    assert sum(r.is_keyframe for r in reports) == 1
 
 
 def test_two_black_frames_in_a_row_are_skipped_and_tracking_resumes(frames):
