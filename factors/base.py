@@ -185,14 +185,15 @@ class DenseResidual:
     # -- to implement ------------------------------------------------------------------
     def prepare(self, variables: list, jacobians: bool):
         """Whole-image work at ``variables`` (poses as gtsam.Pose3, codes as arrays)."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement prepare()")
 
     def rows(self, state, sl: slice, jacobians: bool) -> Rows:
         """Residuals (and Jacobian blocks, in key order) of points ``sl``.
 
         A residual with the fast path (``residuals`` + ``fill_jacobians``) gets this for free."""
         if not self.fills:
-            raise NotImplementedError
+            raise NotImplementedError(f"{type(self).__name__} must implement rows(), or "
+                                      f"residuals() and fill_jacobians()")
         r, weight, ctx = self.residuals(state, sl)
         if not jacobians:
             return Rows(r, None, weight)
@@ -208,14 +209,14 @@ class DenseResidual:
     # -- optional fast path: Jacobians written straight into the reduction buffer ----------
     def residuals(self, state, sl: slice):
         """(raw residuals k x m, static weights k, context for ``fill_jacobians``) of ``sl``."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__}: residuals() is not implemented")
 
     def fill_jacobians(self, state, sl: slice, ctx, scale: np.ndarray, out: np.ndarray):
         """Write every column of ``out`` (k*m x num_dof, key order; a reused buffer, not
         zeroed): the Jacobian rows of points ``sl`` times their ``scale`` (k), the robust
         row scale. Saves the per-block temporaries and the separate scaling pass.
         With a ``column_map`` T, write the reduced rows J_red (k*m x T.shape[0]) instead."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__}: fill_jacobians() is not implemented")
 
     def column_map(self, state) -> Optional[np.ndarray]:
         """Optional constant (at ``state``) T with J = J_red T, fewer columns in J_red than in

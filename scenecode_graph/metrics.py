@@ -130,6 +130,14 @@ class SemanticAccumulator:
 # ---------------------------------------------------------------------------------------
 # depth
 # ---------------------------------------------------------------------------------------
+def _valid_depth(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray]) -> np.ndarray:
+    """Pixels where both depths are finite and positive (and ``valid``, if given)."""
+    keep = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    return keep
+
+
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] = None,
                   a: float = PROXIMITY_A) -> Dict[str, float]:
     """abs_rel, rmse (m), proximity_l1 and the number of valid pixels of one depth map."""
@@ -137,9 +145,7 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] 
     gt = np.asarray(gt, np.float64)
     if pred.shape != gt.shape:
         raise DataError(f"depth prediction {pred.shape} and ground truth {gt.shape} differ in shape")
-    keep = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
+    keep = _valid_depth(pred, gt, valid)
     n = int(keep.sum())
     if n == 0:
         return {"abs_rel": float("nan"), "rmse": float("nan"), "proximity_l1": float("nan"),
@@ -158,10 +164,7 @@ def median_scaled(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] 
     """``pred`` scaled so that its median matches the ground truth's over the valid pixels (the
     usual monocular protocol: it separates the shape of a depth map from its scale)."""
     pred = np.asarray(pred, np.float64)
-    gt = np.asarray(gt, np.float64)
-    keep = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
+    keep = _valid_depth(pred, np.asarray(gt, np.float64), valid)
     if not keep.any():
         return pred
     return pred * (np.median(gt[keep]) / np.median(pred[keep]))

@@ -138,7 +138,8 @@ class SemanticSlam:
                 self._notify(report)
                 return report
             pose = result.pose
-            self._velocity = _fraction(self._last_pose.between(pose), 1 + self._skipped)
+            # per frame, also when frames were skipped since the last tracked one
+            self._velocity = _power(self._last_pose.between(pose), 1.0 / (1 + self._skipped))
             self._skipped = 0
             report = FrameReport(frame.index, pose, False, result, 0.0)
             if self._needs_keyframe(kf, pose, result):
@@ -218,10 +219,5 @@ class SemanticSlam:
 
 
 def _power(T: gtsam.Pose3, k: float) -> gtsam.Pose3:
-    """T^k on SE(3) (k may be fractional): Expmap(k Logmap(T))."""
-    return gtsam.Pose3.Expmap(k * gtsam.Pose3.Logmap(T))
-
-
-def _fraction(T: gtsam.Pose3, frames: int) -> gtsam.Pose3:
-    """The per-frame motion of ``T`` spread over ``frames`` frames."""
-    return T if frames == 1 else _power(T, 1.0 / frames)
+    """T^k on SE(3) (k may be fractional): Expmap(k Logmap(T)); T itself, exactly, for k = 1."""
+    return T if k == 1 else gtsam.Pose3.Expmap(k * gtsam.Pose3.Logmap(T))

@@ -72,11 +72,11 @@ def test_black_frame_mid_sequence_is_skipped(frames):
 
 
 def test_motion_is_extrapolated_over_skipped_frames():
-    from scenecode_graph.slam import _fraction, _power
+    from scenecode_graph.slam import _power
     import gtsam
     T = gtsam.Pose3(gtsam.Rot3.Rodrigues(0.02, -0.05, 0.1), np.array([0.1, -0.02, 0.05]))
     assert _power(T, 2).equals(T.compose(T), 1e-9)
-    assert _fraction(T.compose(T).compose(T), 3).equals(T, 1e-9)
+    assert _power(T.compose(T).compose(T), 1 / 3).equals(T, 1e-9)
     assert _power(T, 0).equals(gtsam.Pose3(), 1e-12)
 
 
