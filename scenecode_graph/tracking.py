@@ -87,9 +87,14 @@ class Tracker:
             if not np.any(Hb):
                 break
             step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
-            candidate = pose.retract(step)
-            H2, g2, cost2 = residual.normal_equations(candidate)
-            if cost2 < cost:
+            if np.all(np.isfinite(step)):
+                candidate = pose.retract(step)
+                finite = np.all(np.isfinite(candidate.matrix()))
+            else:
+                finite = False
+            if finite:  # a near-singular system can give a non-finite step: damp it instead
+                H2, g2, cost2 = residual.normal_equations(candidate)
+            if finite and cost2 < cost:
                 pose, H, g, cost = candidate, H2, g2, cost2
                 lam = max(lam / 10, 1e-7)
                 if np.linalg.norm(step) < self.config.step_tolerance:

@@ -56,3 +56,27 @@ def test_black_frame_is_rejected_not_tracked(scene):
     result = Tracker().track(levels, frames[0].pose, code, black, frames[0].pose)
     assert not result.ok
     assert "inliers" in result.reason or "lands" in result.reason
+
+
+class _NearSingularResidual:
+    """A stand-in residual whose normal equations overflow the step (a near-singular system,
+    e.g. a handful of valid points on a textureless wall)."""
+
+    def normal_equations(self, pose):
+        self.check_variables([pose])  # as the real residual: a non-finite pose raises
+        return np.full((6, 6), 1e-300), np.full(6, 1e300), 1.0
+
+    def check_variables(self, variables):
+        for v in variables:
+            assert np.all(np.isfinite(v.matrix())), "a non-finite pose reached the residual"
+        return variables
+
+    def linearization(self, variables, jacobians):
+        return type("Lin", (), {"stats": None})()
+
+
+def test_a_non_finite_step_is_damped_not_taken():
+    start = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([0.1, 0.2, 0.3]))
+    pose, _, _ = Tracker()._align(_NearSingularResidual(), start)
+    assert np.all(np.isfinite(pose.matrix()))
+    assert pose.equals(start, 1e-12)
