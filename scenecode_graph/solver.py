@@ -7,8 +7,8 @@ first and after every iteration. Faults are handled here, in one place, never as
   is retried once with every variable softly anchored at its current value (a weak prior per
   variable, ``fallback_prior_sigma``); if that fails too the factors touching the named variable
   are dropped; both are reported in ``SolveResult.faults``;
-* divergence (error not finite, or above ``divergence_factor`` x the initial error) returns the
-  last good estimate with a warning;
+* divergence (error not finite, above ``divergence_factor`` x the initial error, or a pose whose
+  rotation is no longer orthonormal) returns the last good estimate with a warning;
 * the estimate returned is the best one seen (lowest error), never a NaN one. LM never accepts
   a worse step; iSAM2's steps are not damped, so it stops when its error rises twice in a row.
 """
@@ -124,7 +124,7 @@ def _run(graph, values, config, callback) -> SolveResult:
         current = step()
         e = _error(graph, current)
         if not math.isfinite(e) or e > config.divergence_factor * max(e0, 1e-12) or \
-                not _all_finite(current):
+                not _all_valid(current):
             warnings.warn(f"scenecode_graph.solver: diverged at iteration {it} (error {e:.4g}, "
                           f"initial {e0:.4g}); returning the last good estimate")
             faults.append(f"diverged at iteration {it}")
@@ -147,12 +147,16 @@ def _error(graph, values) -> float:
     return float(graph.error(values))
 
 
-def _all_finite(values: gtsam.Values) -> bool:
+def _all_valid(values: gtsam.Values) -> bool:
+    """Every value finite and every rotation still a rotation (a huge step's Expmap is not)."""
     for key in values.keys():
         try:
             v = values.atVector(key)
         except RuntimeError:
             v = values.atPose3(key).matrix()
+            R = v[:3, :3]
+            if np.all(np.isfinite(v)) and not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+                return False
         if not np.all(np.isfinite(v)):
             return False
     return True

@@ -35,6 +35,8 @@ class TrackingConfig:
     min_valid_fraction: float = 0.25  # of keyframe pixels landing in the frame
     min_inlier_ratio: float = 0.5  # of those, inside the Huber threshold
     step_tolerance: float = 1e-5
+    # largest accepted LM step (tangent norm, rad and m): frame-to-keyframe motion is far smaller
+    max_step: float = 0.5
 
 
 @dataclass
@@ -87,14 +89,14 @@ class Tracker:
             if not np.any(Hb):
                 break
             step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
-            if np.all(np.isfinite(step)):
+            # A near-singular system (few valid points, a textureless wall) can ask for a huge or
+            # non-finite step; Expmap of a huge rotation vector is no longer a rotation (entries
+            # of 1e17 were seen). Such a step is damped instead of taken.
+            sane = bool(np.all(np.isfinite(step))) and np.linalg.norm(step) <= self.config.max_step
+            if sane:
                 candidate = pose.retract(step)
-                finite = np.all(np.isfinite(candidate.matrix()))
-            else:
-                finite = False
-            if finite:  # a near-singular system can give a non-finite step: damp it instead
                 H2, g2, cost2 = residual.normal_equations(candidate)
-            if finite and cost2 < cost:
+            if sane and cost2 < cost:
                 pose, H, g, cost = candidate, H2, g2, cost2
                 lam = max(lam / 10, 1e-7)
                 if np.linalg.norm(step) < self.config.step_tolerance:

@@ -59,12 +59,20 @@ def test_black_frame_is_rejected_not_tracked(scene):
 
 
 class _NearSingularResidual:
-    """A stand-in residual whose normal equations overflow the step (a near-singular system,
-    e.g. a handful of valid points on a textureless wall)."""
+    """A stand-in residual of a near-singular system (e.g. a handful of valid points on a
+    textureless wall) whose normal equations ask for a step of about ``size`` (inf: overflow);
+    any other pose would lower its cost."""
+
+    def __init__(self, size):
+        self.size, self.start = size, None
 
     def normal_equations(self, pose):
         self.check_variables([pose])  # as the real residual: a non-finite pose raises
-        return np.full((6, 6), 1e-300), np.full(6, 1e300), 1.0
+        if self.start is None:
+            self.start = pose
+        g = np.full(6, -1e300 if np.isinf(self.size) else -self.size / np.sqrt(6))
+        H = np.full((6, 6), 1e-300) if np.isinf(self.size) else np.eye(6)
+        return H, g, 1.0 if pose.equals(self.start, 1e-12) else 0.0
 
     def check_variables(self, variables):
         for v in variables:
@@ -75,8 +83,17 @@ class _NearSingularResidual:
         return type("Lin", (), {"stats": None})()
 
 
-def test_a_non_finite_step_is_damped_not_taken():
+@pytest.mark.parametrize("size", [np.inf, 1e100, 10.0])
+def test_a_huge_or_non_finite_step_is_damped_not_taken(size):
     start = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([0.1, 0.2, 0.3]))
-    pose, _, _ = Tracker()._align(_NearSingularResidual(), start)
-    assert np.all(np.isfinite(pose.matrix()))
-    assert pose.equals(start, 1e-12)
+    pose, _, _ = Tracker()._align(_NearSingularResidual(size), start)
+    R = pose.rotation().matrix()
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)  # still a rotation
+    # damped until the step is small enough, or given up: never a jump of `size`
+    assert np.linalg.norm(gtsam.Pose3.Logmap(start.between(pose))) <= Tracker().config.max_step
+
+
+def test_a_sane_step_is_still_taken():
+    start = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([0.1, 0.2, 0.3]))
+    pose, _, _ = Tracker()._align(_NearSingularResidual(0.1), start)
+    assert not pose.equals(start, 1e-6)
