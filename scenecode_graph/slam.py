@@ -137,9 +137,10 @@ class SemanticSlam:
                 report.seconds = time.perf_counter() - t0
                 self._notify(report)
                 return report
-            pose = result.pose
+            pose = _orthonormal(result.pose)
             # per frame, also when frames were skipped since the last tracked one
-            self._velocity = _power(self._last_pose.between(pose), 1.0 / (1 + self._skipped))
+            self._velocity = _orthonormal(
+                _power(self._last_pose.between(pose), 1.0 / (1 + self._skipped)))
             self._skipped = 0
             report = FrameReport(frame.index, pose, False, result, 0.0)
             if self._needs_keyframe(kf, pose, result):
@@ -216,6 +217,14 @@ class SemanticSlam:
         reports = optimise_map(self.kmap, pairs, cfg.mapping, fixed=fixed, gauge=gauge,
                                callback=self.stage_callback)
         return reports, len(window)
+
+
+def _orthonormal(T: gtsam.Pose3) -> gtsam.Pose3:
+    """T with its rotation replaced by the closest rotation matrix. The motion model feeds each
+    tracked pose back through ``between`` (a transpose taken as the inverse) and ``compose``,
+    which multiplies the rounding error of the rotation by about 2.4 per frame: unchecked, 1e-16
+    grew to 0.1 within 40 frames and the poses stopped being rotations."""
+    return gtsam.Pose3(gtsam.Rot3.ClosestTo(T.rotation().matrix()), T.translation())
 
 
 def _power(T: gtsam.Pose3, k: float) -> gtsam.Pose3:

@@ -36,6 +36,12 @@ def test_slam_tracks_maps_and_fuses(frames, method):
     for r in reports:
         for stage in r.mapping:
             assert stage.errors[-1] <= stage.errors[0]
+    # every pose stays a rotation to rounding (the motion model once amplified rounding 2.4x
+    # per frame, and these 16 frames ended near 1e-10)
+    poses = [p for _, _, p in slam.trajectory] + [slam.kmap.pose(i) for i in slam.kmap.indices]
+    for p in poses:
+        R = p.rotation().matrix()
+        assert np.abs(R @ R.T - np.eye(3)).max() < 1e-13
 
 
 def run_with_black_frames(frames, black, n):
