@@ -1,8 +1,9 @@
 """Two-view dense semantic structure from motion (paper sections 4-5, Figures 1 and 8).
 
 From two images alone: precompute both keyframes' linear decoders, start from zero codes and
-the identity (or a given) relative motion, and run the staged schedule (geometry and pose, then
-semantics, then jointly). Keyframe 0 holds the gauge (its pose stays the identity, or the pose
+the identity (or a given) relative motion, align B to A coarse to fine with the tracker (as
+SLAM's front-end does), and run the staged schedule (geometry and pose, then semantics, then
+jointly). Keyframe 0 holds the gauge (its pose stays the identity, or the pose
 given for it), so the result is the pose of view B relative to view A plus both views' codes.
 
     python -m scenecode_graph.two_view IMAGE_A IMAGE_B [--hfov 60] [--out DIR]
@@ -22,6 +23,7 @@ from .data.frame import Frame
 from .errors import run_cli
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
+from .tracking import Tracker, TrackingConfig
 
 
 @dataclass
@@ -38,16 +40,31 @@ class TwoViewResult:
 def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
                  config: MappingConfig = MappingConfig(),
                  initial_T_ba: Optional[gtsam.Pose3] = None,
-                 pose_a: Optional[gtsam.Pose3] = None) -> TwoViewResult:
-    """Estimate T_BA, both depth codes and both semantic codes from two frames."""
+                 pose_a: Optional[gtsam.Pose3] = None,
+                 align: bool = True) -> TwoViewResult:
+    """Estimate T_BA, both depth codes and both semantic codes from two frames.
+
+    With ``align`` (the default) the starting motion (identity, or ``initial_T_ba``) is first
+    refined coarse to fine by the tracker (photometric, on A's zero-code depth), as SLAM's
+    tracking front-end does before mapping: the staged schedule works at one pyramid level and
+    from the identity alone it can converge to a wrong motion."""
     from networks import precompute
-    levels = max(3, config.graph.level + 1)
+    tracking = TrackingConfig()
+    levels = max(3, config.graph.level + 1, max(tracking.levels) + 1 if align else 0)
     decodings = precompute(model, [frame_a, frame_b], levels=levels)
     pose_a = gtsam.Pose3() if pose_a is None else pose_a
     T_ba = gtsam.Pose3() if initial_T_ba is None else initial_T_ba
+    pose_b = pose_a.compose(T_ba.inverse())
+    if align:
+        h, w = decodings[0][0].camera.shape
+        seen_b = frame_b if frame_b.camera.shape == (h, w) else frame_b.resized(w, h)
+        result = Tracker(tracking).track(decodings[0], pose_a, np.zeros(
+            decodings[0][0].depth_code_size), seen_b, pose_b)
+        if result.ok:
+            pose_b = result.pose
     kmap = KeyframeMap()
     kmap.add(frame_a, decodings[0], pose_a, index=0)
-    kmap.add(frame_b, decodings[1], pose_a.compose(T_ba.inverse()), index=1)
+    kmap.add(frame_b, decodings[1], pose_b, index=1)
     reports = optimise_map(kmap, [(0, 1), (1, 0)], config, gauge=0)
     return TwoViewResult(kmap, reports)
 

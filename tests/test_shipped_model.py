@@ -1,6 +1,10 @@
 """The shipped default model: loads safely, is small, and runs the default job end to end."""
 import json
 
+import gtsam
+import numpy as np
+import pytest
+
 from networks import DEFAULT_MODEL, load_model
 from scenecode_graph import run_sequence
 
@@ -18,3 +22,26 @@ def test_default_run_sequence_on_a_short_sequence(tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["frames_per_second"] > 0
     assert metrics["miou_zero_code"] is not None and metrics["ate_rmse_m"] is not None
+
+
+@pytest.mark.parametrize("seed", [500204, 500207])
+def test_two_view_sfm_aligns_coarse_to_fine_before_the_schedule(seed):
+    # two training-range pairs, 2 frames apart, where the staged schedule from the identity alone
+    # converges to a wrong motion (4.4 and 8.9 deg when measured); the tracker's coarse-to-fine
+    # alignment first puts it within about 1 deg and 5 cm
+    from scenecode_graph.data.synthetic import SyntheticSequence
+    from scenecode_graph.mapping import MappingConfig
+    from scenecode_graph.two_view import two_view_sfm
+    model = load_model()
+    seq = SyntheticSequence(seed=seed, num_frames=3, width=128, height=96, baseline="small")
+    a, b = seq[0], seq[2]
+    true_T_ba = b.pose.between(a.pose)
+
+    def errors(align):
+        err = two_view_sfm(model, a, b, MappingConfig(), align=align).T_ba.between(true_T_ba)
+        return (np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))),
+                np.linalg.norm(err.translation()))
+    rot_plain, _ = errors(False)
+    rot, trans = errors(True)
+    assert rot_plain > 4.0
+    assert rot < 2.0 and trans < 0.06
