@@ -148,7 +148,8 @@ def _error(graph, values) -> float:
 
 
 def _all_valid(values: gtsam.Values) -> bool:
-    """Every value finite and every rotation still a rotation (a huge step's Expmap is not)."""
+    """Every value finite and every rotation still orthonormal (to 1e-6): a pose that has
+    drifted off SO(3) is a fault, not an estimate (see ``slam._orthonormal``)."""
     for key in values.keys():
         try:
             v = values.atVector(key)

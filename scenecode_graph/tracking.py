@@ -90,8 +90,8 @@ class Tracker:
                 break
             step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
             # A near-singular system (few valid points, a textureless wall) can ask for a huge or
-            # non-finite step; Expmap of a huge rotation vector is no longer a rotation (entries
-            # of 1e17 were seen). Such a step is damped instead of taken.
+            # non-finite step, and the cost test alone does not refuse it (points pushed out of
+            # view cost nothing). Such a step is damped instead of taken.
             sane = bool(np.all(np.isfinite(step))) and np.linalg.norm(step) <= self.config.max_step
             if sane:
                 candidate = pose.retract(step)
