@@ -163,8 +163,8 @@ def median_scaled(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] 
                   ) -> np.ndarray:
     """``pred`` scaled so that its median matches the ground truth's over the valid pixels (the
     usual monocular protocol: it separates the shape of a depth map from its scale)."""
-    pred = np.asarray(pred, np.float64)
-    keep = _valid_depth(pred, np.asarray(gt, np.float64), valid)
+    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    keep = _valid_depth(pred, gt, valid)
     if not keep.any():
         return pred
     return pred * (np.median(gt[keep]) / np.median(pred[keep]))

@@ -152,13 +152,13 @@ def _all_valid(values: gtsam.Values) -> bool:
     drifted off SO(3) is a fault, not an estimate (see ``slam._orthonormal``)."""
     for key in values.keys():
         try:
-            v = values.atVector(key)
+            v, R = values.atVector(key), None
         except RuntimeError:
             v = values.atPose3(key).matrix()
             R = v[:3, :3]
-            if np.all(np.isfinite(v)) and not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
-                return False
         if not np.all(np.isfinite(v)):
+            return False
+        if R is not None and not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
             return False
     return True
 
