@@ -107,7 +107,9 @@ class SemanticSlam:
         self.config = config
         self.tracker = Tracker(config.tracking)
         self.kmap = KeyframeMap()
-        self.trajectory: List[tuple] = []  # (frame index, timestamp, pose) of tracked frames
+        # per tracked frame: (frame index, timestamp, pose as tracked, keyframe it was tracked
+        # against, its pose relative to that keyframe); see ``trajectory``
+        self._frames: List[tuple] = []
         self.keyframe_frames: dict = {}  # keyframe index -> frame index
         self.on_frame = on_frame
         self.stage_callback = stage_callback
@@ -119,6 +121,20 @@ class SemanticSlam:
             # a copy: the caller's config is not changed
             graph = replace(config.mapping.graph, depth_measurement=ResidualConfig.default("depth"))
             self.config = replace(config, mapping=replace(config.mapping, graph=graph))
+
+    @property
+    def trajectory(self) -> List[tuple]:
+        """(frame index, timestamp, pose) of every tracked frame, with the map's current
+        estimate: each frame keeps its pose relative to the keyframe it was tracked against (or
+        that it became), and follows that keyframe when mapping moves it, as keyframe systems
+        (DSO, ORB-SLAM) report trajectories. ``tracked_trajectory`` has the poses as tracked."""
+        return [(i, t, _orthonormal(self.kmap.pose(k).compose(rel)))
+                for i, t, _, k, rel in self._frames]
+
+    @property
+    def tracked_trajectory(self) -> List[tuple]:
+        """(frame index, timestamp, pose) as tracking estimated it, when the frame came in."""
+        return [(i, t, pose) for i, t, pose, _, _ in self._frames]
 
     # -- the loop ------------------------------------------------------------------------
     def process(self, frame: Frame) -> FrameReport:
@@ -150,7 +166,9 @@ class SemanticSlam:
                 report.mapping_seconds = time.perf_counter() - tm
                 report.pose = self.kmap.pose(self._last_keyframe().index)
         self._last_pose = report.pose
-        self.trajectory.append((frame.index, frame.timestamp, report.pose))
+        anchor = self._last_keyframe().index
+        self._frames.append((frame.index, frame.timestamp, report.pose, anchor,
+                             self.kmap.pose(anchor).between(report.pose)))
         report.seconds = time.perf_counter() - t0
         self._notify(report)
         return report

@@ -38,10 +38,41 @@ def test_slam_tracks_maps_and_fuses(frames, method):
             assert stage.errors[-1] <= stage.errors[0]
     # every pose stays a rotation to rounding (the motion model once amplified rounding 2.4x
     # per frame, and these 16 frames ended near 1e-10)
-    poses = [p for _, _, p in slam.trajectory] + [slam.kmap.pose(i) for i in slam.kmap.indices]
+    poses = ([p for _, _, p in slam.tracked_trajectory]
+             + [slam.kmap.pose(i) for i in slam.kmap.indices])
     for p in poses:
         R = p.rotation().matrix()
         assert np.abs(R @ R.T - np.eye(3)).max() < 1e-13
+
+
+def test_trajectory_follows_the_keyframes_that_mapping_moves(frames):
+    import gtsam
+    from scenecode_graph.keys import X
+    slam = SemanticSlam(OracleDecoder(), SlamConfig())
+    for f in frames[:8]:
+        slam.process(f)
+    kf_frames = {slam.keyframe_frames[k]: k for k in slam.kmap.indices}
+    assert len(kf_frames) >= 2
+    before = {i: p for i, _, p in slam.trajectory}
+    tracked_before = {i: p for i, _, p in slam.tracked_trajectory}
+    # move the second keyframe as a later mapping update would
+    k = slam.kmap.indices[1]
+    shift = gtsam.Pose3(gtsam.Rot3.Yaw(0.05), np.array([0.1, 0.0, -0.05]))
+    moved = slam.kmap.pose(k).compose(shift)
+    values = gtsam.Values()
+    values.insert(X(k), moved)
+    slam.kmap.update(values)
+    after = {i: p for i, _, p in slam.trajectory}
+    tracked = {i: p for i, _, p in slam.tracked_trajectory}
+    first_of_k = slam.keyframe_frames[k]
+    next_kf = min([f for f in kf_frames if f > first_of_k], default=len(frames))
+    for i in after:
+        assert tracked[i].equals(tracked_before[i], 1e-12)  # the poses as tracked are kept
+        if first_of_k <= i < next_kf:  # tracked against (or became) keyframe k: moves with it
+            rel = before[slam.keyframe_frames[k]].between(before[i])
+            assert after[i].equals(moved.compose(rel), 1e-9)
+        else:
+            assert after[i].equals(before[i], 1e-9)
 
 
 def run_with_black_frames(frames, black, n):
