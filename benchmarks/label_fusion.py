@@ -7,9 +7,11 @@ views), with perfect depth and poses for data association (occluded pixels maske
 shift from small to large across sequences so that the set covers a wide spread of baselines;
 their consecutive-frame motion statistics are reported as Table 1 does. For every number of
 views: pixel accuracy, class accuracy and mIoU (percent) of the single view (zero code),
-element-wise multiplication and averaging, code fusion, and code fusion without the zero-code
-prior, all evaluated on the reference view; plus the mean entropy before and after fusion and
-example figures like the paper's Figures 6 and 7.
+element-wise multiplication and averaging, code fusion, code fusion without the zero-code
+prior, and code fusion with the label-space prior (not in the paper), all evaluated on the
+reference view, over the whole image and split into the pixels that another view sees (the
+overlap) and those it does not; plus the mean entropy before and after fusion and example
+figures like the paper's Figures 6 and 7.
 """
 from __future__ import annotations
 
@@ -22,7 +24,8 @@ import numpy as np
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
-from scenecode_graph.label_fusion import FusionConfig, METHODS, fit_code, fuse_all
+from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
+                                         warped_probabilities)
 from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
 
@@ -43,10 +46,11 @@ def example_figure(path: Path, frames, fused_by_n, views):
     from scenecode_graph.classes import colourise
     probs = fused_by_n[max(fused_by_n)]
     cols = [("input", frames[0].rgb), ("ground truth", colourise(frames[0].labels))]
-    for m in ("single", "multiplication", "average", "code"):
+    for m in ("single", "multiplication", "average", "code", "code_label_prior"):
         cols.append((m if m != "single" else "zero code", colourise(probs[m].argmax(-1) + 1)))
     cols.append(("entropy zero code", entropy(probs["single"])))
     cols.append(("entropy code fusion", entropy(probs["code"])))
+    cols.append(("entropy code + label prior", entropy(probs["code_label_prior"])))
     fig, axes = plt.subplots(1, len(cols), figsize=(2.2 * len(cols), 2.2))
     for ax, (title, img) in zip(axes, cols):
         ax.imshow(img, vmin=0, vmax=np.log(13) if img.ndim == 2 else None)
@@ -78,6 +82,9 @@ def main(argv=None):
     config = FusionConfig()
     methods_all = METHODS + (BOUNDS if args.bounds else ())
     acc = {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
+    # the same split by region: pixels some other view sees, and those none does
+    regions = {r: {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
+               for r in ("overlap", "outside")}
     ent = {n: {m: [] for m in methods_all} for n in range(1, 5)}
     poses_all = []
     fig_dir = Path(args.out) / "label_fusion_figures"
@@ -104,8 +111,12 @@ def main(argv=None):
                 if n == 2 and args.bounds:
                     fused.update(code_bounds(views, fused["multiplication"], gt, config))
                 fused_by_n[n] = fused
+                seen = overlap_mask(views[:n], config)
                 for m, prob in fused.items():
-                    acc[n][m].update(gt, (prob.argmax(-1) + 1).astype(np.uint8))
+                    labels = (prob.argmax(-1) + 1).astype(np.uint8)
+                    acc[n][m].update(gt, labels)
+                    regions["overlap"][n][m].update(gt, labels, seen)
+                    regions["outside"][n][m].update(gt, labels, ~seen)
                     ent[n][m].append(float(entropy(prob).mean()))
             if done < args.figures:
                 example_figure(fig_dir / f"example_{done:02d}.png", group, fused_by_n, views)
@@ -120,15 +131,27 @@ def main(argv=None):
                 continue
             s = acc[n][m].scores()
             table[str(n)][m] = {"pixel_acc": 100 * s["pixel_acc"], "class_acc": 100 * s["class_acc"],
-                                "miou": 100 * s["miou"], "mean_entropy": float(np.mean(ent[n][m]))}
+                                "miou": 100 * s["miou"], "mean_entropy": float(np.mean(ent[n][m])),
+                                **{f"miou_{r}": 100 * regions[r][n][m].scores()["miou"]
+                                   for r in regions if n > 1}}
     motion = _motion_statistics(poses_all)
     result = {**table, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "seconds": time.time() - t0,
-              "config": {"level": config.level, "prior_sigma": config.prior_sigma}}
+              "config": {"level": config.level, "prior_sigma": config.prior_sigma,
+                         "label_prior_sigma": config.label_prior_sigma}}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
     print(f"wrote {path}")
     return result
+
+
+def overlap_mask(views, config) -> np.ndarray:
+    """Reference pixels (level 0) that at least one other view sees (not occluded)."""
+    seen = np.zeros(views[0].depth.shape, bool)
+    probs = [softmax(v.levels[0].logits0) for v in views]
+    for _, valid in warped_probabilities(views, probs, config.occlusion_tolerance):
+        seen |= valid
+    return seen
 
 
 def code_bounds(views, multiplication, gt, config):
@@ -160,12 +183,14 @@ def _motion_statistics(poses_by_sequence):
 
 
 def markdown_table(table) -> str:
-    lines = ["| views | method | pixel acc. | class acc. | mIoU | mean entropy |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| views | method | pixel acc. | class acc. | mIoU | mIoU overlap | mIoU outside | "
+             "mean entropy |", "|---|---|---|---|---|---|---|---|"]
     for n, rows in table.items():
         for m, r in rows.items():
+            split = " | ".join(f"{r[k]:.2f}" if k in r else "-"
+                               for k in ("miou_overlap", "miou_outside"))
             lines.append(f"| {n} | {m} | {r['pixel_acc']:.2f} | {r['class_acc']:.2f} | "
-                         f"{r['miou']:.2f} | {r['mean_entropy']:.3f} |")
+                         f"{r['miou']:.2f} | {split} | {r['mean_entropy']:.3f} |")
     return "\n".join(lines)
 
 

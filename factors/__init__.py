@@ -8,9 +8,11 @@ from .base import DenseFactor, DenseResidual, FactorStats, ResidualConfig, Rows
 from .code_prior import CodePriorFactor
 from .depth_measurement import DepthMeasurementFactor
 from .geometric import GeometricFactor
+from .label_prior import LabelPriorFactor
 from .photometric import ImageView, PhotometricFactor, TrackingResidual
 from .semantic import FixedAssociationSemanticFactor, SemanticFactor
 
 __all__ = ["CodePriorFactor", "DenseFactor", "DenseResidual", "DepthMeasurementFactor",
            "FactorStats", "FixedAssociationSemanticFactor", "GeometricFactor", "ImageView",
+           "LabelPriorFactor",
            "PhotometricFactor", "ResidualConfig", "Rows", "SemanticFactor", "TrackingResidual"]

@@ -53,6 +53,8 @@ def _main(argv=None) -> int:
                    help="frame indices; the first is the reference view")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma)
+    p.add_argument("--label-prior-sigma", type=float, default=FusionConfig.label_prior_sigma,
+                   help="sigma of the label-space prior of the code_label_prior method")
     p.add_argument("--out", default="outputs/fuse_labels")
     args = p.parse_args(argv)
     if len(args.frames) < 2:
@@ -61,7 +63,7 @@ def _main(argv=None) -> int:
     source = open_source(args.dataset, args.path)
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)
-    config = FusionConfig(prior_sigma=args.prior_sigma)
+    config = FusionConfig(prior_sigma=args.prior_sigma, label_prior_sigma=args.label_prior_sigma)
     fused = fuse_all(views, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

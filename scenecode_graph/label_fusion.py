@@ -7,6 +7,9 @@ their semantic predictions into the reference view (view 0):
   association is fixed by the given depths and poses (FixedAssociationSemanticFactor), linking
   every later view to the first in both directions, and a zero-code prior on each code; the
   reference view's labels are decoded from its optimised code. ``code_no_prior`` drops the prior.
+  ``code_label_prior`` (not in the paper) adds a label-space prior to each view
+  (LabelPriorFactor: its labels stay near its own zero-code prediction), so that a code moved to
+  agree with another view does not also rewrite the pixels no other view sees.
 * ``multiplication``: element-wise recursive Bayesian update (SemanticFusion): the product of the
   reference probabilities and the other views' probabilities warped into the reference, renormalised.
 * ``average``: the mean of the same probabilities.
@@ -22,7 +25,8 @@ from typing import Dict, List, Optional, Sequence
 import gtsam
 import numpy as np
 
-from factors import CodePriorFactor, FixedAssociationSemanticFactor, ResidualConfig
+from factors import (CodePriorFactor, FixedAssociationSemanticFactor, LabelPriorFactor,
+                     ResidualConfig)
 from factors.semantic import softmax_jvp
 
 from .geometry import bilinear, correspondences, downsample_depth, relative_pose
@@ -30,7 +34,7 @@ from .keys import S
 from .linear_decoding import LinearDecoding, softmax
 from .solver import SolverConfig, solve
 
-METHODS = ("single", "multiplication", "average", "code", "code_no_prior")
+METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code_label_prior")
 
 
 @dataclass
@@ -39,7 +43,17 @@ class FusionConfig:
     prior_sigma: float = 0.5  # tuned on training-range scenes (seeds 500000+), 2 views
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
+    # sigma of the label-space prior of ``code_label_prior`` (probability units, with the
+    # semantic factor's Huber threshold); chosen on training-range references (seeds 500030+,
+    # 500400+, 2 views) among 0.1 / 0.2 / 0.4
+    label_prior_sigma: float = 0.2
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
+
+    def __post_init__(self):
+        for name in ("prior_sigma", "label_prior_sigma"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"FusionConfig: {name} must be positive and finite, got {value}")
 
 
 @dataclass
@@ -91,9 +105,10 @@ def elementwise_fusion(views: Sequence[FusionView], method: str, tol: float = 0.
 
 
 def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
-                use_prior: bool = True):
+                use_prior: bool = True, label_prior: bool = False):
     """Optimise the semantic codes of all views; returns (reference logits HxWxC at level 0,
-    list of optimised codes, solver result)."""
+    list of optimised codes, solver result). ``label_prior`` adds a LabelPriorFactor
+    (``config.label_prior_sigma``) to every view."""
     L = config.level
     depths = [downsample_depth(v.depth, L) for v in views]
     graph = gtsam.NonlinearFactorGraph()
@@ -102,6 +117,9 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
         values.insert(S(i), np.zeros(v.levels[0].semantic_code_size))
         if use_prior:
             graph.add(CodePriorFactor(S(i), v.levels[0].semantic_code_size, config.prior_sigma))
+        if label_prior:
+            graph.add(LabelPriorFactor(v.levels[L], S(i),
+                                       config.semantic.with_(sigma=config.label_prior_sigma)))
     for k in range(1, len(views)):
         for a, b in ((0, k), (k, 0)):
             graph.add(FixedAssociationSemanticFactor(
@@ -171,4 +189,6 @@ def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
         out["code"] = softmax(code_fusion(views, config, use_prior=True)[0])
     if "code_no_prior" in methods:
         out["code_no_prior"] = softmax(code_fusion(views, config, use_prior=False)[0])
+    if "code_label_prior" in methods:
+        out["code_label_prior"] = softmax(code_fusion(views, config, label_prior=True)[0])
     return out

@@ -121,6 +121,33 @@ def test_code_fusion_raises_miou_over_single_view(frames):
     assert scores["multiplication"] >= scores["single"] - 1e-9
 
 
+def test_label_prior_keeps_unseen_pixels_and_still_fuses_the_overlap(frames):
+    from scenecode_graph.label_fusion import warped_probabilities
+    rng = np.random.default_rng(2)
+    views = _corrupted_pair(frames, rng)
+    single = softmax(views[0].levels[0].logits0)
+    seen = warped_probabilities(views, [softmax(v.levels[0].logits0) for v in views], 0.05)[0][1]
+    assert 0.05 < (~seen).mean() < 0.95  # both regions exist
+    config = FusionConfig(level=1, prior_sigma=3.0, label_prior_sigma=0.2)
+    fused = fuse_all(views, config, ("single", "code", "code_label_prior"))
+    gt = frames[0].labels
+
+    def changed_unseen(prob):  # how much the unseen pixels' probabilities moved
+        return np.abs(prob - single)[~seen].sum(-1).mean()
+
+    # (here view 0's code is wrong everywhere, so some change there is right: only less of it)
+    assert changed_unseen(fused["code_label_prior"]) < 0.8 * changed_unseen(fused["code"])
+    miou = {m: SemanticAccumulator().update(gt, (p.argmax(-1) + 1).astype(np.uint8), seen)
+            .scores()["miou"] for m, p in fused.items()}
+    assert miou["code_label_prior"] > miou["single"] + 0.02, miou
+
+
+@pytest.mark.parametrize("name", ["prior_sigma", "label_prior_sigma"])
+def test_fusion_config_refuses_a_non_positive_sigma(name):
+    with pytest.raises(ValueError, match=f"FusionConfig: {name} must be positive"):
+        FusionConfig(**{name: 0.0})
+
+
 def test_fit_code_recovers_the_code_of_known_probabilities(frames):
     # oracle decoding: the truth is the softmax at a known code; fitting to it finds that code
     rng = np.random.default_rng(5)

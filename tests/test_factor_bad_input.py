@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
-                     GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)
+                     GeometricFactor, LabelPriorFactor, PhotometricFactor, ResidualConfig,
+                     SemanticFactor)
 from factors.scene import two_views
 from scenecode_graph.errors import FactorError
 from scenecode_graph.keys import D, S, X
@@ -109,5 +110,10 @@ def test_bad_configuration_and_keys(scene):
     with pytest.raises(FactorError, match="no semantic decoder"):
         SemanticFactor(kf_a, dataclasses.replace(kf_b, logits0=None), X(0), X(1), D(0), S(0),
                        S(1))
+    with pytest.raises(FactorError, match=r"label_prior factor \(s0\): keyframe has no semantic"):
+        LabelPriorFactor(dataclasses.replace(kf_a, logits_jacobian=None), S(0))
+    with pytest.raises(FactorError, match=r"label_prior factor \(s0\): .*logits0 contains NaN"):
+        LabelPriorFactor(dataclasses.replace(kf_a, logits0=np.full_like(kf_a.logits0, np.nan)),
+                         S(0))
     with pytest.raises(FactorError, match=r"code_prior factor \(d0\): dim"):
         CodePriorFactor(D(0), 0, 1.0)

@@ -14,7 +14,8 @@ import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
 
 from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
-                     GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)
+                     GeometricFactor, LabelPriorFactor, PhotometricFactor, ResidualConfig,
+                     SemanticFactor)
 from factors.scene import two_views
 from scenecode_graph.keys import D, S, X
 
@@ -82,6 +83,19 @@ def test_fixed_association_semantic():
     rng = np.random.default_rng(40)
     f = FixedAssociationSemanticFactor(kf_a, kf_b, S(0), S(1), kf_a.depth(np.zeros(8)), T_a, T_b)
     check_blocks(f, [rng.normal(size=5), rng.normal(size=5)])
+
+
+def test_label_prior():
+    kf_a, _, _, _ = two_views(4, semantic_code=5, classes=4)
+    rng = np.random.default_rng(45)
+    # a small sigma makes the Huber threshold bite, so the frozen weights are not all 1
+    f = LabelPriorFactor(kf_a, S(0), ResidualConfig.default("semantic").with_(sigma=0.02))
+    check_blocks(f, [rng.normal(size=5)])
+    values = gtsam.Values()
+    values.insert(S(0), np.zeros(5))
+    assert f.error(values) == pytest.approx(0.0, abs=1e-12)  # the zero code's own labels
+    values.update(S(0), rng.normal(size=5))
+    assert f.error(values) > 0
 
 
 def test_depth_measurement_worked_example():
