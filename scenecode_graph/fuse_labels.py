@@ -59,11 +59,15 @@ def _main(argv=None) -> int:
     args = p.parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
+    try:  # before any work: a bad sigma is refused with the option's name
+        config = FusionConfig(prior_sigma=args.prior_sigma,
+                              label_prior_sigma=args.label_prior_sigma)
+    except ValueError as exc:
+        p.error(f"{exc} (--prior-sigma / --label-prior-sigma)")
     model = load_model(args.model)
     source = open_source(args.dataset, args.path)
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)
-    config = FusionConfig(prior_sigma=args.prior_sigma, label_prior_sigma=args.label_prior_sigma)
     fused = fuse_all(views, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

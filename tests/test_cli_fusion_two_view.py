@@ -34,6 +34,16 @@ def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_mo
     assert "needs a depth image and a pose" in err and "000000.png" in err
 
 
+def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path, capsys):
+    import pytest
+    with pytest.raises(SystemExit) as exc:
+        fuse_labels.main(["--frames", "0", "1", "--label-prior-sigma", "0", "--model",
+                          str(untrained_model_path), "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    assert "label_prior_sigma must be positive" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
     paths = []
