@@ -49,8 +49,8 @@ def parse_args(argv=None):
                    help="pyramid level of the mapping factors (0 = the model's resolution)")
     p.add_argument("--window", type=int, default=4, help="keyframes in the sliding window")
     p.add_argument("--link-neighbours", type=int, default=2,
-                   help="previous keyframes each keyframe is linked to (3: slightly lower ATE "
-                        "on training rooms, ~1.6x the mapping time)")
+                   help="previous keyframes each keyframe is linked to (3: no gain with the "
+                        "shipped model on training rooms, ~1.6x the mapping time)")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")
