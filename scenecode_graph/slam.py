@@ -127,9 +127,9 @@ class SemanticSlam:
         """(frame index, timestamp, pose) of every tracked frame, with the map's current
         estimate: each frame keeps its pose relative to the keyframe it was tracked against (or
         that it became), and follows that keyframe when mapping moves it, as keyframe systems
-        (DSO, ORB-SLAM) report trajectories. ``tracked_trajectory`` has the poses as tracked."""
-        return [(i, t, _orthonormal(self.kmap.pose(k).compose(rel)))
-                for i, t, _, k, rel in self._frames]
+        (DSO, ORB-SLAM) report trajectories. ``tracked_trajectory`` has the poses as tracked.
+        (Computed afresh from two rotations on each call, never fed back: no rounding growth.)"""
+        return [(i, t, self.kmap.pose(k).compose(rel)) for i, t, _, k, rel in self._frames]
 
     @property
     def tracked_trajectory(self) -> List[tuple]:

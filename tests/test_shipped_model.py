@@ -45,3 +45,30 @@ def test_two_view_sfm_aligns_coarse_to_fine_before_the_schedule(seed):
     rot, trans = errors(True)
     assert rot_plain > 4.0
     assert rot < 2.0 and trans < 0.06
+
+
+def test_shipped_model_slam_keeps_poses_healthy_over_a_long_run():
+    # the real network on 40 frames of a training-range room: every frame tracked, every pose a
+    # rotation to rounding (rounding once grew 2.4x per frame in the motion model; the oracle
+    # test in test_slam.py sees 16 frames), and the trajectory within a loose bound
+    import warnings
+    from scenecode_graph.data.synthetic import SyntheticSequence
+    from scenecode_graph.metrics import ate_rmse, trajectory_length
+    from scenecode_graph.slam import SemanticSlam, SlamConfig
+    frames = list(SyntheticSequence(seed=500100, num_frames=40, width=128, height=96,
+                                    baseline="small"))
+    slam = SemanticSlam(load_model(), SlamConfig())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reports = [slam.process(f) for f in frames]
+    assert all(r.tracking.ok for r in reports[1:])
+    poses = ([p for _, _, p in slam.tracked_trajectory] + [p for _, _, p in slam.trajectory]
+             + [slam.kmap.pose(i) for i in slam.kmap.indices])
+    for p in poses:
+        R = p.rotation().matrix()
+        assert np.all(np.isfinite(p.matrix()))
+        assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
+    est = [p for _, _, p in slam.trajectory]
+    truth = [frames[0].pose.between(frames[i].pose) for i, _, _ in slam.trajectory]
+    # measured: 4.9 % of the length (tracked poses 5.1 %; an identity trajectory: 24 %)
+    assert ate_rmse(est, truth) < 0.10 * trajectory_length([f.pose for f in frames])
