@@ -5,7 +5,8 @@
 For each pair (frames i and i + gap of a held-out sequence), estimates the relative pose, both
 depth codes and both semantic codes from the two images alone (zero codes, identity motion),
 with the staged schedule. Reports rotation and translation error of T_BA, depth abs-rel of the
-zero-code and optimised depth, and mIoU of the zero-code and optimised labels (both views).
+zero-code and optimised depth (also after scaling each depth map to the ground truth's median:
+its shape apart from the monocularly unobservable scale), and mIoU of the zero-code and optimised labels (both views).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.mapping import MappingConfig
-from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator
+from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator, median_scaled
 from scenecode_graph.two_view import two_view_sfm
 
 from .common import write_result
@@ -38,6 +39,7 @@ def main(argv=None):
     W, H = model.config.width, model.config.height
     rot, trans, motion, turn = [], [], [], []
     depth = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
+    depth_ms = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
     sem = {"zero_code": SemanticAccumulator(), "optimised": SemanticAccumulator()}
     t0 = time.time()
     for i in range(args.pairs):
@@ -53,7 +55,9 @@ def main(argv=None):
         turn.append(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(true_T_ba.rotation()))))
         for k, f in enumerate((a, b)):
             for name, zero in (("zero_code", True), ("optimised", False)):
-                depth[name].update(result.kmap.depth(k, zero_code=zero), f.depth, f.depth > 0)
+                pred, valid = result.kmap.depth(k, zero_code=zero), f.depth > 0
+                depth[name].update(pred, f.depth, valid)
+                depth_ms[name].update(median_scaled(pred, f.depth, valid), f.depth, valid)
                 sem[name].update(f.labels, result.kmap.labels(k, zero_code=zero))
         print(f"\rpair {i + 1}/{args.pairs}: rot err {rot[-1]:.2f} deg, trans err "
               f"{trans[-1]:.3f} m (motion {motion[-1]:.3f} m)", end="", flush=True)
@@ -66,6 +70,7 @@ def main(argv=None):
         "true_translation_m": {"median": float(np.median(motion)), "mean": float(np.mean(motion))},
         "true_rotation_deg": {"median": float(np.median(turn)), "mean": float(np.mean(turn))},
         "depth_abs_rel": {k: v.scores()["abs_rel"] for k, v in depth.items()},
+        "depth_abs_rel_median_scaled": {k: v.scores()["abs_rel"] for k, v in depth_ms.items()},
         "miou": {k: v.scores()["miou"] for k, v in sem.items()},
         "seconds": time.time() - t0,
     }
