@@ -58,6 +58,28 @@ def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_pa
     assert len([l for l in traj if not l.startswith("#")]) == 5
 
 
+def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
+                                                                   untrained_model_path):
+    import cv2
+    seq, _ = _write_folder(tmp_path / "data")
+    for sub in ("rgb", "depth", "labels"):  # a consistent frame, just twice the size
+        p = seq / sub / "000003.png"
+        if p.exists():
+            im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(p), cv2.resize(im, (256, 192), interpolation=cv2.INTER_NEAREST))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
+                                str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
+    assert rc == 0
+    messages = [str(w.message) for w in caught]
+    assert any("frame 3 skipped" in m and "000003.png" in m and "256x192" in m
+               and "camera.json" in m and "128x96" in m for m in messages), messages
+    traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
+    assert len([l for l in traj if not l.startswith("#")]) == 5
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["ate_rmse_m"] is not None
+
+
 def test_missing_frame_in_a_folder_is_a_clear_error(tmp_path, untrained_model_path, capsys):
     seq, _ = _write_folder(tmp_path / "data")
     (seq / "rgb" / "000004.png").unlink()

@@ -169,8 +169,8 @@ class FolderSource(FrameSource):
         name = _frame_name(i)
         rgb_path = self.dir / "rgb" / name
         rgb = image_io.read_rgb(rgb_path)
-        image_io.check_same_size(self.camera.shape, rgb, "colour image (camera.json size)",
-                                 rgb_path)
+        image_io.check_same_size(self.camera.shape, rgb, "colour image", rgb_path,
+                                 reference="the size in camera.json")
         out = {}
         for m in self.modalities:
             path = self.dir / m / name

@@ -116,11 +116,13 @@ def read_instances(path: PathLike) -> np.ndarray:
     return raw.astype(np.int32)
 
 
-def check_same_size(image_shape, other: np.ndarray, what: str, path: PathLike):
-    """Refuse a depth/label/instance image whose size differs from its colour image."""
+def check_same_size(image_shape, other: np.ndarray, what: str, path: PathLike,
+                    reference: str = "its colour image"):
+    """Refuse an image whose size differs from ``reference`` (by default the frame's colour
+    image; for a colour image, the camera's size)."""
     h, w = image_shape[:2]
     if other.shape[:2] != (h, w):
-        raise DataError(f"{what} is {other.shape[1]}x{other.shape[0]} but its colour image is "
+        raise DataError(f"{what} is {other.shape[1]}x{other.shape[0]} but {reference} is "
                         f"{w}x{h}", path)
 
 

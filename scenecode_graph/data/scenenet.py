@@ -144,7 +144,8 @@ class SceneNetSource(FrameSource):
         photo = self.dir / "photo" / f"{n}.jpg"
         rgb = image_io.read_rgb(photo)
         camera = self.camera or scenenet_camera(rgb.shape[1], rgb.shape[0])
-        image_io.check_same_size(camera.shape, rgb, "colour image (camera size)", photo)
+        image_io.check_same_size(camera.shape, rgb, "colour image", photo,
+                                 reference="the camera's size")
         depth = instances = labels = None
         dpath = self.dir / "depth" / f"{n}.png"
         if (self.dir / "depth").is_dir():

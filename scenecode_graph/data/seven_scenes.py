@@ -81,8 +81,8 @@ class SevenScenesSource(FrameSource):
     def _load(self, i: int) -> Frame:
         k = self.ids[i]
         rgb = image_io.read_rgb(self.color[i])
-        image_io.check_same_size(self.camera.shape, rgb, "colour image (camera size)",
-                                 self.color[i])
+        image_io.check_same_size(self.camera.shape, rgb, "colour image", self.color[i],
+                                 reference="the camera's size")
         depth = pose = None
         if self.has_depth:
             path = self.dir / f"frame-{k}.depth.png"

@@ -136,7 +136,8 @@ class TUMSource(FrameSource):
         t, rgb_rel, depth_rel, pose = self.items[i]
         rgb_path = self.dir / rgb_rel
         rgb = image_io.read_rgb(rgb_path)
-        image_io.check_same_size(self.camera.shape, rgb, "colour image (camera size)", rgb_path)
+        image_io.check_same_size(self.camera.shape, rgb, "colour image", rgb_path,
+                                 reference="the camera's size")
         depth = None
         if depth_rel is not None:
             depth = image_io.read_depth(self.dir / depth_rel, self.depth_factor)
