@@ -6,7 +6,8 @@ For each pair (frames i and i + gap of a held-out sequence), estimates the relat
 depth codes and both semantic codes from the two images alone (zero codes, identity motion),
 with the staged schedule. Reports rotation and translation error of T_BA, depth abs-rel of the
 zero-code and optimised depth (also after scaling each depth map to the ground truth's median:
-its shape apart from the monocularly unobservable scale), and mIoU of the zero-code and optimised labels (both views).
+its shape apart from the monocularly unobservable scale), and mIoU of the zero-code and
+optimised labels (both views).
 """
 from __future__ import annotations
 

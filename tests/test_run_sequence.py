@@ -70,13 +70,14 @@ def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
-                                str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
+                                str(untrained_model_path), "--out", str(tmp_path / "out"),
+                                "--quiet"])
     assert rc == 0
     messages = [str(w.message) for w in caught]
     assert any("frame 3 skipped" in m and "000003.png" in m and "256x192" in m
                and "camera.json" in m and "128x96" in m for m in messages), messages
     traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
-    assert len([l for l in traj if not l.startswith("#")]) == 5
+    assert len([line for line in traj if not line.startswith("#")]) == 5
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["ate_rmse_m"] is not None
 
 
