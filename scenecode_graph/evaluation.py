@@ -1,6 +1,7 @@
 """Evaluation of a SLAM run against ground truth: the numbers of ``metrics.json``.
 
-ATE RMSE of the tracked frames (rigid and similarity alignment, TUM protocol), depth abs-rel of
+ATE RMSE of the tracked frames, with the poses where the map finally places them
+(``SemanticSlam.trajectory``; rigid and similarity alignment, TUM protocol), depth abs-rel of
 each keyframe's zero-code and optimised depth, semantic mIoU of zero-code and fused labels (all
 at the model's resolution, unknown pixels masked), and frames per second. A metric whose ground
 truth is missing is None (null in metrics.json).

@@ -170,6 +170,13 @@ class RerunLogger:
             self.rec.log(f"world/trajectory/{name}",
                          rr.LineStrips3D([np.asarray(points)], colors=[colour], radii=[0.005]))
 
+    def log_trajectory(self, name: str, poses: List[gtsam.Pose3], colour=(255, 200, 0)) -> None:
+        """A whole trajectory at the current time, replacing the previous one of that name
+        (e.g. the map-following trajectory, re-logged whenever mapping moves keyframes)."""
+        if self.rec is None:
+            return
+        self._log_strip(name, [np.asarray(p.translation(), float) for p in poses], colour)
+
     def log_frame(self, index: int, frame, pose: Optional[gtsam.Pose3]) -> None:
         """A tracked frame: image, estimated pose T_world_cam, ground-truth trajectory if known."""
         if self.rec is None:

@@ -164,6 +164,8 @@ def run(args) -> dict:
                                     slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
                                     kf.depth_std)
             write_outputs(out, slam, frames_by_index, keyframes=changed)
+            # the frames as tracked are the white strip (log_frame); this one follows the map
+            logger.log_trajectory("optimised", [p for _, _, p in slam.trajectory])
 
     slam = SemanticSlam(decoder, config, on_frame=on_frame, stage_callback=on_stage)
     progress = None
@@ -214,7 +216,7 @@ def _keyframes_of(graph):
 def summary(m, frames, keyframes, skipped, out) -> str:
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
-    lines = [f"frames {frames} ({skipped} unreadable), keyframes {keyframes}, "
+    lines = [f"frames {frames} ({skipped} skipped on reading), keyframes {keyframes}, "
              f"{f(m['frames_per_second'], '.1f')} frames/s",
              f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), {f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
              f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "

@@ -107,8 +107,8 @@ class SemanticSlam:
         self.config = config
         self.tracker = Tracker(config.tracking)
         self.kmap = KeyframeMap()
-        # per tracked frame: (frame index, timestamp, pose as tracked, keyframe it was tracked
-        # against, its pose relative to that keyframe); see ``trajectory``
+        # per tracked frame: (frame index, timestamp, pose as tracking gave it, keyframe it was
+        # tracked against or became, its pose relative to that keyframe); see ``trajectory``
         self._frames: List[tuple] = []
         self.keyframe_frames: dict = {}  # keyframe index -> frame index
         self.on_frame = on_frame
@@ -133,7 +133,8 @@ class SemanticSlam:
 
     @property
     def tracked_trajectory(self) -> List[tuple]:
-        """(frame index, timestamp, pose) as tracking estimated it, when the frame came in."""
+        """(frame index, timestamp, pose) as tracking estimated it, when the frame came in (for
+        a new keyframe: before its first mapping update)."""
         return [(i, t, pose) for i, t, pose, _, _ in self._frames]
 
     # -- the loop ------------------------------------------------------------------------
@@ -142,6 +143,7 @@ class SemanticSlam:
         if len(self.kmap) == 0:
             self._add_keyframe(frame, gtsam.Pose3())
             report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0)
+            tracked = report.pose
         else:
             kf = self._last_keyframe()
             result = self._track(kf, frame)
@@ -153,7 +155,7 @@ class SemanticSlam:
                 report.seconds = time.perf_counter() - t0
                 self._notify(report)
                 return report
-            pose = _orthonormal(result.pose)
+            pose = tracked = _orthonormal(result.pose)
             # per frame, also when frames were skipped since the last tracked one
             self._velocity = _orthonormal(
                 _power(self._last_pose.between(pose), 1.0 / (1 + self._skipped)))
@@ -167,7 +169,7 @@ class SemanticSlam:
                 report.pose = self.kmap.pose(self._last_keyframe().index)
         self._last_pose = report.pose
         anchor = self._last_keyframe().index
-        self._frames.append((frame.index, frame.timestamp, report.pose, anchor,
+        self._frames.append((frame.index, frame.timestamp, tracked, anchor,
                              self.kmap.pose(anchor).between(report.pose)))
         report.seconds = time.perf_counter() - t0
         self._notify(report)

@@ -90,7 +90,9 @@ def test_label_prior():
     rng = np.random.default_rng(45)
     # a small sigma makes the Huber threshold bite, so the frozen weights are not all 1
     f = LabelPriorFactor(kf_a, S(0), ResidualConfig.default("semantic").with_(sigma=0.02))
-    check_blocks(f, [rng.normal(size=5)])
+    c = rng.normal(size=5)
+    assert (f.residual.point_weights([c]) < 1).any()
+    check_blocks(f, [c])
     values = gtsam.Values()
     values.insert(S(0), np.zeros(5))
     assert f.error(values) == pytest.approx(0.0, abs=1e-12)  # the zero code's own labels

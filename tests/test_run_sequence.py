@@ -33,7 +33,7 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     entities = {p.lstrip("/"): cols for p, cols in read_rrd_entities(rrd).items()}
     for path in ("world/camera", "world/camera/image/rgb", "world/keyframes/kf_0/image/depth",
                  "world/keyframes/kf_0/image/labels", "maps/kf_0/entropy", "maps/kf_0/depth_std",
-                 "factor_graph", "world/trajectory/frames"):
+                 "factor_graph", "world/trajectory/frames", "world/trajectory/optimised"):
         assert path in entities, path
     assert any(p.startswith("factor_errors/") for p in entities)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
@@ -74,8 +74,9 @@ def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
                                 "--quiet"])
     assert rc == 0
     messages = [str(w.message) for w in caught]
-    assert any("frame 3 skipped" in m and "000003.png" in m and "256x192" in m
-               and "camera.json" in m and "128x96" in m for m in messages), messages
+    assert any("frame 3 skipped" in m and "000003.png" in m
+               and "colour image is 256x192 but the size in camera.json is 128x96" in m
+               for m in messages), messages
     traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
     assert len([line for line in traj if not line.startswith("#")]) == 5
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["ate_rmse_m"] is not None

@@ -70,5 +70,5 @@ def test_shipped_model_slam_keeps_poses_healthy_over_a_long_run():
         assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
     est = [p for _, _, p in slam.trajectory]
     truth = [frames[0].pose.between(frames[i].pose) for i, _, _ in slam.trajectory]
-    # measured: 4.9 % of the length (tracked poses 5.1 %; an identity trajectory: 24 %)
+    # measured: 4.9 % of the length (an identity trajectory: 24 %)
     assert ate_rmse(est, truth) < 0.10 * trajectory_length([f.pose for f in frames])
