@@ -21,7 +21,8 @@ from typing import Iterable, List, Optional, Sequence, Tuple
 import gtsam
 
 from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
-                     GeometricFactor, PhotometricFactor, ResidualConfig, SemanticFactor)
+                     GeometricFactor, LabelPriorFactor, PhotometricFactor, ResidualConfig,
+                     SemanticFactor)
 
 from .geometry import correspondences, downsample_depth, relative_pose
 from .keyframes import KeyframeMap
@@ -47,6 +48,9 @@ class GraphConfig:
     fixed_sigma: float = 1e-6
     min_overlap: float = 0.25  # fraction of pixels of A that land in B
     depth_measurement: Optional[ResidualConfig] = None  # RGB-D mode: ties codes to measured depth
+    # optional label-space prior (LabelPriorFactor) on each keyframe's semantic code in the
+    # stages with semantics: keeps its labels near its own zero-code prediction
+    label_prior: Optional[ResidualConfig] = None
 
 
 class KeyframeGraph(gtsam.NonlinearFactorGraph):
@@ -133,6 +137,8 @@ def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
         if semantics:
             graph.add(CodePriorFactor(kf.semantic_key, kf.semantic_code_size,
                                       config.semantic_prior_sigma))
+            if config.label_prior is not None:
+                graph.add(LabelPriorFactor(kf.level(L), kf.semantic_key, config.label_prior))
         if i in fixed:
             _hold(graph, kmap, i, geometry, semantics, config.fixed_sigma)
     if geometry:

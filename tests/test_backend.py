@@ -142,6 +142,22 @@ def test_label_prior_keeps_unseen_pixels_and_still_fuses_the_overlap(frames):
     assert miou["code_label_prior"] > miou["single"] + 0.02, miou
 
 
+def test_graph_config_label_prior_adds_one_factor_per_keyframe_in_semantic_stages(frames):
+    rng = np.random.default_rng(6)
+    kmap, _ = two_view_map(frames, rng, perturb=False)
+    config = GraphConfig(level=2, label_prior=ResidualConfig.default("semantic"))
+    for stage, count in (("geometry", 0), ("semantics", 2), ("joint", 2)):
+        graph = build_graph(kmap, [(0, 1), (1, 0)], stage, config, gauge=0)
+        assert list(graph.kinds).count("label_prior") == count, stage
+    # at the zero code the labels are the zero-code ones: the factor adds no error there
+    values = gtsam.Values(kmap.values)
+    for i in (0, 1):
+        values.update(S(i), np.zeros(4))
+    graph = build_graph(kmap, [(0, 1), (1, 0)], "semantics", config)
+    priors = [graph.at(k) for k, kind in enumerate(graph.kinds) if kind == "label_prior"]
+    assert all(f.error(values) == pytest.approx(0.0, abs=1e-12) for f in priors)
+
+
 @pytest.mark.parametrize("name", ["prior_sigma", "label_prior_sigma"])
 def test_fusion_config_refuses_a_non_positive_sigma(name):
     with pytest.raises(ValueError, match=f"FusionConfig: {name} must be positive"):
