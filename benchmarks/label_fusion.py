@@ -25,7 +25,7 @@ from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
-                                         warped_probabilities)
+                                         reference_correspondences)
 from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
 
@@ -148,8 +148,7 @@ def main(argv=None):
 def overlap_mask(views, config) -> np.ndarray:
     """Reference pixels (level 0) that at least one other view sees (not occluded)."""
     seen = np.zeros(views[0].depth.shape, bool)
-    probs = [softmax(v.levels[0].logits0) for v in views]
-    for _, valid in warped_probabilities(views, probs, config.occlusion_tolerance):
+    for _, valid in reference_correspondences(views, config.occlusion_tolerance):
         seen |= valid
     return seen
 

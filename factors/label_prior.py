@@ -32,26 +32,21 @@ class LabelPriorResidual(DenseResidual):
         super().__init__([key_sem], [cs], len(index), c, config)
         l0, js = self.check_semantic_decoding(kf, "keyframe")
         h, w, _ = l0.shape
-        self.index = index
+        js = js.reshape(h * w, c, -1)
+        # sampled once here, not per evaluation (a view where every pixel is sampled)
+        self.js = js if len(index) == h * w else js[index]
         self.l0 = l0.reshape(h * w, c)[index]
-        self.js = js.reshape(h * w, c, -1)
         self.p0 = softmax(self.l0)
 
     def prepare(self, variables, jacobians):
-        code = variables[0]
-        logits = self.l0.copy()
-        step = max(1, self.config.chunk_rows)
-        for s in range(0, self.num_points, step):
-            sl = slice(s, s + step)
-            logits[sl] += self.js[self.index[sl]] @ code
-        return logits
+        return self.l0 + self.js @ variables[0]
 
     def rows(self, state, sl, jacobians):
         p = softmax(state[sl])
         weight = np.ones(len(p))
         if not jacobians:
             return Rows(p - self.p0[sl], None, weight)
-        return Rows(p - self.p0[sl], [softmax_jvp(p, self.js[self.index[sl]])], weight)
+        return Rows(p - self.p0[sl], [softmax_jvp(p, self.js[sl])], weight)
 
 
 class LabelPriorFactor(DenseFactor):

@@ -186,7 +186,7 @@ class FixedAssociationResidual(_SemanticBase):
         step = max(1, self.config.chunk_rows)
         for s in range(0, self.num_points, step):
             sl = slice(s, s + step)
-            logits_a[sl] += self.js_a[self.index[sl]] @ code_a
+            logits_a[sl] += self.js_a_at(sl) @ code_a
             logits_b[sl] += gather_corners(self.js_b_flat, self.corners[sl],
                                            self.corner_w[sl]) @ code_b
         return logits_a, logits_b
@@ -197,7 +197,7 @@ class FixedAssociationResidual(_SemanticBase):
         weight = self.weight[sl]
         if not jacobians:
             return Rows(p_a - p_b, None, weight)
-        j_sa = softmax_jvp(p_a, self.js_a[self.index[sl]])
+        j_sa = softmax_jvp(p_a, self.js_a_at(sl))
         j_sb = -softmax_jvp(p_b, gather_corners(self.js_b_flat, self.corners[sl],
                                                 self.corner_w[sl]))
         return Rows(p_a - p_b, [j_sa, j_sb], weight)

@@ -65,17 +65,26 @@ class FusionView:
     pose: gtsam.Pose3
 
 
+def reference_correspondences(views: Sequence[FusionView], tol: float) -> List[tuple]:
+    """For each later view k: (where the reference's pixels land in it, HxWx2, and which of
+    them it sees, not occluded, HxW), at level 0 from the given depths and poses."""
+    ref = views[0]
+    cam0 = ref.levels[0].camera
+    out = []
+    for view in views[1:]:
+        uv, _, valid = correspondences(cam0, ref.depth, relative_pose(ref.pose, view.pose),
+                                       view.levels[0].camera, depth_b=view.depth,
+                                       occlusion_tolerance=tol)
+        out.append((uv, valid))
+    return out
+
+
 def warped_probabilities(views: Sequence[FusionView], probs: Sequence[np.ndarray],
                          tol: float) -> List[tuple]:
     """For each later view k: (its probabilities looked up at the reference's correspondences,
     validity mask), both in the reference view's pixels at level 0."""
-    ref = views[0]
-    cam0 = ref.levels[0].camera
     out = []
-    for view, p in zip(views[1:], probs[1:]):
-        cam = view.levels[0].camera
-        uv, _, valid = correspondences(cam0, ref.depth, relative_pose(ref.pose, view.pose), cam,
-                                       depth_b=view.depth, occlusion_tolerance=tol)
+    for (uv, valid), p in zip(reference_correspondences(views, tol), probs[1:]):
         warped = np.zeros_like(probs[0])
         idx = valid.ravel()
         flat = warped.reshape(-1, p.shape[-1])

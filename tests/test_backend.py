@@ -122,11 +122,11 @@ def test_code_fusion_raises_miou_over_single_view(frames):
 
 
 def test_label_prior_keeps_unseen_pixels_and_still_fuses_the_overlap(frames):
-    from scenecode_graph.label_fusion import warped_probabilities
+    from scenecode_graph.label_fusion import reference_correspondences
     rng = np.random.default_rng(2)
     views = _corrupted_pair(frames, rng)
     single = softmax(views[0].levels[0].logits0)
-    seen = warped_probabilities(views, [softmax(v.levels[0].logits0) for v in views], 0.05)[0][1]
+    seen = reference_correspondences(views, 0.05)[0][1]
     assert 0.05 < (~seen).mean() < 0.95  # both regions exist
     config = FusionConfig(level=1, prior_sigma=3.0, label_prior_sigma=0.2)
     fused = fuse_all(views, config, ("single", "code", "code_label_prior"))
