@@ -121,7 +121,8 @@ def main(argv=None):
             if done < args.figures:
                 example_figure(fig_dir / f"example_{done:02d}.png", group, fused_by_n, views)
             done += 1
-        print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="", flush=True)
+        print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="",
+              flush=True)
     print()
     table = {}
     for n in range(1, 5):
@@ -130,7 +131,8 @@ def main(argv=None):
             if not ent[n][m]:
                 continue
             s = acc[n][m].scores()
-            table[str(n)][m] = {"pixel_acc": 100 * s["pixel_acc"], "class_acc": 100 * s["class_acc"],
+            table[str(n)][m] = {"pixel_acc": 100 * s["pixel_acc"],
+                                "class_acc": 100 * s["class_acc"],
                                 "miou": 100 * s["miou"], "mean_entropy": float(np.mean(ent[n][m])),
                                 **{f"miou_{r}": 100 * regions[r][n][m].scores()["miou"]
                                    for r in regions if n > 1}}

@@ -65,7 +65,8 @@ def main(argv=None):
                batch_size=args.batch_size, threads=args.threads)
     path = write_result("precompute_speed", res)
     print(f"wrote {path}")
-    print("| model | size | code | levels | batch | ms/keyframe (median, p90) | network only | machine |")
+    print("| model | size | code | levels | batch | ms/keyframe (median, p90) | network only "
+          "| machine |")
     print("|---|---|---|---|---|---|---|---|")
     print(f"| {cfg.backbone} | {cfg.width}x{cfg.height} | {cfg.code_size} | {args.levels} | "
           f"{args.batch_size} | {res['ms_per_keyframe_median']:.1f}, "

@@ -93,7 +93,8 @@ def summarise(per_seq):
     for s in per_seq:
         for w, _, ms in s["mapping"]:
             by_window[w].append(ms)
-    out["mapping_ms_by_window_size"] = {str(w): float(np.median(v)) for w, v in sorted(by_window.items())}
+    out["mapping_ms_by_window_size"] = {str(w): float(np.median(v))
+                                        for w, v in sorted(by_window.items())}
     return out
 
 

@@ -48,8 +48,9 @@ def read_checkpoint(path) -> dict:
                          f"unpickling code ({type(e).__name__}: "
                          f"{str(e).splitlines()[0] if str(e) else ''})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ModelError(f"{path}: not a scenecode-graph checkpoint (format "
-                         f"{data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
+        raise ModelError(
+            f"{path}: not a scenecode-graph checkpoint (format "
+            f"{data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
     for key in ("config", "model"):
         if key not in data:
             raise ModelError(f"{path}: checkpoint has no {key!r} entry")

@@ -80,5 +80,6 @@ def _accumulate(a, p, logits, prox, valid, labels, prox_a, c):
     a["correct"] += int((pred == gt).sum())
     a["ns"] += int(known.sum())
     a["inter"] += torch.bincount(gt[pred == gt], minlength=c).double().cpu()
-    a["union"] += (torch.bincount(pred, minlength=c) + torch.bincount(gt, minlength=c)).double().cpu()
+    a["union"] += (torch.bincount(pred, minlength=c)
+                   + torch.bincount(gt, minlength=c)).double().cpu()
     a["union"] -= torch.bincount(gt[pred == gt], minlength=c).double().cpu()

@@ -163,7 +163,8 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix({k: f"{v:.3f}" for k, v in parts.items() if k != "kl_beta"})
-                if self.step % cfg.checkpoint_every == 0 and self.step_in_epoch < self.steps_per_epoch:
+                if (self.step % cfg.checkpoint_every == 0
+                        and self.step_in_epoch < self.steps_per_epoch):
                     self.save()
                     self._maybe_abort(abort_after_step)
             if bar is not None:

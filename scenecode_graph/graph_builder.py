@@ -6,7 +6,8 @@ and lastly jointly optimise both geometry and semantics". The stages here:
 * ``geometry``  photometric + geometric factors between overlapping pairs, zero-code priors on the
   depth codes, a gauge prior on the first (oldest free) pose;
 * ``semantics`` semantic factors with the data association fixed by the current depths and poses
-  (FixedAssociationSemanticFactor), zero-code priors on the semantic codes: only semantic codes move;
+  (FixedAssociationSemanticFactor), zero-code priors on the semantic codes: only semantic codes
+  move;
 * ``joint``     everything: photometric, geometric and full semantic factors, all priors.
 
 Pairs are linked in both directions when enough of one view lands in the other. Keyframes listed
@@ -33,9 +34,12 @@ STAGES = ("geometry", "semantics", "joint")
 @dataclass
 class GraphConfig:
     level: int = 1  # pyramid level the dense factors work on
-    photometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("photometric"))
-    geometric: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("geometric"))
-    semantic: Optional[ResidualConfig] = field(default_factory=lambda: ResidualConfig.default("semantic"))
+    photometric: Optional[ResidualConfig] = field(
+        default_factory=lambda: ResidualConfig.default("photometric"))
+    geometric: Optional[ResidualConfig] = field(
+        default_factory=lambda: ResidualConfig.default("geometric"))
+    semantic: Optional[ResidualConfig] = field(
+        default_factory=lambda: ResidualConfig.default("semantic"))
     # zero-code prior sigmas, chosen on training-range scenes (seeds 500100+, two-view and SLAM):
     # many dense pixels outweigh a unit prior and pull codes to locally consistent but wrong
     # solutions (depth got worse with sigma 1; 0.1 improves pose and depth). The semantic
@@ -144,9 +148,9 @@ def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
     if geometry:
         anchor = gauge if gauge is not None else min(set(involved) - fixed, default=None)
         if anchor is not None and not (fixed & set(involved)):
-            graph.add(gtsam.PriorFactorPose3(kmap[anchor].pose_key, kmap.pose(anchor),
-                                             gtsam.noiseModel.Isotropic.Sigma(6, config.gauge_sigma)),
-                      "gauge")
+            graph.add(gtsam.PriorFactorPose3(
+                kmap[anchor].pose_key, kmap.pose(anchor),
+                gtsam.noiseModel.Isotropic.Sigma(6, config.gauge_sigma)), "gauge")
     return graph
 
 
@@ -156,8 +160,8 @@ def _hold(graph, kmap, i, geometry, semantics, sigma):
         graph.add(gtsam.PriorFactorPose3(kf.pose_key, kmap.pose(i),
                                          gtsam.noiseModel.Isotropic.Sigma(6, sigma)), "fixed")
         graph.add(gtsam.PriorFactorVector(kf.depth_key, kmap.depth_code(i),
-                                          gtsam.noiseModel.Isotropic.Sigma(kf.depth_code_size, sigma)),
-                  "fixed")
+                                          gtsam.noiseModel.Isotropic.Sigma(kf.depth_code_size,
+                                                                           sigma)), "fixed")
     if semantics:
         graph.add(gtsam.PriorFactorVector(kf.semantic_key, kmap.semantic_code(i),
                                           gtsam.noiseModel.Isotropic.Sigma(kf.semantic_code_size,

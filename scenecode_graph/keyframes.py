@@ -51,8 +51,8 @@ class Keyframe:
 
     def level(self, level: int) -> LinearDecoding:
         if not 0 <= level < len(self.levels):
-            raise SceneCodeError(f"keyframe {self.index} has pyramid levels 0..{len(self.levels) - 1},"
-                                 f" level {level} was asked for")
+            raise SceneCodeError(f"keyframe {self.index} has pyramid levels "
+                                 f"0..{len(self.levels) - 1}, level {level} was asked for")
         return self.levels[level]
 
 

@@ -11,7 +11,8 @@ their semantic predictions into the reference view (view 0):
   (LabelPriorFactor: its labels stay near its own zero-code prediction), so that a code moved to
   agree with another view does not also rewrite the pixels no other view sees.
 * ``multiplication``: element-wise recursive Bayesian update (SemanticFusion): the product of the
-  reference probabilities and the other views' probabilities warped into the reference, renormalised.
+  reference probabilities and the other views' probabilities warped into the reference,
+  renormalised.
 * ``average``: the mean of the same probabilities.
 
 Occluded pixels (depth test) and pixels outside the other view are masked, as in the paper.
@@ -39,7 +40,8 @@ METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code
 
 @dataclass
 class FusionConfig:
-    level: int = 2  # pyramid level the semantic factors work on (codes are smooth: coarse is enough)
+    # pyramid level the semantic factors work on (codes are smooth: coarse is enough)
+    level: int = 2
     prior_sigma: float = 0.5  # tuned on training-range scenes (seeds 500000+), 2 views
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05

@@ -5,7 +5,8 @@
 
 One sequence (shard) per scene, named ``scene_<seed>``: scenes use seeds seed .. seed+N-1, or
 the held-out test scenes (seed + 1_000_000 ...) with ``--hold-out``. Sequences already in DIR are
-kept (an interrupted run resumes) unless ``--overwrite``. Format: scenecode_graph.data.folder_format.
+kept (an interrupted run resumes) unless ``--overwrite``.
+Format: scenecode_graph.data.folder_format.
 """
 from __future__ import annotations
 

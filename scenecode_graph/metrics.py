@@ -42,7 +42,8 @@ N_IDS = NUM_CLASSES + 1  # ids 0..13
 # ---------------------------------------------------------------------------------------
 def confusion_matrix(gt: np.ndarray, pred: np.ndarray, valid: Optional[np.ndarray] = None
                      ) -> np.ndarray:
-    """(14, 14) int64 id-indexed confusion matrix (rows gt, columns prediction), unknown gt masked."""
+    """(14, 14) int64 id-indexed confusion matrix (rows gt, columns prediction), unknown gt
+    masked."""
     gt = np.asarray(gt)
     pred = np.asarray(pred)
     if gt.shape != pred.shape:
@@ -144,7 +145,8 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: Optional[np.ndarray] 
     pred = np.asarray(pred, np.float64)
     gt = np.asarray(gt, np.float64)
     if pred.shape != gt.shape:
-        raise DataError(f"depth prediction {pred.shape} and ground truth {gt.shape} differ in shape")
+        raise DataError(f"depth prediction {pred.shape} and ground truth {gt.shape} "
+                        "differ in shape")
     keep = _valid_depth(pred, gt, valid)
     n = int(keep.sum())
     if n == 0:
@@ -223,7 +225,8 @@ def associate(t_est: Sequence[float], t_gt: Sequence[float], max_diff: float = 0
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool
             ) -> Tuple[np.ndarray, np.ndarray, float]:
-    """R, t, s minimising sum ||s R src_i + t - dst_i||^2 (Umeyama 1991); s = 1 unless with_scale."""
+    """R, t, s minimising sum ||s R src_i + t - dst_i||^2 (Umeyama 1991); s = 1 unless
+    with_scale."""
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
     mu_s, mu_d = src.mean(0), dst.mean(0)
@@ -252,7 +255,8 @@ def ate(est, gt, sim3: bool = False) -> Dict[str, object]:
     """
     pe, pg = positions(est), positions(gt)
     if len(pe) != len(pg):
-        raise DataError(f"trajectories differ in length: {len(pe)} estimated, {len(pg)} ground truth")
+        raise DataError(f"trajectories differ in length: {len(pe)} estimated, "
+                        f"{len(pg)} ground truth")
     if len(pe) == 0:
         raise DataError("empty trajectory: nothing to evaluate")
     if not (np.isfinite(pe).all() and np.isfinite(pg).all()):
@@ -304,7 +308,8 @@ def summarise(values: np.ndarray) -> Dict[str, float]:
 
 
 def motion_statistics(poses: Sequence[gtsam.Pose3],
-                      pairs: Optional[Sequence[Tuple[int, int]]] = None) -> Dict[str, Dict[str, float]]:
+                      pairs: Optional[Sequence[Tuple[int, int]]] = None
+                      ) -> Dict[str, Dict[str, float]]:
     """{'rotation_deg': {mean, std, max, min}, 'translation_m': {...}} as the paper's Table 1."""
     rot, trans = relative_motions(poses, pairs)
     return {"rotation_deg": summarise(rot), "translation_m": summarise(trans)}

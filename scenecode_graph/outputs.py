@@ -161,7 +161,8 @@ def metrics_record(**values) -> Dict[str, Optional[float]]:
     """The metrics.json record: every key of METRIC_KEYS, null where not given or NaN."""
     unknown = sorted(set(values) - set(METRIC_KEYS))
     if unknown:
-        raise DataError(f"unknown metrics {unknown}; metrics.json holds exactly {list(METRIC_KEYS)}")
+        raise DataError(f"unknown metrics {unknown}; "
+                        f"metrics.json holds exactly {list(METRIC_KEYS)}")
     rec = {}
     for k in METRIC_KEYS:
         v = values.get(k)

@@ -218,7 +218,8 @@ def summary(m, frames, keyframes, skipped, out) -> str:
         return "n/a" if v is None else format(v, fmt)
     lines = [f"frames {frames} ({skipped} skipped on reading), keyframes {keyframes}, "
              f"{f(m['frames_per_second'], '.1f')} frames/s",
-             f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), {f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
+             f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), "
+             f"{f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
              f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "
              f"{f(m['depth_abs_rel_optimised'], '.3f')}",
              f"mIoU: zero code {f(m['miou_zero_code'], '.3f')}, fused {f(m['miou_fused'], '.3f')}",

@@ -205,10 +205,12 @@ class SemanticSlam:
         median = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
         if np.linalg.norm(rel.translation()) > cfg.keyframe_translation * median:
             return True
-        if np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation()))) > cfg.keyframe_rotation_deg:
+        angle = np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation())))
+        if angle > cfg.keyframe_rotation_deg:
             return True
         cam = kf.level(2).camera
-        _, _, valid = correspondences(cam, depth, relative_pose(self.kmap.pose(kf.index), pose), cam)
+        _, _, valid = correspondences(cam, depth, relative_pose(self.kmap.pose(kf.index), pose),
+                                      cam)
         return float(valid.mean()) < cfg.keyframe_min_overlap
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):

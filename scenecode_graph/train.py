@@ -174,7 +174,8 @@ def _train(args, out, device, rank, net_cfg, train_cfg):
             log.info("resumed from %s at epoch %d, step %d", ckpt, trainer.epoch, trainer.step)
     if rank == 0:
         log.info("%d training images (%d per process), %d validation, %d steps per epoch, "
-                 "device %s", len(train), trainer.per_rank, 0 if val is None else len(val), trainer.steps_per_epoch, device)
+                 "device %s", len(train), trainer.per_rank, 0 if val is None else len(val),
+                 trainer.steps_per_epoch, device)
 
     def on_epoch(_record):
         plot_history(trainer.history, out / "curves.png")

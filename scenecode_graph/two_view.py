@@ -105,7 +105,8 @@ def _main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     T = result.T_ba
-    summary = {"T_ba_rotation_deg": float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
+    summary = {"T_ba_rotation_deg":
+                   float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
                "T_ba_translation_m": T.translation().tolist(),
                "T_ba_matrix": T.matrix().tolist(),
                "stages": {r.stage: r.errors for r in result.reports}}

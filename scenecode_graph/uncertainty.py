@@ -19,7 +19,8 @@ from .linear_decoding import MIN_PROXIMITY, depth_derivative
 from .metrics import entropy_from_logits
 
 
-def depth_std_map(prox_jacobian: np.ndarray, prox: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+def depth_std_map(prox_jacobian: np.ndarray, prox: np.ndarray, covariance: np.ndarray
+                  ) -> np.ndarray:
     """HxW depth standard deviation (m) from a depth code covariance (Cd x Cd)."""
     var = np.einsum("hwi,ij,hwj->hw", prox_jacobian, covariance, prox_jacobian)
     p = np.clip(prox, MIN_PROXIMITY, None)

@@ -1,4 +1,5 @@
-"""Backend on known truth: oracle decoders reproduce the truth at known codes (scenecode_graph.oracle)."""
+"""Backend on known truth: oracle decoders reproduce the truth at known codes
+(scenecode_graph.oracle)."""
 import warnings
 
 import gtsam
@@ -37,7 +38,8 @@ def two_view_map(frames, rng, cd=8, cs=4, true_scale=1.0, perturb=True):
         kmap.add(f, oracle_decoding(f, rng, c_d, c_s), f.pose, index=i)
         truths.append((c_d, c_s))
     if perturb:  # start keyframe 1 away from the truth
-        kmap.values.update(X(1), frames[1].pose.retract(np.r_[0.01, -0.01, 0.01, 0.02, -0.02, 0.01]))
+        kmap.values.update(X(1),
+                           frames[1].pose.retract(np.r_[0.01, -0.01, 0.01, 0.02, -0.02, 0.01]))
     return kmap, truths
 
 

@@ -1,4 +1,5 @@
-"""fuse_labels and two_view CLIs: outputs and clear errors (an untrained model: shapes, not quality)."""
+"""fuse_labels and two_view CLIs: outputs and clear errors (an untrained model: shapes, not
+quality)."""
 import json
 
 import cv2

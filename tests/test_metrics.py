@@ -56,7 +56,8 @@ def test_depth_metrics_known_values():
     assert m["valid_pixels"] == 3
     assert m["abs_rel"] == pytest.approx((0.1 + 0.1 + 0) / 3)
     assert m["rmse"] == pytest.approx(np.sqrt((0.01 + 0.04) / 3))
-    p = lambda d: 2.0 / (2.0 + d)
+    def p(d):
+        return 2.0 / (2.0 + d)
     assert m["proximity_l1"] == pytest.approx((abs(p(1.1) - p(1)) + abs(p(1.8) - p(2))) / 3)
     acc = M.DepthAccumulator()
     acc.update(pred, gt)

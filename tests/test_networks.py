@@ -89,7 +89,8 @@ def test_precompute_resizes_other_sizes_or_refuses(model):
 def test_discriminative_model_has_empty_jacobians():
     m = SceneCodeNet(NetworkConfig(width=W, height=H, code_size=0, decoder_width=8)).eval()
     d = precompute(m, toy_frames(1, W, H), levels=2)[0]
-    assert d[0].prox_jacobian.shape == (H, W, 0) and d[1].logits_jacobian.shape == (H // 2, W // 2, 13, 0)
+    assert (d[0].prox_jacobian.shape == (H, W, 0)
+            and d[1].logits_jacobian.shape == (H // 2, W // 2, 13, 0))
     assert not hasattr(m, "depth_encoder")
     assert set(evaluate(m, toy_frames(2, W, H))) == {"discriminative"}
 

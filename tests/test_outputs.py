@@ -51,7 +51,7 @@ def test_tum_round_trip(tmp_path):
              for _ in range(6)]
     stamps = np.arange(6) * 0.033 + 1305031102.175
     path = O.write_tum_trajectory(tmp_path / "out" / "trajectory.txt", stamps, poses)
-    lines = [l for l in path.read_text().splitlines() if not l.startswith("#")]
+    lines = [line for line in path.read_text().splitlines() if not line.startswith("#")]
     assert len(lines) == 6
     for line, pose, t in zip(lines, poses, stamps):
         vals = [float(x) for x in line.split()]

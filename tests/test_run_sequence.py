@@ -17,10 +17,11 @@ METRICS = {"ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_ab
 def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_model_path):
     out = tmp_path / "out"
     rrd = tmp_path / "run.rrd"
-    rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path), "--out",
-                            str(out), "--rerun", f"save:{rrd}", "--quiet"])
+    rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", f"save:{rrd}", "--quiet"])
     assert rc == 0
-    traj = [l for l in (out / "trajectory.txt").read_text().splitlines() if not l.startswith("#")]
+    traj = [line for line in (out / "trajectory.txt").read_text().splitlines()
+            if not line.startswith("#")]
     assert len(traj) == 14
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == METRICS
@@ -50,12 +51,13 @@ def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_pa
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
-                                str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
+                                str(untrained_model_path), "--out", str(tmp_path / "out"),
+                                "--quiet"])
     assert rc == 0
     assert any("frame 2 skipped" in str(w.message) and "000002.png" in str(w.message)
                for w in caught)
     traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
-    assert len([l for l in traj if not l.startswith("#")]) == 5
+    assert len([line for line in traj if not line.startswith("#")]) == 5
 
 
 def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,

@@ -46,7 +46,8 @@ def test_short_training_run_loss_falls():
     history = Trainer(tiny_cfg(), cfg, data, data).run()
     losses = [h["train"]["loss"] for h in history]
     assert losses[-1] < losses[0] - 0.3, losses
-    assert history[-1]["val"]["encoded"]["proximity_l1"] < history[0]["val"]["encoded"]["proximity_l1"]
+    assert (history[-1]["val"]["encoded"]["proximity_l1"]
+            < history[0]["val"]["encoded"]["proximity_l1"])
 
 
 def test_resume_after_kill_mid_epoch_is_exact(tmp_path, capsys):

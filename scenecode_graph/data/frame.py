@@ -68,8 +68,10 @@ class Frame:
         """This frame at another resolution, intrinsics scaled to match."""
         if (width, height) == (self.camera.width, self.camera.height):
             return self
-        depth = None if self.depth is None else resize_image(self.depth, width, height, nearest=True)
-        labels = None if self.labels is None else resize_image(self.labels, width, height, nearest=True)
+        depth = None if self.depth is None else resize_image(self.depth, width, height,
+                                                             nearest=True)
+        labels = None if self.labels is None else resize_image(self.labels, width, height,
+                                                               nearest=True)
         inst = None if self.instances is None else resize_image(self.instances, width, height,
                                                                nearest=True)
         return replace(self, rgb=resize_image(self.rgb, width, height).astype(np.float32),

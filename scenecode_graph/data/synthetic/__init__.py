@@ -15,9 +15,9 @@
   "small" and "large" scale both by 0.4 and 2.0.
 
 Seed convention (train vs test): scene seeds 0 .. 999_999 are training scenes; seeds
->= HOLD_OUT_SEED = 1_000_000 are the held-out test scenes. ``SyntheticSequence(seed, hold_out=True)``
-is the same as ``SyntheticSequence(seed + 1_000_000)`` for seed < 1_000_000, and
-``held_out_seed(i)`` is the seed of the i-th held-out scene.
+>= HOLD_OUT_SEED = 1_000_000 are the held-out test scenes.
+``SyntheticSequence(seed, hold_out=True)`` is the same as ``SyntheticSequence(seed + 1_000_000)``
+for seed < 1_000_000, and ``held_out_seed(i)`` is the seed of the i-th held-out scene.
 Everything is deterministic per seed: the same seed gives identical arrays.
 """
 from .render import render_frame
@@ -26,4 +26,5 @@ from .sequence import DEFAULT_HFOV_DEG, HOLD_OUT_SEED, SyntheticSequence, held_o
 from .trajectory import BASELINES, ROT_MEAN_DEG, TRANS_MEAN, make_trajectory
 
 __all__ = ["SyntheticSequence", "make_room", "render_frame", "make_trajectory", "Room",
-           "HOLD_OUT_SEED", "held_out_seed", "DEFAULT_HFOV_DEG", "BASELINES", "TRANS_MEAN", "ROT_MEAN_DEG"]
+           "HOLD_OUT_SEED", "held_out_seed", "DEFAULT_HFOV_DEG", "BASELINES", "TRANS_MEAN",
+           "ROT_MEAN_DEG"]

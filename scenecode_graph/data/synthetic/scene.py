@@ -181,24 +181,24 @@ def chair(b: _Builder):
 
 def bed(b: _Builder):
     r = b.rng
-    w, l = r.uniform(1.0, 1.8), r.uniform(1.9, 2.1)
+    w, length = r.uniform(1.0, 1.8), r.uniform(1.9, 2.1)
     base_h, mat_h = r.uniform(0.25, 0.35), r.uniform(0.15, 0.25)
     frame = b.mats.for_class("bed") if r.random() < 0.5 else b.mats.add("wood")
     sheet = b.mats.for_class("bed")
-    parts = [_Part((0, 0, base_h / 2), (w, l, base_h), "bed", frame),
-             _Part((0, -0.03, base_h + mat_h / 2), (w - 0.04, l - 0.1, mat_h), "bed", sheet),
-             _Part((0, l / 2 - 0.04, 0.5), (w + 0.04, 0.08, 1.0), "bed", frame)]
+    parts = [_Part((0, 0, base_h / 2), (w, length, base_h), "bed", frame),
+             _Part((0, -0.03, base_h + mat_h / 2), (w - 0.04, length - 0.1, mat_h), "bed", sheet),
+             _Part((0, length / 2 - 0.04, 0.5), (w + 0.04, 0.08, 1.0), "bed", frame)]
     top = base_h + mat_h
     if r.random() < 0.7:  # a blanket over the lower part
-        parts.append(_Part((0, -0.35, top + 0.02), (w - 0.02, l * 0.6, 0.04), "bed",
+        parts.append(_Part((0, -0.35, top + 0.02), (w - 0.02, length * 0.6, 0.04), "bed",
                            b.mats.for_class("bed")))
     pillow = b.mats.for_class("objects") if r.random() < 0.5 else sheet
     n = 2 if w > 1.3 else 1
     for i in range(n):
         x = 0 if n == 1 else (i - 0.5) * w / 2
-        parts.append(_Part((x, l / 2 - 0.3, top + 0.07), (min(0.6, w / n - 0.1), 0.35, 0.14),
+        parts.append(_Part((x, length / 2 - 0.3, top + 0.07), (min(0.6, w / n - 0.1), 0.35, 0.14),
                            "objects", pillow, group=1 + i))
-    return parts, (w / 2, l / 2), []
+    return parts, (w / 2, length / 2), []
 
 
 def sofa(b: _Builder):

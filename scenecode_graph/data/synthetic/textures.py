@@ -64,7 +64,8 @@ def texture_tiles() -> np.ndarray:
     # sky-like: smooth bright with soft clouds (windows, some paintings)
     tiles.append(0.7 * _periodic_noise(rng, 2.5, fmax=10) + 0.3 * _periodic_noise(rng, 0.8, fmin=8))
     # screen: dark with faint reflections (tv, dark objects)
-    tiles.append(0.5 * _periodic_noise(rng, 2.0, fmax=16) + 0.5 * _periodic_noise(rng, 0.2, fmin=32))
+    tiles.append(0.5 * _periodic_noise(rng, 2.0, fmax=16) +
+                 0.5 * _periodic_noise(rng, 0.2, fmin=32))
     return np.clip(np.stack(tiles), 0, 1).astype(np.float32)
 
 
