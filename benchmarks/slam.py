@@ -1,6 +1,7 @@
 """Monocular (and RGB-D) dense semantic SLAM on held-out synthetic sequences (paper section 5).
 
     python -m benchmarks.slam [--sequences 10] [--frames 100] [--modes mono rgbd] [--model PATH]
+                              [--final-refinement]
 
 Per sequence and mode: ATE RMSE (SE3 and Sim3 alignment), depth abs-rel and mIoU of zero-code and
 optimised keyframes, frames per second overall, tracking frames per second (frames that are not
@@ -30,7 +31,7 @@ KEYS = ("ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_r
         "miou_zero_code", "miou_fused", "frames_per_second")
 
 
-def run_sequence(model, index, frames_n, baseline, rgbd):
+def run_sequence(model, index, frames_n, baseline, rgbd, refine=False):
     seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + index), num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
@@ -47,14 +48,28 @@ def run_sequence(model, index, frames_n, baseline, rgbd):
             elif not r.is_keyframe:
                 track_s.append(r.seconds)
     seconds = time.perf_counter() - t0
-    m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in frames}, seconds, len(frames))
     length = trajectory_length([f.pose for f in frames])
-    m["trajectory_length_m"] = length
-    add_percentages(m)
-    m.update(median_scaled_depth(slam.kmap))
+
+    def evaluate():
+        m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in frames}, seconds,
+                         len(frames))
+        m["trajectory_length_m"] = length
+        add_percentages(m)
+        m.update(median_scaled_depth(slam.kmap))
+        return m
+
+    m = evaluate()
     m.update({"tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
               "mapping": mapping})
+    if refine:  # the same run, then one global refinement (SemanticSlam.refine)
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            slam.refine()
+        r = evaluate()
+        r["seconds"] = time.perf_counter() - t1
+        m["refined"] = {k: r[k] for k in REFINED_KEYS}
     return m
 
 
@@ -95,7 +110,15 @@ def summarise(per_seq):
             by_window[w].append(ms)
     out["mapping_ms_by_window_size"] = {str(w): float(np.median(v))
                                         for w, v in sorted(by_window.items())}
+    refined = [s["refined"] for s in per_seq if "refined" in s]
+    if refined:
+        out["refined"] = {k: float(np.mean([r[k] for r in refined if r[k] is not None]))
+                          for k in REFINED_KEYS}
     return out
+
+
+REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_abs_rel_optimised",
+                "depth_abs_rel_optimised_median_scaled", "miou_fused", "seconds")
 
 
 def plot(results, path: Path):
@@ -149,6 +172,9 @@ def main(argv=None):
     p.add_argument("--model", default=None)
     p.add_argument("--result-name", default="slam",
                    help="results/<name>.json (run modes in parallel processes, then --merge)")
+    p.add_argument("--final-refinement", action="store_true",
+                   help="also evaluate each run after one global refinement of all keyframes "
+                        "(SemanticSlam.refine), under 'refined'; the online figures are unchanged")
     p.add_argument("--merge", nargs="+", metavar="NAME",
                    help="combine results/<NAME>.json of single-mode runs into results/slam.json")
     args = p.parse_args(argv)
@@ -161,14 +187,17 @@ def main(argv=None):
     for mode in args.modes:
         per_seq = []
         for i in range(args.sequences):
-            m = run_sequence(model, i, args.frames, args.baseline, mode == "rgbd")
+            m = run_sequence(model, i, args.frames, args.baseline, mode == "rgbd",
+                             refine=args.final_refinement)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
-                 if not isinstance(v, list)}
+                 if not isinstance(v, (list, dict))}
             print(f"{mode} seq {i}: ATE {f['ate_rmse_m']} m ({f['ate_percent_of_length']}% of "
                   f"length), depth {f['depth_abs_rel_zero_code']} -> {f['depth_abs_rel_optimised']}"
                   f", mIoU {f['miou_zero_code']} -> {f['miou_fused']}, {f['frames_per_second']} "
                   f"fps, tracking {f['tracking_fps']} fps", flush=True)
+            if "refined" in m:
+                print(f"  refined: {m['refined']}", flush=True)
         results[mode] = {"sequences": per_seq, "summary": summarise(per_seq)}
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0}

@@ -51,6 +51,11 @@ def parse_args(argv=None):
     p.add_argument("--link-neighbours", type=int, default=2,
                    help="previous keyframes each keyframe is linked to (3: no gain with the "
                         "shipped model on training rooms, ~1.6x the mapping time)")
+    p.add_argument("--final-refinement", action="store_true",
+                   help="after the last frame, optimise all keyframes together once "
+                        "(SemanticSlam.refine; offline, its cost grows with the map). Mono on "
+                        "the benchmark: ATE 4.93 -> 3.86 %% of the length, ~14 s per 100 "
+                        "frames; helps on average, not in every sequence")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")
@@ -149,15 +154,18 @@ def run(args) -> dict:
             logger.log_scalar("tracking/inlier_ratio", report.tracking.inlier_ratio)
         logger.log_scalar("timing/frame_ms", 1000 * report.seconds)
         if report.is_keyframe:
-            # only the keyframes this update moved (the window) are re-logged and re-written
-            changed = [slam.kmap.indices[-1]]
-            if report.mapping:
-                final = report.mapping[-1].graph
-                changed = sorted({k for a in report.mapping for k in _keyframes_of(a.graph)}
-                                 | set(changed))
-                update_uncertainty(slam.kmap, final, changed)
-                nodes, edges = graph_elements(final, final.kinds)
-                logger.log_graph(nodes, edges)
+            on_map_update(slam, report.mapping, [slam.kmap.indices[-1]])
+
+    def on_map_update(slam, stages, new):
+        """Only the keyframes this update moved (and ``new``) are re-logged and re-written."""
+        changed = list(new)
+        if stages:
+            final = stages[-1].graph
+            changed = sorted({k for a in stages for k in _keyframes_of(a.graph)} | set(changed))
+            update_uncertainty(slam.kmap, final, changed)
+            nodes, edges = graph_elements(final, final.kinds)
+            logger.log_graph(nodes, edges)
+        if changed:
             for i in changed:
                 kf = slam.kmap[i]
                 logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
@@ -200,8 +208,16 @@ def run(args) -> dict:
         if progress is not None:
             progress.close()
     seconds = time.perf_counter() - t0  # uncertainty maps were updated with each window
+    refine_seconds = None
+    if args.final_refinement:
+        t1 = time.perf_counter()
+        for stages in slam.refine():
+            on_map_update(slam, stages, [])
+        refine_seconds = time.perf_counter() - t1
     metrics = evaluate_run(slam.kmap, slam.trajectory, frames_by_index, seconds,
                            len(frames_by_index))
+    if refine_seconds is not None:  # not in frames_per_second: that is the online loop's
+        metrics["final_refinement_seconds"] = refine_seconds
     write_outputs(out, slam, frames_by_index, metrics)
     logger.close()
     print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out))
@@ -217,7 +233,9 @@ def summary(m, frames, keyframes, skipped, out) -> str:
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
     lines = [f"frames {frames} ({skipped} skipped on reading), keyframes {keyframes}, "
-             f"{f(m['frames_per_second'], '.1f')} frames/s",
+             f"{f(m['frames_per_second'], '.1f')} frames/s"
+             + (f", final refinement {m['final_refinement_seconds']:.1f} s"
+                if "final_refinement_seconds" in m else ""),
              f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), "
              f"{f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
              f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "

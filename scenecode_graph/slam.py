@@ -18,6 +18,9 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
    the window with the staged schedule (``mapping.optimise_map``); predecessors outside the
    window are held fixed, so the cost of an update stays bounded as the map grows.
 
+At the end of a sequence ``refine`` can optimise all keyframes together, once (offline: its cost
+grows with the map; not done by default, see benchmarks/README.md).
+
 Monocular initialisation needs no special case: the first keyframe's zero-code depth is a
 metric depth prior, so the second frame is tracked against it like any other, pure rotation
 included. In RGB-D mode a DepthMeasurementFactor ties each keyframe's code to its measured depth.
@@ -219,16 +222,39 @@ class SemanticSlam:
         self.keyframe_frames[kf.index] = frame.index
         return self._map(kf.index)
 
+    def refine(self) -> List[List[StageReport]]:
+        """Optimise all keyframes together, once, with the mapping schedule: a global
+        refinement for offline use, e.g. at the end of a sequence (``run_sequence
+        --final-refinement``). Each keyframe is linked as in mapping (to its ``link_neighbours``
+        predecessors where they overlap) and the first keyframe's pose is the gauge. Unlike a
+        window update its cost grows with the map. Frames follow their keyframes (``trajectory``).
+        A map whose links fall apart into groups (a keyframe that overlapped no predecessor)
+        is refined group by group, each with its own gauge. Returns one list of stage reports
+        per group, oldest group first ([] with no links)."""
+        pairs = self._pairs(range(len(self.kmap)))
+        return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
+                             gauge=min(k for p in group for k in p),
+                             callback=self.stage_callback)
+                for group in _linked_groups(pairs)]
+
+    def _pairs(self, positions) -> list:
+        """Overlapping (predecessor, keyframe) links, both directions, of the keyframes at
+        ``positions`` in the map, each to its ``link_neighbours`` predecessors."""
+        cfg = self.config
+        indices = self.kmap.indices
+        pairs = []
+        for pos in positions:
+            k = indices[pos]
+            for j in indices[max(0, pos - cfg.link_neighbours):pos]:
+                pairs += overlapping_pairs(self.kmap, [j, k], cfg.mapping.graph.min_overlap)
+        return pairs
+
     def _map(self, new: int):
         """Optimise the sliding window around the new keyframe."""
         cfg = self.config
         indices = self.kmap.indices
         window = indices[-cfg.window:]
-        pairs = []
-        for pos in range(max(0, len(indices) - cfg.window), len(indices)):
-            k = indices[pos]
-            for j in indices[max(0, pos - cfg.link_neighbours):pos]:
-                pairs += overlapping_pairs(self.kmap, [j, k], cfg.mapping.graph.min_overlap)
+        pairs = self._pairs(range(max(0, len(indices) - cfg.window), len(indices)))
         if not pairs:
             if len(indices) > 1:
                 warnings.warn(f"keyframe {new} overlaps no keyframe of the window; not linked")
@@ -239,6 +265,23 @@ class SemanticSlam:
         reports = optimise_map(self.kmap, pairs, cfg.mapping, fixed=fixed, gauge=gauge,
                                callback=self.stage_callback)
         return reports, len(window)
+
+
+def _linked_groups(pairs) -> List[list]:
+    """``pairs`` split into the groups whose keyframes are connected by links, oldest first."""
+    parent: dict = {}
+
+    def root(k):
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    for a, b in pairs:
+        parent[root(a)] = root(b)
+    groups: dict = {}
+    for p in pairs:
+        groups.setdefault(root(p[0]), []).append(p)
+    return sorted(groups.values(), key=lambda g: min(k for p in g for k in p))
 
 
 def _orthonormal(T: gtsam.Pose3) -> gtsam.Pose3:

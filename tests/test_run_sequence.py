@@ -11,7 +11,7 @@ from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.rerun_log import read_rrd_entities
 
 METRICS = {"ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
-           "miou_zero_code", "miou_fused", "frames_per_second"}
+           "miou_zero_code", "miou_fused", "frames_per_second", "final_refinement_seconds"}
 
 
 def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_model_path):
@@ -25,6 +25,7 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     assert len(traj) == 14
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == METRICS
+    assert metrics["final_refinement_seconds"] is None  # not asked for
     assert metrics["miou_fused"] > metrics["miou_zero_code"]
     assert metrics["depth_abs_rel_optimised"] < metrics["depth_abs_rel_zero_code"]
     assert metrics["ate_rmse_m"] < 0.1
@@ -38,6 +39,29 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
         assert path in entities, path
     assert any(p.startswith("factor_errors/") for p in entities)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
+
+
+def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
+                                                                       untrained_model_path):
+    def run(name, *extra):
+        out = tmp_path / name
+        rc = run_sequence.main(["--oracle", "--frames", "14", "--model",
+                                str(untrained_model_path), "--out", str(out), "--rerun", "off",
+                                "--quiet", *extra])
+        assert rc == 0
+        keyframes = [line.split() for line in (out / "keyframes.txt").read_text().splitlines()
+                     if not line.startswith("#")]
+        return json.loads((out / "metrics.json").read_text()), keyframes
+
+    plain, kf_plain = run("plain")
+    refined, kf_refined = run("refined", "--final-refinement")
+    assert set(refined) == METRICS
+    assert plain["final_refinement_seconds"] is None and refined["final_refinement_seconds"] > 0
+    assert len(kf_refined) == len(kf_plain) >= 2
+    # the first keyframe holds the gauge; the others were moved, and keyframes.txt says so
+    assert kf_refined[0] == kf_plain[0]
+    assert any(a != b for a, b in zip(kf_refined[1:], kf_plain[1:]))
+    assert refined["ate_rmse_m"] < 0.1
 
 
 def _write_folder(root: Path, n=6):

@@ -75,6 +75,80 @@ def test_trajectory_follows_the_keyframes_that_mapping_moves(frames):
             assert after[i].equals(before[i], 1e-9)
 
 
+def test_refine_optimises_every_keyframe_together(frames):
+    """A global refinement reaches the same optimum from perturbed keyframes as from SLAM's
+    own, closer to the truth than SLAM's window updates got; the first keyframe holds the gauge
+    and frames follow their keyframes. Oracle decoder (true depth and labels at known codes)
+    with the weights that are right for it (as in test_backend: weak code priors, the 0.05 m
+    geometric sigma of depths that agree exactly) and LM run to convergence."""
+    import gtsam
+    from dataclasses import replace
+    from factors import ResidualConfig
+    from scenecode_graph.graph_builder import GraphConfig
+    from scenecode_graph.keys import X
+    from scenecode_graph.mapping import MappingConfig
+    from scenecode_graph.solver import SolverConfig
+    oracle_mapping = MappingConfig(
+        graph=GraphConfig(level=1, depth_prior_sigma=10.0, semantic_prior_sigma=10.0,
+                          geometric=ResidualConfig.default("geometric").with_(sigma=0.05)),
+        solver=SolverConfig(max_iterations=20))
+    by_index = {f.index: f for f in frames}
+
+    def run(shift_std):
+        slam = SemanticSlam(OracleDecoder(), SlamConfig(window=2))
+        for f in frames:
+            slam.process(f)
+        indices = slam.kmap.indices
+
+        def error(k):  # SLAM starts at the identity: against the true motion since frame 0
+            truth = frames[0].pose.between(by_index[slam.keyframe_frames[k]].pose)
+            return np.linalg.norm(slam.kmap.pose(k).between(truth).translation())
+
+        slam_errors = [error(k) for k in indices[1:]]
+        rng = np.random.default_rng(3)
+        values = gtsam.Values()
+        for k in indices[1:]:
+            xi = np.r_[rng.normal(0, shift_std / 3, 3), rng.normal(0, shift_std, 3)]
+            values.insert(X(k), slam.kmap.pose(k).compose(gtsam.Pose3.Expmap(xi)))
+        slam.kmap.update(values)
+        first = slam.kmap.pose(indices[0])
+        frames_before = {i: p for i, _, p in slam.trajectory}
+        slam.config = replace(slam.config, mapping=oracle_mapping)
+        groups = slam.refine()
+        assert len(groups) == 1  # every keyframe overlaps its predecessor
+        reports = groups[0]
+        assert {r.stage for r in reports} == {"geometry", "semantics", "joint"}
+        assert all(r.errors[-1] <= r.errors[0] for r in reports)
+        assert slam.kmap.pose(indices[0]).equals(first, 1e-5)  # the gauge
+        # the last frame was tracked against the last keyframe: it follows it
+        last, i = indices[-1], max(frames_before)
+        rel = values.atPose3(X(last)).between(frames_before[i])
+        assert dict((j, p) for j, _, p in slam.trajectory)[i].equals(
+            slam.kmap.pose(last).compose(rel), 1e-9)
+        return slam, slam_errors, [error(k) for k in indices[1:]]
+
+    slam, slam_errors, own = run(0.0)
+    assert len(slam.kmap) > slam.config.window  # more keyframes than a window update reaches
+    assert np.mean(own) < 0.8 * np.mean(slam_errors), (slam_errors, own)
+    _, _, perturbed = run(0.03)  # 3 cm and ~0.6 deg per axis
+    np.testing.assert_allclose(perturbed, own, atol=0.005)
+
+
+def test_linked_groups_split_links_that_fall_apart():
+    from scenecode_graph.slam import _linked_groups
+    pairs = [(3, 4), (4, 3), (0, 1), (1, 0), (1, 2), (2, 1)]
+    assert _linked_groups(pairs) == [[(0, 1), (1, 0), (1, 2), (2, 1)], [(3, 4), (4, 3)]]
+    assert _linked_groups([]) == []
+
+
+def test_refine_with_a_single_keyframe_does_nothing(frames):
+    slam = SemanticSlam(OracleDecoder(), SlamConfig())
+    slam.process(frames[0])
+    pose = slam.kmap.pose(slam.kmap.indices[0])
+    assert slam.refine() == []
+    assert slam.kmap.pose(slam.kmap.indices[0]).equals(pose, 0.0)
+
+
 def run_with_black_frames(frames, black, n):
     """SLAM on the first ``n`` frames with ``black`` ones blacked out: (reports, warnings,
     {frame index: pose})."""
