@@ -54,8 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--final-refinement", action="store_true",
                    help="after the last frame, optimise all keyframes together once "
                         "(SemanticSlam.refine; offline, its cost grows with the map). Mono on "
-                        "the benchmark: ATE 4.93 -> 3.86 %% of the length, ~14 s per 100 "
-                        "frames; helps on average, not in every sequence")
+                        "the benchmark: ATE 4.93 -> 3.86 %% of the length, ~14 s for a 100-frame "
+                        "sequence (20-33 keyframes); helps on average, not in every sequence")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")

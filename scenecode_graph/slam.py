@@ -228,8 +228,8 @@ class SemanticSlam:
         --final-refinement``). Each keyframe is linked as in mapping (to its ``link_neighbours``
         predecessors where they overlap) and the first keyframe's pose is the gauge. Unlike a
         window update its cost grows with the map. Frames follow their keyframes (``trajectory``).
-        A map whose links fall apart into groups (a keyframe that overlapped no predecessor)
-        is refined group by group, each with its own gauge. Returns one list of stage reports
+        A map whose links fall apart into groups (no link crosses from one to the other) is
+        refined group by group, each with its own gauge. Returns one list of stage reports
         per group, oldest group first ([] with no links)."""
         pairs = self._pairs(range(len(self.kmap)))
         return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],

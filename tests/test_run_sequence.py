@@ -3,6 +3,7 @@ import json
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from scenecode_graph import run_sequence
@@ -59,8 +60,13 @@ def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
     assert plain["final_refinement_seconds"] is None and refined["final_refinement_seconds"] > 0
     assert len(kf_refined) == len(kf_plain) >= 2
     # the first keyframe holds the gauge; the others were moved, and keyframes.txt says so
-    assert kf_refined[0] == kf_plain[0]
-    assert any(a != b for a, b in zip(kf_refined[1:], kf_plain[1:]))
+    def pose_of(line):  # keyframes.txt: index, frame, timestamp, tx ty tz qx qy qz qw
+        return np.array([float(v) for v in line[3:10]])
+
+    assert kf_refined[0][:3] == kf_plain[0][:3]
+    assert np.allclose(pose_of(kf_refined[0]), pose_of(kf_plain[0]), atol=1e-6)  # gauge prior
+    assert any(not np.allclose(pose_of(a), pose_of(b), atol=1e-4)
+               for a, b in zip(kf_refined[1:], kf_plain[1:]))
     assert refined["ate_rmse_m"] < 0.1
 
 

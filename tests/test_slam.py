@@ -77,7 +77,8 @@ def test_trajectory_follows_the_keyframes_that_mapping_moves(frames):
 
 def test_refine_optimises_every_keyframe_together(frames):
     """A global refinement reaches the same optimum from perturbed keyframes as from SLAM's
-    own, closer to the truth than SLAM's window updates got; the first keyframe holds the gauge
+    own (so it reaches beyond the window); run to convergence with the oracle's weights it ends
+    closer to the truth than SLAM's window updates got; the first keyframe holds the gauge
     and frames follow their keyframes. Oracle decoder (true depth and labels at known codes)
     with the weights that are right for it (as in test_backend: weak code priors, the 0.05 m
     geometric sigma of depths that agree exactly) and LM run to convergence."""
@@ -139,6 +140,8 @@ def test_linked_groups_split_links_that_fall_apart():
     pairs = [(3, 4), (4, 3), (0, 1), (1, 0), (1, 2), (2, 1)]
     assert _linked_groups(pairs) == [[(0, 1), (1, 0), (1, 2), (2, 1)], [(3, 4), (4, 3)]]
     assert _linked_groups([]) == []
+    # two groups of two, then a link that joins them
+    assert _linked_groups([(0, 1), (2, 3), (1, 2)]) == [[(0, 1), (2, 3), (1, 2)]]
 
 
 def test_refine_with_a_single_keyframe_does_nothing(frames):
