@@ -29,6 +29,9 @@ from .common import save_figure, write_result
 SCENE_OFFSET = 800_000  # held-out scenes 800000.. (not used by other benchmarks)
 KEYS = ("ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
         "miou_zero_code", "miou_fused", "frames_per_second")
+# what --final-refinement records after the refinement, per sequence and in the summary
+REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_abs_rel_optimised",
+                "depth_abs_rel_optimised_median_scaled", "miou_fused", "seconds")
 
 
 def run_sequence(model, index, frames_n, baseline, rgbd, refine=False):
@@ -115,10 +118,6 @@ def summarise(per_seq):
         out["refined"] = {k: float(np.mean([r[k] for r in refined if r[k] is not None]))
                           for k in REFINED_KEYS}
     return out
-
-
-REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_abs_rel_optimised",
-                "depth_abs_rel_optimised_median_scaled", "miou_fused", "seconds")
 
 
 def plot(results, path: Path):

@@ -157,7 +157,8 @@ def run(args) -> dict:
             on_map_update(slam, report.mapping, [slam.kmap.indices[-1]])
 
     def on_map_update(slam, stages, new):
-        """Only the keyframes this update moved (and ``new``) are re-logged and re-written."""
+        """Only the keyframes this update moved (and ``new``) are re-logged and re-written;
+        every caller passes stages or a new keyframe, so something always changed."""
         changed = list(new)
         if stages:
             final = stages[-1].graph
@@ -165,15 +166,14 @@ def run(args) -> dict:
             update_uncertainty(slam.kmap, final, changed)
             nodes, edges = graph_elements(final, final.kinds)
             logger.log_graph(nodes, edges)
-        if changed:
-            for i in changed:
-                kf = slam.kmap[i]
-                logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
-                                    slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
-                                    kf.depth_std)
-            write_outputs(out, slam, frames_by_index, keyframes=changed)
-            # the frames as tracked are the white strip (log_frame); this one follows the map
-            logger.log_trajectory("optimised", [p for _, _, p in slam.trajectory])
+        for i in changed:
+            kf = slam.kmap[i]
+            logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
+                                slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
+                                kf.depth_std)
+        write_outputs(out, slam, frames_by_index, keyframes=changed)
+        # the frames as tracked are the white strip (log_frame); this one follows the map
+        logger.log_trajectory("optimised", [p for _, _, p in slam.trajectory])
 
     slam = SemanticSlam(decoder, config, on_frame=on_frame, stage_callback=on_stage)
     progress = None

@@ -75,17 +75,21 @@ def _write_folder(root: Path, n=6):
     return FolderWriter(root).write_sequence("seq", frames), frames
 
 
-def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_path):
-    seq, _ = _write_folder(tmp_path / "data")
-    (seq / "rgb" / "000002.png").write_bytes(b"not a png")
+def _run_folder(seq: Path, out: Path, model_path):
+    """run_sequence on a folder sequence with the oracle: (exit status, warning messages)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
-                                str(untrained_model_path), "--out", str(tmp_path / "out"),
-                                "--quiet"])
+                                str(model_path), "--out", str(out), "--quiet"])
+    return rc, [str(w.message) for w in caught]
+
+
+def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_path):
+    seq, _ = _write_folder(tmp_path / "data")
+    (seq / "rgb" / "000002.png").write_bytes(b"not a png")
+    rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
     assert rc == 0
-    assert any("frame 2 skipped" in str(w.message) and "000002.png" in str(w.message)
-               for w in caught)
+    assert any("frame 2 skipped" in m and "000002.png" in m for m in messages)
     traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
     assert len([line for line in traj if not line.startswith("#")]) == 5
 
@@ -99,13 +103,8 @@ def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
         if p.exists():
             im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
             cv2.imwrite(str(p), cv2.resize(im, (256, 192), interpolation=cv2.INTER_NEAREST))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--oracle", "--model",
-                                str(untrained_model_path), "--out", str(tmp_path / "out"),
-                                "--quiet"])
+    rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
     assert rc == 0
-    messages = [str(w.message) for w in caught]
     assert any("frame 3 skipped" in m and "000003.png" in m
                and "colour image is 256x192 but the size in camera.json is 128x96" in m
                for m in messages), messages
