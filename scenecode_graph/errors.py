@@ -31,6 +31,29 @@ class FactorError(SceneCodeError, ValueError):
     """Bad input to a factor; the message names the factor and its keys."""
 
 
+class ConfigError(SceneCodeError, ValueError):
+    """A configuration value out of its range; the message names the setting and the value."""
+
+
+def check_config(owner: str, name: str, value, ok: bool, expected: str) -> None:
+    """Raise ConfigError ``owner: name must be <expected>, got <value>`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{owner}: {name} must be {expected}, got {value!r}")
+
+
+def int_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (argparse names the option on failure)."""
+    import argparse
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    parse.__name__ = f"int>={minimum}"  # argparse's message: "invalid int>=1 value"
+    return parse
+
+
 def run_cli(body, argv=None) -> int:
     """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
     status 2 (a clear message naming the file or value, not a traceback)."""

@@ -19,7 +19,7 @@ from typing import List, Sequence
 import numpy as np
 
 from .data.frame import Frame
-from .errors import DataError, run_cli
+from .errors import ConfigError, DataError, run_cli
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
 
@@ -62,7 +62,7 @@ def _main(argv=None) -> int:
     try:  # before any work: a bad sigma is refused with the option's name
         config = FusionConfig(prior_sigma=args.prior_sigma,
                               label_prior_sigma=args.label_prior_sigma)
-    except ValueError as exc:
+    except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma)")
     model = load_model(args.model)
     source = open_source(args.dataset, args.path)

@@ -30,6 +30,7 @@ from factors import (CodePriorFactor, FixedAssociationSemanticFactor, LabelPrior
                      ResidualConfig)
 from factors.semantic import softmax_jvp
 
+from .errors import check_config
 from .geometry import bilinear, correspondences, downsample_depth, relative_pose
 from .keys import S
 from .linear_decoding import LinearDecoding, softmax
@@ -54,8 +55,8 @@ class FusionConfig:
     def __post_init__(self):
         for name in ("prior_sigma", "label_prior_sigma"):
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"FusionConfig: {name} must be positive and finite, got {value}")
+            check_config("FusionConfig", name, value, bool(np.isfinite(value) and value > 0),
+                         "positive and finite")
 
 
 @dataclass

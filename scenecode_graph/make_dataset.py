@@ -20,14 +20,9 @@ from tqdm import tqdm
 from .data.folder_format import FolderWriter
 from .data.frame import Frame
 from .data.synthetic import BASELINES, HOLD_OUT_SEED, SyntheticSequence
-from .errors import DataError
+from .errors import DataError, int_at_least
 
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+_positive = int_at_least(1)
 
 
 def _frames(seq: SyntheticSequence, bar: tqdm) -> Iterator[Frame]:

@@ -21,7 +21,9 @@ from dataclasses import replace
 from pathlib import Path
 
 
-from .errors import DataError, run_cli
+from .errors import DataError, int_at_least, run_cli
+
+_positive = int_at_least(1)
 
 DATASETS = ("synthetic", "folder", "tum", "7scenes", "scenenet")
 
@@ -33,7 +35,7 @@ def parse_args(argv=None):
     p.add_argument("--path", default=None, help="sequence folder (not for synthetic)")
     p.add_argument("--seed", type=int, default=0,
                    help="synthetic: index of the held-out scene (default 0)")
-    p.add_argument("--frames", type=int, default=60, help="synthetic: number of frames")
+    p.add_argument("--frames", type=int_at_least(2), default=60, help="synthetic: number of frames")
     p.add_argument("--baseline", choices=("small", "default", "large"), default="small",
                    help="synthetic: camera motion between frames")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
@@ -42,13 +44,13 @@ def parse_args(argv=None):
                         "(scenecode_graph.oracle) instead of the network: isolates tracking and "
                         "mapping from the network's errors; needs depth and labels")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
-    p.add_argument("--start", type=int, default=0, help="first frame")
+    p.add_argument("--start", type=int_at_least(0), default=0, help="first frame")
     p.add_argument("--end", type=int, default=None, help="frame to stop before")
-    p.add_argument("--stride", type=int, default=1, help="use every n-th frame")
-    p.add_argument("--mapping-level", type=int, default=1,
+    p.add_argument("--stride", type=_positive, default=1, help="use every n-th frame")
+    p.add_argument("--mapping-level", type=int_at_least(0), default=1,
                    help="pyramid level of the mapping factors (0 = the model's resolution)")
-    p.add_argument("--window", type=int, default=4, help="keyframes in the sliding window")
-    p.add_argument("--link-neighbours", type=int, default=2,
+    p.add_argument("--window", type=_positive, default=4, help="keyframes in the sliding window")
+    p.add_argument("--link-neighbours", type=_positive, default=2,
                    help="previous keyframes each keyframe is linked to (3: no gain with the "
                         "shipped model on training rooms, ~1.6x the mapping time)")
     p.add_argument("--final-refinement", action="store_true",
@@ -78,7 +80,7 @@ def open_frames(args, model):
             raise DataError(f"--dataset {args.dataset} needs --path")
         source = open_source(args.dataset, args.path)
     end = len(source) if args.end is None else min(args.end, len(source))
-    indices = list(range(args.start, end, max(1, args.stride)))
+    indices = list(range(args.start, end, args.stride))
     if len(indices) < 2:
         raise DataError(f"sequence has {len(indices)} usable frame(s) (frames {args.start}.."
                         f"{end}, stride {args.stride}); at least two are needed",

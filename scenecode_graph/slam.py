@@ -38,6 +38,7 @@ import numpy as np
 from factors import ResidualConfig
 
 from .data.frame import Frame
+from .errors import check_config
 from .geometry import correspondences, relative_pose
 from .graph_builder import GraphConfig, overlapping_pairs
 from .keyframes import Keyframe, KeyframeMap
@@ -67,6 +68,31 @@ class SlamConfig:
     # tracked against the current keyframe
     keyframe_inlier_drop: float = 0.8
     rgbd: bool = False
+
+    def __post_init__(self):
+        for name in ("pyramid_levels", "window", "link_neighbours"):
+            value = getattr(self, name)
+            check_config("SlamConfig", name, value,
+                         isinstance(value, (int, np.integer)) and value >= 1,
+                         "an integer >= 1")
+        for name in ("keyframe_translation", "keyframe_rotation_deg"):
+            value = getattr(self, name)
+            check_config("SlamConfig", name, value, bool(np.isfinite(value) and value > 0),
+                         "positive and finite")
+        # 0 turns either keyframe rule off; an inlier drop above 1 makes every frame a keyframe
+        check_config("SlamConfig", "keyframe_min_overlap", self.keyframe_min_overlap,
+                     bool(0 <= self.keyframe_min_overlap <= 1), "in [0, 1]")
+        check_config("SlamConfig", "keyframe_inlier_drop", self.keyframe_inlier_drop,
+                     bool(np.isfinite(self.keyframe_inlier_drop)
+                          and self.keyframe_inlier_drop >= 0), "finite and >= 0")
+        levels = range(self.pyramid_levels)
+        check_config("SlamConfig", "mapping.graph.level", self.mapping.graph.level,
+                     self.mapping.graph.level in levels,
+                     f"one of the pyramid levels 0..{self.pyramid_levels - 1}")
+        check_config("SlamConfig", "tracking.levels", self.tracking.levels,
+                     len(self.tracking.levels) > 0
+                     and all(level in levels for level in self.tracking.levels),
+                     f"pyramid levels in 0..{self.pyramid_levels - 1}")
 
 
 @dataclass

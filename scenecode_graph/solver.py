@@ -23,6 +23,7 @@ from typing import Callable, List, Optional
 import gtsam
 import numpy as np
 
+from .errors import check_config
 from .keys import is_pose_key, values_used_by
 
 
@@ -38,8 +39,18 @@ class SolverConfig:
     isam2_dogleg: bool = True  # iSAM2 steps by Powell's dogleg (trust region); False: Gauss-Newton
 
     def __post_init__(self):
-        if self.method not in ("lm", "isam2"):
-            raise ValueError(f"solver method must be 'lm' or 'isam2', got {self.method!r}")
+        check_config("SolverConfig", "method", self.method, self.method in ("lm", "isam2"),
+                     "'lm' or 'isam2'")
+        check_config("SolverConfig", "max_iterations", self.max_iterations,
+                     self.max_iterations >= 1, ">= 1")
+        for name in ("relative_tolerance", "absolute_tolerance", "lambda_initial"):
+            value = getattr(self, name)
+            check_config("SolverConfig", name, value, bool(np.isfinite(value) and value >= 0),
+                         "finite and >= 0")
+        for name in ("divergence_factor", "fallback_prior_sigma"):
+            value = getattr(self, name)
+            check_config("SolverConfig", name, value, bool(np.isfinite(value) and value > 0),
+                         "positive and finite")
 
 
 @dataclass

@@ -158,3 +158,25 @@ def test_the_default_run_records_to_rerun_beside_its_outputs():
     assert run_sequence.rerun_target(args) == f"save:{Path('some/dir') / 'run.rrd'}"
     assert run_sequence.rerun_target(run_sequence.parse_args(["--rerun", "off"])) is None
     assert run_sequence.rerun_target(run_sequence.parse_args(["--rerun", "spawn"])) == "spawn"
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--window", "0", "must be >= 1, got 0"),
+    ("--link-neighbours", "-1", "must be >= 1, got -1"),
+    ("--stride", "0", "must be >= 1, got 0"),
+    ("--start", "-3", "must be >= 0, got -3"),
+    ("--frames", "1", "must be >= 2, got 1"),
+    ("--window", "two", "invalid int>=1 value: 'two'"),
+])
+def test_out_of_range_options_are_refused_by_name(option, value, message, capsys):
+    # before, --window 0 and --link-neighbours 0 ran silently without mapping, --stride 0 as 1
+    with pytest.raises(SystemExit):
+        run_sequence.parse_args([option, value])
+    assert f"argument {option}: {message}" in capsys.readouterr().err
+
+
+def test_a_mapping_level_the_keyframes_lack_is_refused_before_any_work():
+    from scenecode_graph.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"SlamConfig: mapping.graph.level must be one of the "
+                                          r"pyramid levels 0..3, got 7"):
+        run_sequence.slam_config(run_sequence.parse_args(["--mapping-level", "7"]))

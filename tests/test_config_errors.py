@@ -1,0 +1,53 @@
+"""Library configs refuse values out of range with a ConfigError naming the setting and value
+(a ValueError too, so callers that catch ValueError keep working)."""
+from dataclasses import replace
+
+import pytest
+
+from scenecode_graph.errors import ConfigError
+from scenecode_graph.label_fusion import FusionConfig
+from scenecode_graph.slam import SlamConfig
+from scenecode_graph.solver import SolverConfig
+from scenecode_graph.tracking import TrackingConfig
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("window", 0, "an integer >= 1"),
+    ("link_neighbours", 0, "an integer >= 1"),
+    ("pyramid_levels", 0, "an integer >= 1"),
+    ("window", 2.5, "an integer >= 1"),
+    ("window", float("inf"), "an integer >= 1"),
+    ("keyframe_translation", 0.0, "positive and finite"),
+    ("keyframe_rotation_deg", float("inf"), "positive and finite"),
+    ("keyframe_min_overlap", 1.5, r"in \[0, 1\]"),
+    ("keyframe_min_overlap", -0.1, r"in \[0, 1\]"),
+    ("keyframe_inlier_drop", -1.0, "finite and >= 0"),
+])
+def test_slam_config_refuses_out_of_range_values(field, value, expected):
+    with pytest.raises(ConfigError, match=f"SlamConfig: {field} must be {expected}, got"):
+        SlamConfig(**{field: value})
+
+
+def test_slam_config_checks_levels_against_the_pyramid():
+    SlamConfig(pyramid_levels=2, tracking=TrackingConfig(levels=(1, 0)),
+               mapping=replace(SlamConfig().mapping,
+                               graph=replace(SlamConfig().mapping.graph, level=1)))
+    with pytest.raises(ConfigError, match=r"tracking.levels must be pyramid levels in 0..2"):
+        SlamConfig(pyramid_levels=3)  # the default tracking starts at level 3
+    with pytest.raises(ConfigError, match="tracking.levels"):
+        SlamConfig(tracking=TrackingConfig(levels=()))
+
+
+@pytest.mark.parametrize("field, value", [
+    ("method", "gauss-newton"), ("max_iterations", 0), ("relative_tolerance", -1.0),
+    ("lambda_initial", float("nan")), ("divergence_factor", 0.0), ("fallback_prior_sigma", -1.0),
+])
+def test_solver_config_refuses_out_of_range_values(field, value):
+    with pytest.raises(ConfigError, match=f"SolverConfig: {field} must be"):
+        SolverConfig(**{field: value})
+
+
+def test_config_errors_are_value_errors():
+    with pytest.raises(ValueError, match="FusionConfig: prior_sigma"):
+        FusionConfig(prior_sigma=0.0)
+    assert SlamConfig() == SlamConfig() and SolverConfig("isam2").method == "isam2"
