@@ -69,6 +69,13 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
     return TwoViewResult(kmap, reports)
 
 
+def _field_of_view(text: str) -> float:
+    value = float(text)
+    if not 0 < value < 180:
+        raise argparse.ArgumentTypeError(f"must be in (0, 180) degrees, got {value}")
+    return value
+
+
 def main(argv=None) -> int:
     return run_cli(_main, argv)
 
@@ -84,7 +91,8 @@ def _main(argv=None) -> int:
     p.add_argument("image_a")
     p.add_argument("image_b")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, degrees")
+    p.add_argument("--hfov", type=_field_of_view, default=60.0,
+                   help="horizontal field of view, degrees")
     p.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
                    help="intrinsics of the input images (instead of --hfov)")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")

@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from scenecode_graph import fuse_labels, two_view
 from scenecode_graph.data.folder_format import FolderWriter
@@ -36,7 +37,6 @@ def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_mo
 
 
 def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path, capsys):
-    import pytest
     with pytest.raises(SystemExit) as exc:
         fuse_labels.main(["--frames", "0", "1", "--label-prior-sigma", "0", "--model",
                           str(untrained_model_path), "--out", str(tmp_path / "o")])
@@ -59,3 +59,10 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     assert np.allclose(np.array(summary["T_ba_matrix"])[3], [0, 0, 0, 1])
     for name in ("depth_a.png", "depth_b.png", "labels_a.png", "labels_b.png"):
         assert (out / name).is_file()
+
+
+@pytest.mark.parametrize("value", ["0", "180", "-10"])
+def test_two_view_refuses_a_field_of_view_outside_0_180(value, capsys):
+    with pytest.raises(SystemExit):
+        two_view.main(["a.png", "b.png", "--hfov", value])
+    assert "argument --hfov: must be in (0, 180) degrees" in capsys.readouterr().err
