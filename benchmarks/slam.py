@@ -34,8 +34,8 @@ REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_ab
                 "depth_abs_rel_optimised_median_scaled", "miou_fused", "seconds")
 
 
-def run_sequence(model, index, frames_n, baseline, rgbd, refine=False):
-    seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + index), num_frames=frames_n,
+def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False):
+    seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
@@ -62,7 +62,7 @@ def run_sequence(model, index, frames_n, baseline, rgbd, refine=False):
         return m
 
     m = evaluate()
-    m.update({"tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
+    m.update({"seed": seed, "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
               "mapping": mapping})
     if refine:  # the same run, then one global refinement (SemanticSlam.refine)
@@ -138,25 +138,27 @@ def plot(results, path: Path):
     save_figure(fig, path)
 
 
-def merge(names):
-    """One slam.json from runs of single modes (each run's command is kept)."""
+def merge(names, result_name="slam"):
+    """One results/<result_name>.json from runs of single modes, or of one mode on different
+    seeds (their sequences are joined); each run's command is kept."""
     import json
     from .common import RESULTS_DIR
     parts = [json.loads((RESULTS_DIR / f"{n}.json").read_text()) for n in names]
     out = {"modes": {}, "runs": {n: p["command"] for n, p in zip(names, parts)}}
     for p in parts:
-        for res in p["modes"].values():  # derived figures, for runs that predate them
-            for seq in res["sequences"]:
+        for mode, res in p["modes"].items():
+            for seq in res["sequences"]:  # derived figures, for runs that predate them
                 add_percentages(seq)
-            res["summary"] = summarise(res["sequences"])
-        out["modes"].update(p["modes"])
+            out["modes"].setdefault(mode, {"sequences": []})["sequences"].extend(res["sequences"])
         for k in ("frames", "baseline", "resolution"):
             out[k] = p[k]
+    for res in out["modes"].values():
+        res["summary"] = summarise(res["sequences"])
     first = "mono" if "mono" in out["modes"] else next(iter(out["modes"]))
     out["sequences"] = out["modes"][first]["sequences"]
     out["summary"] = out["modes"][first]["summary"]
-    path = write_result("slam", out)
-    plot(out["modes"], RESULTS_DIR / "slam_mapping.png")
+    path = write_result(result_name, out)
+    plot(out["modes"], RESULTS_DIR / f"{result_name}_mapping.png")
     print(f"wrote {path}")
     return out
 
@@ -167,6 +169,9 @@ def main(argv=None):
     p.add_argument("--sequences", type=int, default=10)
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--baseline", default="small")
+    p.add_argument("--first-seed", type=int, default=held_out_seed(SCENE_OFFSET),
+                   help="seed of the first sequence (default: the held-out benchmark scenes; "
+                        "seeds below 1000000 are the training range, for decisions)")
     p.add_argument("--modes", nargs="+", default=["mono", "rgbd"], choices=["mono", "rgbd"])
     p.add_argument("--model", default=None)
     p.add_argument("--result-name", default="slam",
@@ -175,10 +180,11 @@ def main(argv=None):
                    help="also evaluate each run after one global refinement of all keyframes "
                         "(SemanticSlam.refine), under 'refined'; the online figures are unchanged")
     p.add_argument("--merge", nargs="+", metavar="NAME",
-                   help="combine results/<NAME>.json of single-mode runs into results/slam.json")
+                   help="combine results/<NAME>.json of single-mode runs (or of one mode on "
+                        "other seeds) into results/<--result-name>.json")
     args = p.parse_args(argv)
     if args.merge:
-        return merge(args.merge)
+        return merge(args.merge, args.result_name)
     from networks import load_model
     model = load_model(args.model)
     t0 = time.time()
@@ -186,7 +192,8 @@ def main(argv=None):
     for mode in args.modes:
         per_seq = []
         for i in range(args.sequences):
-            m = run_sequence(model, i, args.frames, args.baseline, mode == "rgbd",
+            m = run_sequence(model, args.first_seed + i, args.frames, args.baseline,
+                             mode == "rgbd",
                              refine=args.final_refinement)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()

@@ -36,7 +36,7 @@ from .geometry import pose_from_tum, pose_to_tum
 METRIC_KEYS = (
     "ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
     "miou_zero_code", "miou_fused", "frames_per_second",
-    "final_refinement_seconds",  # null unless run_sequence --final-refinement
+    "final_refinement_seconds",  # null with run_sequence --no-final-refinement
 )
 MAX_ENTROPY = math.log(NUM_CLASSES)
 

@@ -9,7 +9,8 @@ into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 ``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
 ``metrics.json`` and the rerun recording ``run.rrd`` (``--rerun`` chooses another target, ``off``
 none). Every file is written atomically and refreshed after each keyframe (the recording when the
-run ends), so an interrupted run leaves complete files.
+run ends), so an interrupted run leaves complete files. After the last frame all keyframes are
+refined together once (``--no-final-refinement`` skips that).
 """
 from __future__ import annotations
 
@@ -53,11 +54,13 @@ def parse_args(argv=None):
     p.add_argument("--link-neighbours", type=_positive, default=2,
                    help="previous keyframes each keyframe is linked to (3: no gain with the "
                         "shipped model on training rooms, ~1.6x the mapping time)")
-    p.add_argument("--final-refinement", action="store_true",
+    p.add_argument("--final-refinement", action=argparse.BooleanOptionalAction, default=True,
                    help="after the last frame, optimise all keyframes together once "
-                        "(SemanticSlam.refine; offline, its cost grows with the map). Mono on "
-                        "the benchmark: ATE 4.93 -> 3.86 %% of the length, ~14 s for a 100-frame "
-                        "sequence (20-33 keyframes); helps on average, not in every sequence")
+                        "(SemanticSlam.refine; offline, its cost grows with the map; default "
+                        "on). Chosen on 20 training rooms, mono: ATE 5.13 -> 4.19 %% of the "
+                        "length, better in 16; on the held-out benchmark 4.93 -> 3.86 %%; "
+                        "8-40 s for a 100-frame sequence. --no-final-refinement: the online "
+                        "result as it stands after the last frame")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
     p.add_argument("--out", default="outputs/run_sequence")

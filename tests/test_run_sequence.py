@@ -19,14 +19,15 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     out = tmp_path / "out"
     rrd = tmp_path / "run.rrd"
     rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path),
-                            "--out", str(out), "--rerun", f"save:{rrd}", "--quiet"])
+                            "--out", str(out), "--rerun", f"save:{rrd}", "--quiet",
+                            "--no-final-refinement"])
     assert rc == 0
     traj = [line for line in (out / "trajectory.txt").read_text().splitlines()
             if not line.startswith("#")]
     assert len(traj) == 14
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == METRICS
-    assert metrics["final_refinement_seconds"] is None  # not asked for
+    assert metrics["final_refinement_seconds"] is None  # turned off
     assert metrics["miou_fused"] > metrics["miou_zero_code"]
     assert metrics["depth_abs_rel_optimised"] < metrics["depth_abs_rel_zero_code"]
     assert metrics["ate_rmse_m"] < 0.1
@@ -54,8 +55,8 @@ def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
                      if not line.startswith("#")]
         return json.loads((out / "metrics.json").read_text()), keyframes
 
-    plain, kf_plain = run("plain")
-    refined, kf_refined = run("refined", "--final-refinement")
+    plain, kf_plain = run("plain", "--no-final-refinement")
+    refined, kf_refined = run("refined")  # the default
     assert set(refined) == METRICS
     assert plain["final_refinement_seconds"] is None and refined["final_refinement_seconds"] > 0
     assert len(kf_refined) == len(kf_plain) >= 2
@@ -143,6 +144,8 @@ def test_unknown_format_and_missing_path_are_refused(tmp_path, untrained_model_p
 def test_options_change_only_what_they_name_in_the_library_config():
     from scenecode_graph.slam import SlamConfig
     assert run_sequence.slam_config(run_sequence.parse_args([])) == SlamConfig()
+    assert run_sequence.parse_args([]).final_refinement  # on unless turned off
+    assert not run_sequence.parse_args(["--no-final-refinement"]).final_refinement
     cfg = run_sequence.slam_config(run_sequence.parse_args(
         ["--solver", "isam2", "--window", "3", "--mapping-level", "2", "--rgbd",
          "--link-neighbours", "3"]))

@@ -1,0 +1,43 @@
+"""benchmarks.slam --merge: parts of one mode on different seeds are joined, not overwritten."""
+import json
+
+import pytest
+
+import benchmarks.common
+from benchmarks import slam
+
+
+def _part(seed, ate, mode="mono"):
+    seq = {k: 0.5 for k in slam.KEYS}
+    seq.update({"seed": seed, "ate_rmse_m": ate, "ate_rmse_sim3_m": ate / 2,
+                "trajectory_length_m": 10.0, "tracking_fps": 25.0, "mapping": [[4, 8, 3000.0]],
+                "depth_abs_rel_zero_code_median_scaled": 0.2,
+                "depth_abs_rel_optimised_median_scaled": 0.1})
+    return {"modes": {mode: {"sequences": [seq]}}, "frames": 100, "baseline": "small",
+            "resolution": "128x96", "command": f"python -m benchmarks.slam --first-seed {seed}"}
+
+
+@pytest.fixture
+def results_dir(tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    return tmp_path
+
+
+def test_merge_joins_one_mode_run_on_two_seed_ranges(results_dir):
+    for name, seed, ate in (("a", 500110, 0.4), ("b", 500120, 0.8)):
+        (results_dir / f"{name}.json").write_text(json.dumps(_part(seed, ate)))
+    slam.merge(["a", "b"], "joined")
+    out = json.loads((results_dir / "joined.json").read_text())
+    assert [s["seed"] for s in out["modes"]["mono"]["sequences"]] == [500110, 500120]
+    assert out["summary"]["ate_percent_of_length"] == pytest.approx(6.0)  # 4 % and 8 %
+    assert set(out["runs"]) == {"a", "b"}
+    assert (results_dir / "joined_mapping.png").exists()
+
+
+def test_merge_of_two_modes_keeps_both(results_dir):
+    (results_dir / "m.json").write_text(json.dumps(_part(1, 0.4)))
+    (results_dir / "r.json").write_text(json.dumps(_part(1, 0.2, mode="rgbd")))
+    slam.merge(["m", "r"])
+    out = json.loads((results_dir / "slam.json").read_text())
+    assert set(out["modes"]) == {"mono", "rgbd"}
+    assert out["summary"] == out["modes"]["mono"]["summary"]
