@@ -18,11 +18,16 @@ DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "scenecode_graph" / "mo
 
 
 def load_model(path=None) -> SceneCodeNet:
-    """Model in eval mode from a checkpoint; the config JSON beside it (same stem), if present,
-    must agree with the checkpoint's own."""
+    """Model in eval mode from a checkpoint (or a training run's folder: its ``model.pt``); the
+    config JSON beside it (same stem), if present, must agree with the checkpoint's own."""
     from .checkpoint import load_checkpoint
 
     path = DEFAULT_MODEL if path is None else Path(path)
+    if path.is_dir():  # a training run's folder: its final model
+        if not (path / "model.pt").is_file():
+            raise ModelError(f"{path}: a folder without model.pt (is its training still running? "
+                             f"{path / 'checkpoint.pt'} holds the latest weights)")
+        path = path / "model.pt"
     if not path.is_file():
         hint = (" (the shipped default model has not been trained yet: run "
                 "`python -m scenecode_graph.train` and copy its model.pt/model.json there)"

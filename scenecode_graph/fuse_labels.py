@@ -5,7 +5,8 @@
 The first listed frame is the reference view; every later one is paired with it. Each frame must
 have a depth image and a pose (e.g. from an RGB-D SLAM system). Writes, for every method (the
 zero-code single view, element-wise multiplication and averaging, code fusion with and without the
-zero-code prior), the reference view's labels and entropy as PNGs, and ``fusion.json`` with the
+zero-code prior, and code fusion with the label-space prior, ``code_label_prior``, not in the
+paper), the reference view's labels and entropy as PNGs, and ``fusion.json`` with the
 entropy before and after and, where the frames have ground-truth labels, pixel accuracy, class
 accuracy and mIoU per method.
 """
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
 
 def _main(argv=None) -> int:
     from networks import load_model
-    from .data.sources import open_source
+    from .data.sources import open_sequence
     from .metrics import SemanticAccumulator, entropy
     from .outputs import atomic_write_json, write_entropy_png, write_label_pngs
 
@@ -48,7 +49,8 @@ def _main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", default="synthetic",
                    help="synthetic | folder | tum | 7scenes | scenenet | nyuv2")
-    p.add_argument("--path", default=None, help="dataset folder (not needed for synthetic)")
+    p.add_argument("--path", default=None,
+                   help="one sequence's folder (not needed for synthetic)")
     p.add_argument("--frames", type=int, nargs="+", default=[0, 2, 4],
                    help="frame indices; the first is the reference view")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
@@ -65,7 +67,11 @@ def _main(argv=None) -> int:
     except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma)")
     model = load_model(args.model)
-    source = open_source(args.dataset, args.path)
+    source = open_sequence(args.dataset, args.path)
+    outside = [i for i in args.frames if not 0 <= i < len(source)]
+    if outside:
+        raise DataError(f"frame index {outside[0]} is out of range: the sequence has "
+                        f"{len(source)} frames (0..{len(source) - 1})", args.path or "synthetic")
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)
     fused = fuse_all(views, config)

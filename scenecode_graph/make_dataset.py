@@ -5,7 +5,7 @@
 
 One sequence (shard) per scene, named ``scene_<seed>``: scenes use seeds seed .. seed+N-1, or
 the held-out test scenes (seed + 1_000_000 ...) with ``--hold-out``. Sequences already in DIR are
-kept (an interrupted run resumes) unless ``--overwrite``.
+kept (an interrupted run resumes) unless ``--overwrite``; one of another length or size is refused.
 Format: scenecode_graph.data.folder_format.
 """
 from __future__ import annotations
@@ -38,19 +38,35 @@ def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 
     out = Path(out)
     writer = FolderWriter(out)
     first = seed + HOLD_OUT_SEED if hold_out and seed < HOLD_OUT_SEED else seed
-    names = []
+    names, kept = [], 0
     with tqdm(total=scenes * frames, unit="frame", disable=not progress,
               desc=f"writing {out}") as bar:
         for s in range(first, first + scenes):
             name = f"scene_{s:07d}"
             names.append(name)
             if (out / name).is_dir() and not overwrite:
-                bar.update(frames)  # written by an earlier run
+                _check_kept(out / name, frames, width, height)  # written by an earlier run
+                kept += 1
+                bar.update(frames)
                 continue
             seq = SyntheticSequence(seed=s, num_frames=frames, width=width, height=height,
                                     baseline=baseline)
             writer.write_sequence(name, _frames(seq, bar), seq.camera, overwrite=overwrite)
+    if kept:
+        print(f"kept {kept} sequence(s) already in {out} (--overwrite rewrites them)")
     return names
+
+
+def _check_kept(folder: Path, frames: int, width: int, height: int) -> None:
+    """A sequence kept from an earlier run must be what this run asks for (a resume), not a
+    different dataset left in the same folder."""
+    from .data.folder_format import FolderSource
+    seq = FolderSource(folder)
+    cam = seq.camera
+    if (len(seq), cam.width, cam.height) != (frames, width, height):
+        raise DataError(f"already holds {len(seq)} frames at {cam.width}x{cam.height}, this run "
+                        f"asks for {frames} at {width}x{height}: pass --overwrite to rewrite it, "
+                        "or choose another --out", folder)
 
 
 def main(argv: Optional[list] = None) -> int:
@@ -65,7 +81,9 @@ def main(argv: Optional[list] = None) -> int:
     ap.add_argument("--baseline", choices=sorted(BASELINES), default="default")
     ap.add_argument("--hold-out", action="store_true",
                     help=f"held-out test scenes (seeds >= {HOLD_OUT_SEED})")
-    ap.add_argument("--overwrite", action="store_true", help="rewrite existing sequences")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="rewrite sequences already in --out (else they are kept, so that an "
+                         "interrupted run resumes; one of another length or size is refused)")
     args = ap.parse_args(argv)
     try:
         names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,

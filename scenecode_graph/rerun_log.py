@@ -102,6 +102,21 @@ def read_rrd_entities(path: Union[str, Path]) -> Dict[str, set]:
     return out
 
 
+def parse_target(target: str) -> Tuple[str, Optional[str]]:
+    """(``save``, file) | (``spawn``, None) | (``connect``, URL or None) from a target string;
+    a DataError names a malformed one (callers can check before they start any work)."""
+    if target.startswith("save:"):
+        if not target[5:]:
+            raise DataError(f"rerun target {target!r}: give a file, e.g. save:run.rrd")
+        return "save", target[5:]
+    if target == "spawn":
+        return "spawn", None
+    if target == "connect" or target.startswith("connect:"):
+        return "connect", target[8:] or None
+    raise DataError(f"unknown rerun target {target!r}: use save:FILE.rrd, spawn, "
+                    f"connect or connect:URL")
+
+
 class RerunLogger:
     """See the module docstring. All methods are no-ops when the target is None."""
 
@@ -117,22 +132,18 @@ class RerunLogger:
         self._factor_colour: Dict[str, Tuple[int, int, int]] = {}
         if target is None:
             return
+        kind, where = parse_target(target)
         rec = rr.RecordingStream(app_id, recording_id=recording_id)
-        if target.startswith("save:"):
-            final = Path(target[5:])
-            if not target[5:]:
-                raise DataError(f"rerun target {target!r}: give a file, e.g. save:run.rrd")
+        if kind == "save":
+            final = Path(where)
             fd, self._tmp = make_temp_beside(final)
             os.close(fd)
             self._final = final
             rec.save(self._tmp)
-        elif target == "spawn":
+        elif kind == "spawn":
             rec.spawn()
-        elif target == "connect" or target.startswith("connect:"):
-            rec.connect_grpc(target[8:] or None)
         else:
-            raise DataError(f"unknown rerun target {target!r}: use save:FILE.rrd, spawn, "
-                            f"connect or connect:URL")
+            rec.connect_grpc(where)
         self.rec = rec
         rec.log("/", rr.AnnotationContext(
             [rr.AnnotationInfo(id=i, label=name, color=tuple(int(c) for c in CLASS_COLOURS[i]))

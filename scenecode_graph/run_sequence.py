@@ -33,12 +33,14 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.run_sequence", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", choices=DATASETS, default="synthetic")
-    p.add_argument("--path", default=None, help="sequence folder (not for synthetic)")
+    p.add_argument("--path", default=None,
+                   help="one sequence's folder (not for synthetic; a dataset root only if it "
+                        "holds a single sequence)")
     p.add_argument("--seed", type=int, default=0,
                    help="synthetic: index of the held-out scene (default 0)")
     p.add_argument("--frames", type=int_at_least(2), default=60, help="synthetic: number of frames")
     p.add_argument("--baseline", choices=("small", "default", "large"), default="small",
-                   help="synthetic: camera motion between frames")
+                   help="synthetic: camera motion between frames (default: small)")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     p.add_argument("--oracle", action="store_true",
                    help="diagnostics: keyframe decoders built from ground-truth depth and labels "
@@ -72,16 +74,16 @@ def parse_args(argv=None):
 
 
 def open_frames(args, model):
-    from .data.sources import open_source
+    from .data.sources import open_sequence
     from .data.synthetic import held_out_seed
     W, H = model.config.width, model.config.height
     if args.dataset == "synthetic":
-        source = open_source("synthetic", None, seed=held_out_seed(args.seed),
+        source = open_sequence("synthetic", None, seed=held_out_seed(args.seed),
                              num_frames=args.frames, width=W, height=H, baseline=args.baseline)
     else:
         if args.path is None:
             raise DataError(f"--dataset {args.dataset} needs --path")
-        source = open_source(args.dataset, args.path)
+        source = open_sequence(args.dataset, args.path)
     end = len(source) if args.end is None else min(args.end, len(source))
     indices = list(range(args.start, end, args.stride))
     if len(indices) < 2:
@@ -113,6 +115,26 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
         write_metrics_json(out / "metrics.json", metrics)
 
 
+RUN_FILES = ("trajectory.txt", "keyframes.txt", "metrics.json", "run.rrd")
+
+
+def clear_previous_run(out: Path) -> int:
+    """Remove what an earlier run wrote into ``out`` (this command's own file names only, and
+    temp files a killed run left), so that the folder never mixes two runs: keyframe PNGs of
+    another run, or its metrics beside an interrupted run's trajectory. Returns the count."""
+    old = [out / name for name in RUN_FILES]
+    for name in RUN_FILES:
+        old += out.glob(f".{name}.*.tmp")
+    old += (out / "keyframes").glob("kf_[0-9]*_*.png")
+    old += (out / "keyframes").glob(".kf_[0-9]*_*.png.*.tmp")
+    removed = 0
+    for path in old:
+        if path.is_file():
+            path.unlink()
+            removed += 1
+    return removed
+
+
 def rerun_target(args):
     """The rerun target: by default a recording beside the other outputs; ``off``: none."""
     if args.rerun is None:
@@ -133,7 +155,7 @@ def slam_config(args):
 def run(args) -> dict:
     from networks import load_model
     from .evaluation import evaluate_run
-    from .rerun_log import RerunLogger, graph_elements
+    from .rerun_log import RerunLogger, graph_elements, parse_target
     from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
 
@@ -144,9 +166,15 @@ def run(args) -> dict:
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     config = slam_config(args)
-    logger = RerunLogger(rerun_target(args))
+    target = rerun_target(args)
+    if target is not None:
+        parse_target(target)  # a malformed target is refused before the old run is cleared
+    cleared = clear_previous_run(out)  # only now: bad input above must not cost the old run
+    if cleared:
+        print(f"replacing the previous run in {out} ({cleared} files)")
+    out.mkdir(parents=True, exist_ok=True)
+    logger = RerunLogger(target)
     frames_by_index = {}
 
     def on_stage(stage, it, values, err, graph):

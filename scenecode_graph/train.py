@@ -60,6 +60,9 @@ def parse_args(argv=None):
     p.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every, help="steps")
     p.add_argument("--seed", type=int, default=t.seed)
     p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an --out that holds a run (else refused: --resume "
+                        "continues it)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument("--no-progress", action="store_true")
@@ -137,6 +140,10 @@ def run(args) -> Trainer:
                             flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
                             checkpoint_every=args.checkpoint_every,
                             zero_code_weight=args.zero_code_weight)
+    if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
+        from networks.training import TrainingError
+        raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
+                            "to continue it, --overwrite to start afresh, or another --out")
     handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 
 from .data.frame import Frame
-from .errors import run_cli
+from .errors import DataError, run_cli
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
 from .tracking import Tracker, TrackingConfig
@@ -99,10 +99,14 @@ def _main(argv=None) -> int:
     p.add_argument("--out", default="outputs/two_view")
     args = p.parse_args(argv)
     model = load_model(args.model)
-    frames = []
+    frames, sizes = [], []
     for path in (args.image_a, args.image_b):
         rgb = read_rgb(path)
         h, w = rgb.shape[:2]
+        sizes.append((w, h))
+        if sizes[0] != (w, h):  # one camera: the factors need the two views' intrinsics equal
+            raise DataError(f"is {w}x{h}, {args.image_a} is {sizes[0][0]}x{sizes[0][1]}: "
+                            "two_view needs two images of the same camera and size", path)
         cam = (PinholeCamera(*args.intrinsics, w, h) if args.intrinsics
                else PinholeCamera.from_fov(w, h, args.hfov))
         frames.append(Frame(rgb, cam, source=str(path)).validate()

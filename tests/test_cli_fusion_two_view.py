@@ -66,3 +66,21 @@ def test_two_view_refuses_a_field_of_view_outside_0_180(value, capsys):
     with pytest.raises(SystemExit):
         two_view.main(["a.png", "b.png", "--hfov", value])
     assert "argument --hfov: must be in (0, 180) degrees" in capsys.readouterr().err
+
+
+def test_fuse_labels_refuses_a_frame_index_out_of_range(tmp_path, untrained_model_path, capsys):
+    rc = fuse_labels.main(["--frames", "0", "3", "60", "--model", str(untrained_model_path),
+                           "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "frame index 60 is out of range: the sequence has 50 frames" in capsys.readouterr().err
+
+
+def test_two_view_refuses_images_of_different_sizes(tmp_path, untrained_model_path, capsys):
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(a), np.zeros((96, 128, 3), np.uint8))
+    cv2.imwrite(str(b), np.zeros((80, 100, 3), np.uint8))
+    rc = two_view.main([str(a), str(b), "--model", str(untrained_model_path), "--out",
+                        str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"{b}: is 100x80, {a} is 128x96" in err and "same camera" in err

@@ -12,7 +12,7 @@ from scenecode_graph.data.frame import Frame
 from scenecode_graph.data.nyuv2 import NYUv2Source
 from scenecode_graph.data.scenenet import SceneNetSource, scenenet_camera
 from scenecode_graph.data.seven_scenes import SevenScenesSource
-from scenecode_graph.data.sources import ConcatSource, open_source
+from scenecode_graph.data.sources import ConcatSource, open_sequence, open_source
 from scenecode_graph.data.tum import TUMSource, associate
 from scenecode_graph.errors import DataError
 from scenecode_graph.geometry import PinholeCamera, look_at, pose_to_tum
@@ -239,6 +239,13 @@ def test_open_source_every_kind(tmp_path):
     assert isinstance(both, ConcatSource) and len(both) == 3 and both[2].rgb.shape == (12, 16, 3)
     assert len(open_source("folder", tmp_path / "ds", sequence="b")) == 1
     assert len(open_source("folder", tmp_path / "ds" / "a")) == 2
+    # what needs one continuous sequence refuses a root of several, naming one to pass
+    with pytest.raises(DataError, match=r"a dataset root with 2 sequences \(a, b\).*ds/a"):
+        open_sequence("folder", tmp_path / "ds")
+    assert len(open_sequence("folder", tmp_path / "ds", sequence="b")) == 1
+    assert len(open_sequence("folder", tmp_path / "ds" / "a")) == 2
+    FolderWriter(tmp_path / "one").write_sequence("only", frames)
+    assert len(open_sequence("folder", tmp_path / "one")) == 2  # a root of one is that one
     with pytest.raises(DataError, match="unknown source kind 'kitti'"):
         open_source("kitti", tmp_path)
     with pytest.raises(DataError, match="7scenes: .*unexpected keyword.*max_dt"):

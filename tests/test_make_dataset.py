@@ -37,3 +37,17 @@ def test_make_dataset_rejects_bad_arguments(tmp_path):
                         "--frames", "2", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--scenes" in r.stderr and ">= 1" in r.stderr
+
+
+def test_a_kept_sequence_of_another_length_or_size_is_refused(tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["--scenes", "1", "--out", str(out), "--width", "64", "--height", "48"]
+    assert main(args + ["--frames", "2"]) == 0
+    assert main(args + ["--frames", "3"]) == 2  # before: 'wrote 1 sequences', still 2 frames
+    err = capsys.readouterr().err
+    assert "scene_0000000" in err and "holds 2 frames at 64x48" in err and "--overwrite" in err
+    assert len(FolderDataset(out).sequence("scene_0000000")) == 2  # nothing lost
+    assert main(args + ["--frames", "3", "--overwrite"]) == 0
+    assert len(FolderDataset(out).sequence("scene_0000000")) == 3
+    assert main(args + ["--frames", "3"]) == 0  # the same request again: a resume
+    assert "kept 1 sequence(s)" in capsys.readouterr().out

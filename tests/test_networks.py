@@ -147,6 +147,13 @@ def test_checkpoint_round_trip_mismatch_corrupt_and_truncated(model, tmp_path):
         load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(ModelError, match="not found"):
         load_model(tmp_path / "missing.pt")
+    # a training run's folder: its model.pt, or a message pointing at the checkpoint
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(ModelError, match=r"run: a folder without model.pt .*checkpoint.pt"):
+        load_model(run)
+    save_checkpoint(run / "model.pt", model)
+    assert load_model(run).config == model.config
     # a state dict whose shapes disagree with its own config names the parameter
     data = torch.load(path, weights_only=True)
     data["model"]["depth_head.conv.weight"] = torch.zeros(1, 2, 3, 3)

@@ -183,3 +183,30 @@ def test_a_mapping_level_the_keyframes_lack_is_refused_before_any_work():
     with pytest.raises(ConfigError, match=r"SlamConfig: mapping.graph.level must be one of the "
                                           r"pyramid levels 0..3, got 7"):
         run_sequence.slam_config(run_sequence.parse_args(["--mapping-level", "7"]))
+
+
+def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrained_model_path,
+                                                                  capsys):
+    out = tmp_path / "out"
+    (out / "keyframes").mkdir(parents=True)
+    stale = [out / "keyframes" / "kf_000099_depth.png", out / "metrics.json", out / "run.rrd",
+             out / ".run.rrd.abc123.tmp"]
+    for path in stale:
+        path.write_text("from an earlier run")
+    mine = out / "notes.txt"  # not this command's: kept
+    mine.write_text("a user's file")
+    # a malformed rerun target is refused before anything is removed
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", "bogus", "--quiet"])
+    assert rc == 2 and all(p.exists() for p in stale)
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", "off", "--quiet",
+                            "--no-final-refinement"])
+    assert rc == 0 and "replacing the previous run" in capsys.readouterr().out
+    assert not any(p.exists() for p in stale[:1] + stale[2:])
+    assert json.loads((out / "metrics.json").read_text())["ate_rmse_m"] is not None
+    assert mine.read_text() == "a user's file"
+    listed = {line.split()[0] for line in (out / "keyframes.txt").read_text().splitlines()
+              if not line.startswith("#")}
+    pngs = {p.name[3:9].lstrip("0") or "0" for p in (out / "keyframes").glob("kf_*_depth.png")}
+    assert pngs == listed

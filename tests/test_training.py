@@ -131,6 +131,12 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert "dataset.json" in capsys.readouterr().err
     assert main(TINY + ["--out", str(tmp_path / "r"), "--resume"]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+    # a run already in --out is not replaced by a forgotten --resume
+    (tmp_path / "held").mkdir()
+    (tmp_path / "held" / "checkpoint.pt").write_bytes(b"an earlier run")
+    assert main(TINY + ["--out", str(tmp_path / "held")]) == 2
+    assert "already holds a training run" in capsys.readouterr().err
+    assert (tmp_path / "held" / "checkpoint.pt").read_bytes() == b"an earlier run"
 
 
 def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):

@@ -1,4 +1,5 @@
-"""One entry point for every data source: ``open_source(kind, path, **options) -> FrameSource``.
+"""One entry point for every data source: ``open_source(kind, path, **options) -> FrameSource``
+(``open_sequence``: the same, refusing a dataset root of several sequences).
 
 kinds and their options:
   synthetic  path ignored (may be None); options go to ``synthetic.SyntheticSequence``
@@ -100,3 +101,18 @@ def open_source(kind: str, path=None, **options) -> FrameSource:
         if "unexpected keyword" in str(e):
             raise DataError(f"{kind}: {e}", path) from None
         raise
+
+
+def open_sequence(kind: str, path=None, **options) -> FrameSource:
+    """``open_source`` for what needs one continuous sequence (SLAM, label fusion): a folder
+    dataset root is taken only if it holds a single sequence, since chaining its rooms would
+    make one trajectory jump from room to room."""
+    if kind == "folder" and path is not None and "sequence" not in options \
+            and (Path(path) / "dataset.json").is_file():
+        from .folder_format import FolderDataset
+        names = FolderDataset(path).sequences
+        if len(names) > 1:
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            raise DataError(f"a dataset root with {len(names)} sequences ({shown}): this needs "
+                            f"one sequence; pass its folder, e.g. {Path(path) / names[0]}", path)
+    return open_source(kind, path, **options)
