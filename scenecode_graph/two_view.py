@@ -121,7 +121,10 @@ def _main(argv=None) -> int:
                    float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
                "T_ba_translation_m": T.translation().tolist(),
                "T_ba_matrix": T.matrix().tolist(),
-               "stages": {r.stage: r.errors for r in result.reports}}
+               "stages": {r.stage: r.errors for r in result.reports},
+               "codes": {name: {"depth": result.kmap.depth_code(i).tolist(),
+                                "semantic": result.kmap.semantic_code(i).tolist()}
+                         for i, name in enumerate("ab")}}
     for i, name in enumerate("ab"):
         write_depth_png(out / f"depth_{name}.png", result.kmap.depth(i))
         write_label_pngs(out / f"labels_{name}.png", result.kmap.labels(i))

@@ -57,6 +57,12 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     assert rc == 0
     summary = json.loads((out / "two_view.json").read_text())
     assert np.allclose(np.array(summary["T_ba_matrix"])[3], [0, 0, 0, 1])
+    from networks import load_model
+    cfg = load_model(untrained_model_path).config
+    for view in "ab":  # the codes, the rest of the result
+        assert len(summary["codes"][view]["depth"]) == cfg.code_size
+        assert len(summary["codes"][view]["semantic"]) == cfg.code_size
+    assert any(v != 0 for v in summary["codes"]["a"]["depth"])  # optimised from zero
     for name in ("depth_a.png", "depth_b.png", "labels_a.png", "labels_b.png"):
         assert (out / name).is_file()
 
