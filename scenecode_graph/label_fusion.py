@@ -43,7 +43,11 @@ METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code
 class FusionConfig:
     # pyramid level the semantic factors work on (codes are smooth: coarse is enough)
     level: int = 2
-    prior_sigma: float = 0.5  # tuned on training-range scenes (seeds 500000+), 2 views
+    # zero-code prior: tuned for the shipped model on training-range references (seeds
+    # 500400+ and 500030+, 2 views; session 6): 0.05 / 0.1 / 0.15 / 0.2 / 0.3 / 0.5 gave
+    # mean mIoU gains +0.40 / +0.67 / +0.65 / +0.59 / +0.20 / -0.74 (0.5 had been tuned
+    # for an earlier model in session 2)
+    prior_sigma: float = 0.1
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
     # sigma of the label-space prior of ``code_label_prior`` (probability units, with the
@@ -143,7 +147,8 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
 
 
 def fit_code(decoding: LinearDecoding, target: np.ndarray, mask: Optional[np.ndarray] = None,
-             prior_sigma: float = 0.5, sigma: float = 0.2, iterations: int = 10) -> np.ndarray:
+             prior_sigma: float = FusionConfig.prior_sigma, sigma: float = 0.2,
+             iterations: int = 10) -> np.ndarray:
     """The semantic code whose softmax best matches ``target`` probabilities (HxWxC at the
     decoding's resolution) in least squares, with the zero-code prior, over ``mask`` pixels.
 
