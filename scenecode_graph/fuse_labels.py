@@ -67,7 +67,11 @@ def _main(argv=None) -> int:
     except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma)")
     model = load_model(args.model)
-    source = open_sequence(args.dataset, args.path)
+    options = {}
+    if args.dataset == "synthetic":  # a held-out room, as run_sequence's default
+        from .data.synthetic import held_out_seed
+        options = {"seed": held_out_seed(0)}
+    source = open_sequence(args.dataset, args.path, **options)
     outside = [i for i in args.frames if not 0 <= i < len(source)]
     if outside:
         raise DataError(f"frame index {outside[0]} is out of range: the sequence has "
