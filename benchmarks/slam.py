@@ -151,8 +151,14 @@ def merge(names, result_name="slam"):
                 add_percentages(seq)
             out["modes"].setdefault(mode, {"sequences": []})["sequences"].extend(res["sequences"])
         for k in ("frames", "baseline", "resolution"):
-            out[k] = p[k]
-    for res in out["modes"].values():
+            if out.setdefault(k, p[k]) != p[k]:
+                raise SystemExit(f"--merge: the runs differ in {k} ({out[k]} and {p[k]})")
+    for mode, res in out["modes"].items():
+        seeds = [s["seed"] for s in res["sequences"] if "seed" in s]
+        if len(set(seeds)) < len(seeds):
+            raise SystemExit(f"--merge: {mode} has a sequence twice (seeds {sorted(seeds)})")
+        if len({"refined" in s for s in res["sequences"]}) > 1:
+            raise SystemExit(f"--merge: {mode} mixes runs with and without --final-refinement")
         res["summary"] = summarise(res["sequences"])
     first = "mono" if "mono" in out["modes"] else next(iter(out["modes"]))
     out["sequences"] = out["modes"][first]["sequences"]

@@ -48,7 +48,8 @@ def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", default="synthetic",
-                   help="synthetic | folder | tum | 7scenes | scenenet | nyuv2")
+                   help="synthetic (the first held-out room) | folder | tum | 7scenes | "
+                        "scenenet | nyuv2")
     p.add_argument("--path", default=None,
                    help="one sequence's folder (not needed for synthetic)")
     p.add_argument("--frames", type=int, nargs="+", default=[0, 2, 4],

@@ -51,8 +51,8 @@ class FusionConfig:
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
     # sigma of the label-space prior of ``code_label_prior`` (probability units, with the
-    # semantic factor's Huber threshold); chosen on training-range references, 2 views: among
-    # 0.1 / 0.2 / 0.4 on seeds 500400+, 0.1 / 0.2 on 500030+
+    # semantic factor's Huber threshold); chosen on training-range references, 2 views, with the
+    # zero-code prior at 0.5: among 0.1 / 0.2 / 0.4 on seeds 500400+, 0.1 / 0.2 on 500030+
     label_prior_sigma: float = 0.2
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
 

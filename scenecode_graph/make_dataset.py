@@ -38,22 +38,22 @@ def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 
     out = Path(out)
     writer = FolderWriter(out)
     first = seed + HOLD_OUT_SEED if hold_out and seed < HOLD_OUT_SEED else seed
-    names, kept = [], 0
+    names = [f"scene_{s:07d}" for s in range(first, first + scenes)]
+    kept = [] if overwrite else [n for n in names if (out / n).is_dir()]
+    for name in kept:  # all checked before anything is written
+        _check_kept(out / name, frames, width, height)
     with tqdm(total=scenes * frames, unit="frame", disable=not progress,
               desc=f"writing {out}") as bar:
-        for s in range(first, first + scenes):
-            name = f"scene_{s:07d}"
-            names.append(name)
-            if (out / name).is_dir() and not overwrite:
-                _check_kept(out / name, frames, width, height)  # written by an earlier run
-                kept += 1
+        for s, name in zip(range(first, first + scenes), names):
+            if name in kept:  # written by an earlier run
                 bar.update(frames)
                 continue
             seq = SyntheticSequence(seed=s, num_frames=frames, width=width, height=height,
                                     baseline=baseline)
             writer.write_sequence(name, _frames(seq, bar), seq.camera, overwrite=overwrite)
     if kept:
-        print(f"kept {kept} sequence(s) already in {out} (--overwrite rewrites them)")
+        print(f"kept {len(kept)} sequence(s) already in {out} (--overwrite rewrites them; the "
+              "camera motion, --baseline, is not checked)")
     return names
 
 
@@ -91,7 +91,7 @@ def main(argv: Optional[list] = None) -> int:
     except DataError as e:
         print(f"make_dataset: error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {len(names)} sequences to {args.out}")
+    print(f"{len(names)} sequences in {args.out}")
     return 0
 
 

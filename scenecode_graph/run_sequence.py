@@ -8,9 +8,11 @@ Shows progress (frame, keyframes, tracking quality, time per frame) and ends wit
 into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 ``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
 ``metrics.json`` and the rerun recording ``run.rrd`` (``--rerun`` chooses another target, ``off``
-none). Every file is written atomically and refreshed after each keyframe (the recording when the
-run ends), so an interrupted run leaves complete files. After the last frame all keyframes are
-refined together once (``--no-final-refinement`` skips that).
+none). Every file is written atomically; the trajectory, keyframe list and PNGs are refreshed
+after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
+leaves complete files. A run first removes an earlier run's files from --out (its own names
+only). After the last frame all keyframes are refined together once (``--no-final-refinement``
+skips that).
 """
 from __future__ import annotations
 
@@ -61,7 +63,7 @@ def parse_args(argv=None):
                         "(SemanticSlam.refine; offline, its cost grows with the map; default "
                         "on). Chosen on 20 training rooms, mono: ATE 5.13 -> 4.19 %% of the "
                         "length, better in 16; on the held-out benchmark 4.93 -> 3.86 %%; "
-                        "8-40 s for a 100-frame sequence. --no-final-refinement: the online "
+                        "8-65 s for a 100-frame sequence. --no-final-refinement: the online "
                         "result as it stands after the last frame")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")

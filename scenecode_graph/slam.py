@@ -70,15 +70,15 @@ class SlamConfig:
     rgbd: bool = False
 
     def __post_init__(self):
-        for name in ("pyramid_levels", "window", "link_neighbours"):
+        # the keyframe rule and the pairs' overlap test work at pyramid level 2
+        for name, least in (("pyramid_levels", 3), ("window", 1), ("link_neighbours", 1)):
             value = getattr(self, name)
             check_config("SlamConfig", name, value,
-                         isinstance(value, (int, np.integer)) and value >= 1,
-                         "an integer >= 1")
-        for name in ("keyframe_translation", "keyframe_rotation_deg"):
+                         isinstance(value, (int, np.integer)) and value >= least,
+                         f"an integer >= {least}")
+        for name in ("keyframe_translation", "keyframe_rotation_deg"):  # inf: rule off
             value = getattr(self, name)
-            check_config("SlamConfig", name, value, bool(np.isfinite(value) and value > 0),
-                         "positive and finite")
+            check_config("SlamConfig", name, value, bool(value > 0), "positive")
         # 0 turns either keyframe rule off; an inlier drop above 1 makes every frame a keyframe
         check_config("SlamConfig", "keyframe_min_overlap", self.keyframe_min_overlap,
                      bool(0 <= self.keyframe_min_overlap <= 1), "in [0, 1]")
@@ -250,13 +250,14 @@ class SemanticSlam:
 
     def refine(self) -> List[List[StageReport]]:
         """Optimise all keyframes together, once, with the mapping schedule: a global
-        refinement for offline use, e.g. at the end of a sequence (``run_sequence
-        --final-refinement``). Each keyframe is linked as in mapping (to its ``link_neighbours``
-        predecessors where they overlap) and the first keyframe's pose is the gauge. Unlike a
-        window update its cost grows with the map. Frames follow their keyframes (``trajectory``).
-        A map whose links fall apart into groups (no link crosses from one to the other) is
-        refined group by group, each with its own gauge. Returns one list of stage reports
-        per group, oldest group first ([] with no links)."""
+        refinement for offline use, e.g. at the end of a sequence (``run_sequence`` does it
+        after the last frame unless ``--no-final-refinement``). Each keyframe is linked as in
+        mapping (to its ``link_neighbours`` predecessors where they overlap) and the first
+        keyframe's pose is the gauge. Unlike a window update its cost grows with the map.
+        Frames follow their keyframes (``trajectory``). A map whose links fall apart into
+        groups (no link crosses from one to the other) is refined group by group, each with its
+        own gauge. Returns one list of stage reports per group, oldest group first ([] with no
+        links)."""
         pairs = self._pairs(range(len(self.kmap)))
         return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
                              gauge=min(k for p in group for k in p),

@@ -42,15 +42,17 @@ class SolverConfig:
         check_config("SolverConfig", "method", self.method, self.method in ("lm", "isam2"),
                      "'lm' or 'isam2'")
         check_config("SolverConfig", "max_iterations", self.max_iterations,
-                     self.max_iterations >= 1, ">= 1")
+                     isinstance(self.max_iterations, (int, np.integer))
+                     and self.max_iterations >= 1, "an integer >= 1")
         for name in ("relative_tolerance", "absolute_tolerance", "lambda_initial"):
             value = getattr(self, name)
             check_config("SolverConfig", name, value, bool(np.isfinite(value) and value >= 0),
                          "finite and >= 0")
-        for name in ("divergence_factor", "fallback_prior_sigma"):
-            value = getattr(self, name)
-            check_config("SolverConfig", name, value, bool(np.isfinite(value) and value > 0),
-                         "positive and finite")
+        check_config("SolverConfig", "divergence_factor", self.divergence_factor,
+                     bool(self.divergence_factor > 0), "positive")  # inf: no divergence test
+        check_config("SolverConfig", "fallback_prior_sigma", self.fallback_prior_sigma,
+                     bool(np.isfinite(self.fallback_prior_sigma)
+                          and self.fallback_prior_sigma > 0), "positive and finite")
 
 
 @dataclass

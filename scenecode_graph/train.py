@@ -71,6 +71,11 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+# what a training run writes into --out (--overwrite removes them first)
+RUN_FILES = ("checkpoint.pt", "model.pt", "model.json", "history.json", "curves.png",
+             "train.log")
+
+
 def load_data(args, width, height):
     """(train frames, val frames)."""
     if args.data == "toy":
@@ -144,6 +149,9 @@ def run(args) -> Trainer:
         from networks.training import TrainingError
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
                             "to continue it, --overwrite to start afresh, or another --out")
+    if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
     handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)

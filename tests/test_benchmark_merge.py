@@ -41,3 +41,18 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     out = json.loads((results_dir / "slam.json").read_text())
     assert set(out["modes"]) == {"mono", "rgbd"}
     assert out["summary"] == out["modes"]["mono"]["summary"]
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda b: b.update(frames=50), "differ in frames"),
+    (lambda b: b["modes"]["mono"]["sequences"][0].update(seed=500110), "a sequence twice"),
+    (lambda b: b["modes"]["mono"]["sequences"][0].update(refined={}), "mixes runs"),
+])
+def test_merge_refuses_parts_that_do_not_belong_together(results_dir, change, message):
+    a, b = _part(500110, 0.4), _part(500120, 0.8)
+    change(b)
+    (results_dir / "a.json").write_text(json.dumps(a))
+    (results_dir / "b.json").write_text(json.dumps(b))
+    with pytest.raises(SystemExit, match=message):
+        slam.merge(["a", "b"], "joined")
+    assert not (results_dir / "joined.json").exists()

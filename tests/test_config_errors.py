@@ -14,11 +14,11 @@ from scenecode_graph.tracking import TrackingConfig
 @pytest.mark.parametrize("field, value, expected", [
     ("window", 0, "an integer >= 1"),
     ("link_neighbours", 0, "an integer >= 1"),
-    ("pyramid_levels", 0, "an integer >= 1"),
+    ("pyramid_levels", 2, "an integer >= 3"),
     ("window", 2.5, "an integer >= 1"),
     ("window", float("inf"), "an integer >= 1"),
-    ("keyframe_translation", 0.0, "positive and finite"),
-    ("keyframe_rotation_deg", float("inf"), "positive and finite"),
+    ("keyframe_translation", 0.0, "positive"),
+    ("keyframe_rotation_deg", float("nan"), "positive"),
     ("keyframe_min_overlap", 1.5, r"in \[0, 1\]"),
     ("keyframe_min_overlap", -0.1, r"in \[0, 1\]"),
     ("keyframe_inlier_drop", -1.0, "finite and >= 0"),
@@ -29,9 +29,10 @@ def test_slam_config_refuses_out_of_range_values(field, value, expected):
 
 
 def test_slam_config_checks_levels_against_the_pyramid():
-    SlamConfig(pyramid_levels=2, tracking=TrackingConfig(levels=(1, 0)),
+    SlamConfig(pyramid_levels=3, tracking=TrackingConfig(levels=(2, 1, 0)),
                mapping=replace(SlamConfig().mapping,
-                               graph=replace(SlamConfig().mapping.graph, level=1)))
+                               graph=replace(SlamConfig().mapping.graph, level=2)))
+    SlamConfig(keyframe_translation=float("inf"))  # a keyframe rule turned off
     with pytest.raises(ConfigError, match=r"tracking.levels must be pyramid levels in 0..2"):
         SlamConfig(pyramid_levels=3)  # the default tracking starts at level 3
     with pytest.raises(ConfigError, match="tracking.levels"):
@@ -39,7 +40,8 @@ def test_slam_config_checks_levels_against_the_pyramid():
 
 
 @pytest.mark.parametrize("field, value", [
-    ("method", "gauss-newton"), ("max_iterations", 0), ("relative_tolerance", -1.0),
+    ("method", "gauss-newton"), ("max_iterations", 0), ("max_iterations", 2.5),
+    ("relative_tolerance", -1.0),
     ("lambda_initial", float("nan")), ("divergence_factor", 0.0), ("fallback_prior_sigma", -1.0),
 ])
 def test_solver_config_refuses_out_of_range_values(field, value):

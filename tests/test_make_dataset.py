@@ -51,3 +51,6 @@ def test_a_kept_sequence_of_another_length_or_size_is_refused(tmp_path, capsys):
     assert len(FolderDataset(out).sequence("scene_0000000")) == 3
     assert main(args + ["--frames", "3"]) == 0  # the same request again: a resume
     assert "kept 1 sequence(s)" in capsys.readouterr().out
+    # a refusal comes before anything is written: scene 1 is not added
+    assert main(args[:1] + ["2"] + args[2:] + ["--frames", "4"]) == 2
+    assert FolderDataset(out).sequences == ["scene_0000000"]

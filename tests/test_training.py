@@ -137,6 +137,9 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert main(TINY + ["--out", str(tmp_path / "held")]) == 2
     assert "already holds a training run" in capsys.readouterr().err
     assert (tmp_path / "held" / "checkpoint.pt").read_bytes() == b"an earlier run"
+    (tmp_path / "held" / "model.pt").write_bytes(b"the earlier run's model")
+    assert main(TINY + ["--out", str(tmp_path / "held"), "--overwrite", "--epochs", "1"]) == 0
+    assert (tmp_path / "held" / "model.pt").read_bytes() != b"the earlier run's model"
 
 
 def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
