@@ -95,29 +95,33 @@ def open_frames(args, model):
     return source, indices
 
 
+# the files a run writes into --out (clear_previous_run removes exactly these and the PNGs)
+TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", "metrics.json",
+                                             "run.rrd")
+RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING)
+
+
 def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
     """Trajectory, keyframe list and the PNGs of ``keyframes`` (default: all) in ``out``."""
     from .geometry import pose_to_tum
     from .outputs import (atomic_write_text, write_keyframe_pngs, write_metrics_json,
                           write_tum_trajectory)
     traj = [(frames_by_index[i].timestamp, p) for i, _, p in slam.trajectory]
-    write_tum_trajectory(out / "trajectory.txt", [t for t, _ in traj], [p for _, p in traj])
+    write_tum_trajectory(out / TRAJECTORY, [t for t, _ in traj], [p for _, p in traj])
     lines = ["# keyframe frame timestamp tx ty tz qx qy qz qw"]
     for kf in slam.kmap:
         v = pose_to_tum(slam.kmap.pose(kf.index))
         lines.append(f"{kf.index} {slam.keyframe_frames[kf.index]} {kf.frame.timestamp:.6f} "
                      + " ".join(f"{x:.9f}" for x in v))
-    atomic_write_text(out / "keyframes.txt", "\n".join(lines) + "\n")
+    atomic_write_text(out / KEYFRAMES, "\n".join(lines) + "\n")
     for i in (slam.kmap.indices if keyframes is None else keyframes):
         kf = slam.kmap[i]
         write_keyframe_pngs(out / "keyframes", i, depth=slam.kmap.depth(i),
                             labels=slam.kmap.labels(i), entropy=kf.semantic_entropy,
                             depth_std=kf.depth_std)
     if metrics is not None:
-        write_metrics_json(out / "metrics.json", metrics)
+        write_metrics_json(out / METRICS, metrics)
 
-
-RUN_FILES = ("trajectory.txt", "keyframes.txt", "metrics.json", "run.rrd")
 
 
 def clear_previous_run(out: Path) -> int:
@@ -140,7 +144,7 @@ def clear_previous_run(out: Path) -> int:
 def rerun_target(args):
     """The rerun target: by default a recording beside the other outputs; ``off``: none."""
     if args.rerun is None:
-        return f"save:{Path(args.out) / 'run.rrd'}"
+        return f"save:{Path(args.out) / RECORDING}"
     return None if args.rerun == "off" else args.rerun
 
 
