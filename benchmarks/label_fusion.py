@@ -11,7 +11,9 @@ element-wise multiplication and averaging, code fusion, code fusion without the 
 prior, and code fusion with the label-space prior (not in the paper), all evaluated on the
 reference view, over the whole image and split into the pixels that another view sees (the
 overlap) and those it does not; plus the mean entropy before and after fusion and example
-figures like the paper's Figures 6 and 7.
+figures like the paper's Figures 6 and 7. How sure the rankings are: a paired bootstrap over
+sequences (the two references of a room are drawn together) of the mIoU differences that the
+target compares (``paired_bootstrap`` in the JSON).
 """
 from __future__ import annotations
 
@@ -27,7 +29,8 @@ from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
                                          reference_correspondences)
 from scenecode_graph.linear_decoding import softmax
-from scenecode_graph.metrics import SemanticAccumulator, entropy, motion_statistics
+from scenecode_graph.metrics import (SemanticAccumulator, confusion_matrix, entropy,
+                                     motion_statistics, paired_bootstrap_miou)
 
 from .common import save_figure, write_result
 
@@ -36,6 +39,9 @@ SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the fi
 BOUNDS = ("code_fit_truth", "code_fit_multiplication")  # with --bounds, 2 views only
 REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
+# (B, A) pairs whose mIoU difference B - A the paired bootstrap reports
+COMPARED = (("code", "multiplication"), ("code", "average"), ("code", "single"),
+            ("multiplication", "single"))
 
 
 def example_figure(path: Path, frames, fused_by_n, views):
@@ -86,6 +92,8 @@ def main(argv=None):
     regions = {r: {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
                for r in ("overlap", "outside")}
     ent = {n: {m: [] for m in methods_all} for n in range(1, 5)}
+    per_image = {n: {m: [] for m in methods_all} for n in range(1, 5)}  # confusion matrices
+    scene_of_image = []
     poses_all = []
     fig_dir = Path(args.out) / "label_fusion_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -114,10 +122,12 @@ def main(argv=None):
                 seen = overlap_mask(views[:n], config)
                 for m, prob in fused.items():
                     labels = (prob.argmax(-1) + 1).astype(np.uint8)
+                    per_image[n][m].append(confusion_matrix(gt, labels))
                     acc[n][m].update(gt, labels)
                     regions["overlap"][n][m].update(gt, labels, seen)
                     regions["outside"][n][m].update(gt, labels, ~seen)
                     ent[n][m].append(float(entropy(prob).mean()))
+            scene_of_image.append(s)
             if done < args.figures:
                 example_figure(fig_dir / f"example_{done:02d}.png", group, fused_by_n, views)
             done += 1
@@ -137,12 +147,17 @@ def main(argv=None):
                                 **{f"miou_{r}": 100 * regions[r][n][m].scores()["miou"]
                                    for r in regions if n > 1}}
     motion = _motion_statistics(poses_all)
-    result = {**table, "references": done, "resolution": f"{W}x{H}",
+    bootstrap = paired_differences(per_image, scene_of_image)
+    result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "seconds": time.time() - t0,
               "config": {"level": config.level, "prior_sigma": config.prior_sigma,
+                         "semantic_sigma": config.semantic.sigma,
+                         "semantic_huber": config.semantic.huber,
+                         "iterations": config.solver.max_iterations,
                          "label_prior_sigma": config.label_prior_sigma}}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
+    print(bootstrap_table(bootstrap))
     print(f"wrote {path}")
     return result
 
@@ -181,6 +196,32 @@ def _motion_statistics(poses_by_sequence):
         pairs += [(len(poses) + i, len(poses) + i + 1) for i in range(len(seq) - 1)]
         poses += seq
     return motion_statistics(poses, pairs)
+
+
+def paired_differences(per_image, scene_of_image):
+    """{views: {"B - A": paired bootstrap of mIoU B - A in percent}} for COMPARED."""
+    out = {}
+    for n in range(2, 5):
+        rows = {}
+        for b, a in COMPARED:
+            if per_image[n][a] and per_image[n][b]:
+                r = paired_bootstrap_miou(per_image[n][a], per_image[n][b], scene_of_image)
+                rows[f"{b} - {a}"] = {"miou_difference": 100 * r["difference"],
+                                      "ci95": [100 * r["low"], 100 * r["high"]],
+                                      "fraction_positive": r["fraction_positive"]}
+        out[str(n)] = rows
+    return out
+
+
+def bootstrap_table(bootstrap) -> str:
+    lines = ["| views | mIoU difference | points | 95 % interval | resamples where positive |",
+             "|---|---|---|---|---|"]
+    for n, rows in bootstrap.items():
+        for name, r in rows.items():
+            lo, hi = r["ci95"]
+            lines.append(f"| {n} | {name} | {r['miou_difference']:+.2f} | {lo:+.2f} .. {hi:+.2f} "
+                         f"| {100 * r['fraction_positive']:.0f} % |")
+    return "\n".join(lines)
 
 
 def markdown_table(table) -> str:

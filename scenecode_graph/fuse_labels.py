@@ -20,7 +20,7 @@ from typing import List, Sequence
 import numpy as np
 
 from .data.frame import Frame
-from .errors import ConfigError, DataError, run_cli
+from .errors import ConfigError, DataError, FactorError, run_cli
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
 
@@ -58,15 +58,20 @@ def _main(argv=None) -> int:
     p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma)
     p.add_argument("--label-prior-sigma", type=float, default=FusionConfig.label_prior_sigma,
                    help="sigma of the label-space prior of the code_label_prior method")
+    p.add_argument("--semantic-huber", type=float,
+                   default=FusionConfig().semantic.huber,
+                   help="Huber threshold of the semantic factors, in sigmas (sigma 0.2 of "
+                        "softmax difference); 0 for none (quadratic)")
     p.add_argument("--out", default="outputs/fuse_labels")
     args = p.parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
-    try:  # before any work: a bad sigma is refused with the option's name
+    try:  # before any work: a bad value is refused with the option's name
         config = FusionConfig(prior_sigma=args.prior_sigma,
                               label_prior_sigma=args.label_prior_sigma)
-    except ConfigError as exc:
-        p.error(f"{exc} (--prior-sigma / --label-prior-sigma)")
+        config.semantic = config.semantic.with_(huber=args.semantic_huber or None)
+    except (ConfigError, FactorError) as exc:
+        p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
     model = load_model(args.model)
     options = {}
     if args.dataset == "synthetic":  # a held-out room, as run_sequence's default

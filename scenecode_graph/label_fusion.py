@@ -48,6 +48,10 @@ class FusionConfig:
     # mean mIoU gains +0.40 / +0.67 / +0.65 / +0.59 / +0.20 / -0.74 (0.5 had been tuned
     # for an earlier model in session 2)
     prior_sigma: float = 0.1
+    # the semantic factors' weights: the shared defaults (Huber at 2 sigma). Huber 1 looked
+    # better on the tuning sets (500400+ / 500030+, mean gain over 2-4 views +0.805 against
+    # +0.687) but not on fresh training-range sets (500600+ / 500700+: -0.05 / -0.10 / -0.20 at
+    # 2 / 3 / 4 views; session 7), so the default stayed
     semantic: ResidualConfig = field(default_factory=lambda: ResidualConfig.default("semantic"))
     occlusion_tolerance: float = 0.05
     # sigma of the label-space prior of ``code_label_prior`` (probability units, with the

@@ -86,20 +86,61 @@ def class_accuracy(cm: np.ndarray) -> float:
     return float(np.nanmean(acc)) if np.isfinite(acc).any() else float("nan")
 
 
-def iou_per_class(cm: np.ndarray) -> np.ndarray:
-    """IoU for ids 1..13 (NaN for a class neither in ground truth nor predicted)."""
-    cm = _check_cm(cm)
-    tp = np.diag(cm)[1:]
-    gt = cm[1:].sum(1)           # includes predictions of 0 (misses)
-    pr = cm[:, 1:].sum(0)        # row 0 is empty: unknown gt never counted
+def _iou(cm: np.ndarray) -> np.ndarray:
+    """IoU of ids 1..13 for one (14, 14) matrix or a stack (..., 14, 14), NaN where a class is
+    neither in ground truth nor predicted."""
+    tp = np.diagonal(cm, axis1=-2, axis2=-1)[..., 1:]
+    gt = cm[..., 1:, :].sum(-1)  # includes predictions of 0 (misses)
+    pr = cm[..., :, 1:].sum(-2)  # row 0 is empty: unknown gt never counted
     union = gt + pr - tp
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(union > 0, tp / union, np.nan)
 
 
+def iou_per_class(cm: np.ndarray) -> np.ndarray:
+    """IoU for ids 1..13 (NaN for a class neither in ground truth nor predicted)."""
+    return _iou(_check_cm(cm))
+
+
 def mean_iou(cm: np.ndarray) -> float:
     iou = iou_per_class(cm)
     return float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
+
+
+def paired_bootstrap_miou(cms_a, cms_b, groups=None, resamples: int = 2000,
+                          seed: int = 0) -> Dict[str, float]:
+    """How sure is a difference of dataset mIoU between two methods on the same images?
+
+    ``cms_a`` and ``cms_b`` (n x 14 x 14) are the per-image confusion matrices of methods A
+    and B; ``groups`` (n ids, default: each image its own) are resampled whole, so images of
+    one scene, whose errors are correlated, count as one draw. Each resample sums the drawn
+    matrices and takes mIoU as ``mean_iou`` does. Returns (fractions): ``difference`` (B - A
+    on all images), ``low`` / ``high`` (2.5 / 97.5 % of the resampled differences) and
+    ``fraction_positive`` (share of resamples where B is ahead).
+    """
+    a = np.asarray(cms_a, np.float64)
+    b = np.asarray(cms_b, np.float64)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (N_IDS, N_IDS) or len(a) == 0:
+        raise DataError(f"paired_bootstrap_miou needs two equal stacks of {N_IDS}x{N_IDS} "
+                        f"confusion matrices, got {a.shape} and {b.shape}")
+    groups = np.arange(len(a)) if groups is None else np.asarray(groups)
+    if groups.shape != (len(a),):
+        raise DataError(f"groups must hold one id per image ({len(a)}), got {groups.shape}")
+    ids, inverse = np.unique(groups, return_inverse=True)
+    per_group = [np.zeros((len(ids), N_IDS * N_IDS)) for _ in range(2)]
+    for acc, cms in zip(per_group, (a, b)):
+        np.add.at(acc, inverse, cms.reshape(len(cms), -1))
+    draws = np.random.default_rng(seed).integers(0, len(ids), (resamples, len(ids)))
+    counts = np.zeros((resamples, len(ids)))
+    np.add.at(counts, (np.arange(resamples)[:, None], draws), 1.0)
+
+    def miou(stack):  # mean over the classes present, as mean_iou
+        return np.nanmean(_iou(stack.reshape(-1, N_IDS, N_IDS)), axis=-1)
+
+    diff = miou(counts @ per_group[1]) - miou(counts @ per_group[0])
+    return {"difference": mean_iou(b.sum(0)) - mean_iou(a.sum(0)),
+            "low": float(np.percentile(diff, 2.5)), "high": float(np.percentile(diff, 97.5)),
+            "fraction_positive": float(np.mean(diff > 0))}
 
 
 def semantic_scores(cm: np.ndarray) -> Dict[str, object]:

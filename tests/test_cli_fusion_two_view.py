@@ -45,6 +45,16 @@ def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path
     assert not (tmp_path / "o").exists()
 
 
+def test_fuse_labels_refuses_a_negative_huber_threshold(tmp_path, untrained_model_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        fuse_labels.main(["--frames", "0", "1", "--semantic-huber", "-1", "--model",
+                          str(untrained_model_path), "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "huber must be positive" in err and "--semantic-huber" in err
+    assert not (tmp_path / "o").exists()
+
+
 def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
     paths = []

@@ -49,6 +49,52 @@ def test_confusion_rejects_bad_ids():
         M.confusion_matrix(np.zeros(3, int), np.zeros(4, int))
 
 
+def _noisy_matrices(rng, n, error_rate):
+    """Per-image confusion matrices of predictions that are wrong at ``error_rate``."""
+    out = []
+    for _ in range(n):
+        gt = rng.integers(1, M.NUM_CLASSES + 1, (12, 16))
+        pred = np.where(rng.random(gt.shape) < error_rate,
+                        rng.integers(1, M.NUM_CLASSES + 1, gt.shape), gt)
+        out.append(M.confusion_matrix(gt, pred))
+    return np.array(out)
+
+
+def test_paired_bootstrap_finds_a_real_difference_and_none_where_there_is_none():
+    rng = np.random.default_rng(3)
+    worse, better = _noisy_matrices(rng, 40, 0.4), _noisy_matrices(rng, 40, 0.1)
+    r = M.paired_bootstrap_miou(worse, better)
+    assert r["difference"] == pytest.approx(M.mean_iou(better.sum(0)) - M.mean_iou(worse.sum(0)))
+    assert 0 < r["low"] < r["difference"] < r["high"]
+    assert r["fraction_positive"] == 1.0
+    back = M.paired_bootstrap_miou(better, worse)
+    assert back["high"] < 0 and back["fraction_positive"] == 0.0
+    same = M.paired_bootstrap_miou(worse, worse)
+    assert same["difference"] == same["low"] == same["high"] == 0.0
+    # two methods of equal quality: the interval holds zero
+    twin = _noisy_matrices(rng, 40, 0.4)
+    tie = M.paired_bootstrap_miou(worse, twin)
+    assert tie["low"] < 0 < tie["high"]
+
+
+def test_paired_bootstrap_draws_groups_whole():
+    rng = np.random.default_rng(4)
+    a, b = _noisy_matrices(rng, 10, 0.3), _noisy_matrices(rng, 10, 0.2)
+    one_group = M.paired_bootstrap_miou(a, b, groups=np.zeros(10))
+    # every resample draws the single group, i.e. all images: no spread at all
+    assert one_group["low"] == pytest.approx(one_group["difference"])
+    assert one_group["high"] == pytest.approx(one_group["difference"])
+    assert M.paired_bootstrap_miou(a, b, seed=1) == M.paired_bootstrap_miou(a, b, seed=1)
+
+
+def test_paired_bootstrap_bad_input():
+    a = np.zeros((3, M.N_IDS, M.N_IDS))
+    with pytest.raises(DataError, match="two equal stacks"):
+        M.paired_bootstrap_miou(a, a[:2])
+    with pytest.raises(DataError, match="one id per image"):
+        M.paired_bootstrap_miou(a, a, groups=[0, 1])
+
+
 def test_depth_metrics_known_values():
     gt = np.array([[1.0, 2.0], [4.0, 0.0]])       # last pixel invalid
     pred = np.array([[1.1, 1.8], [4.0, 9.0]])
