@@ -214,8 +214,8 @@ def paired_differences(per_image, scene_of_image):
 
 
 def bootstrap_table(bootstrap) -> str:
-    lines = ["| views | mIoU difference | points | 95 % interval | resamples where positive |",
-             "|---|---|---|---|---|"]
+    lines = ["| views | B - A | mIoU difference (points) | 95 % interval "
+             "| resamples with B ahead |", "|---|---|---|---|---|"]
     for n, rows in bootstrap.items():
         for name, r in rows.items():
             lo, hi = r["ci95"]
