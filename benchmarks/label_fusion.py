@@ -81,7 +81,12 @@ def main(argv=None):
     p.add_argument("--bounds", action="store_true",
                    help="also, at 2 views: the reference code fitted to the ground truth and to "
                         "the multiplication result (what a code could reach; fit_code)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes, one scene at a time each (results do not depend on "
+                        "it; each worker uses one thread)")
     args = p.parse_args(argv)
+    if args.jobs < 1 or args.references < 1:
+        p.error("--jobs and --references must be at least 1")
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
@@ -98,41 +103,37 @@ def main(argv=None):
     fig_dir = Path(args.out) / "label_fusion_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
+    tasks = [(s, args.first_seed + s,
+              min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
+              REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds)
+             for s in range(n_seq)]
     done, t0 = 0, time.time()
-    for s in range(n_seq):
-        seq = SyntheticSequence(seed=args.first_seed + s,
-                                num_frames=FRAMES_PER_SEQUENCE, width=W, height=H,
-                                baseline=BASELINES[s % len(BASELINES)])
-        frames = list(seq)
-        poses_all.append([f.pose for f in frames])
-        for r in range(REFS_PER_SEQUENCE):
-            if done >= args.references:
-                break
-            group = frames[5 * r: 5 * r + 4]
-            views = views_from_frames(model, group)
-            gt = group[0].labels
-            fused_by_n = {}
-            for n in range(1, 5):
-                # as the paper's Table 2: without the prior only at 2 views
-                methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
-                fused = fuse_all(views[:n], config, methods)
-                if n == 2 and args.bounds:
-                    fused.update(code_bounds(views, fused["multiplication"], gt, config))
-                fused_by_n[n] = fused
-                seen = overlap_mask(views[:n], config)
-                for m, prob in fused.items():
-                    labels = (prob.argmax(-1) + 1).astype(np.uint8)
-                    per_image[n][m].append(confusion_matrix(gt, labels))
-                    acc[n][m].update(gt, labels)
-                    regions["overlap"][n][m].update(gt, labels, seen)
-                    regions["outside"][n][m].update(gt, labels, ~seen)
-                    ent[n][m].append(float(entropy(prob).mean()))
-            scene_of_image.append(s)
-            if done < args.figures:
-                example_figure(fig_dir / f"example_{done:02d}.png", group, fused_by_n, views)
-            done += 1
-        print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="",
-              flush=True)
+    if args.jobs == 1:
+        _WORKER["model"] = model
+        results = map(score_scene, tasks)
+        pool = None
+    else:
+        import multiprocessing
+        pool = multiprocessing.get_context("spawn").Pool(
+            args.jobs, initializer=_init_worker, initargs=(args.model,))
+        results = pool.imap(score_scene, tasks)  # in scene order: the same sums as one job
+    try:
+        for s, poses, records in results:
+            poses_all.append(poses)
+            for record in records:
+                for (n, m), (cm, cm_overlap, cm_outside, mean_entropy) in record.items():
+                    per_image[n][m].append(cm)
+                    acc[n][m].matrix += cm
+                    regions["overlap"][n][m].matrix += cm_overlap
+                    regions["outside"][n][m].matrix += cm_outside
+                    ent[n][m].append(mean_entropy)
+                scene_of_image.append(s)
+                done += 1
+            print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="",
+                  flush=True)
+    finally:
+        if pool is not None:
+            pool.terminate()
     print()
     table = {}
     for n in range(1, 5):
@@ -160,6 +161,52 @@ def main(argv=None):
     print(bootstrap_table(bootstrap))
     print(f"wrote {path}")
     return result
+
+
+_WORKER = {}  # the model of this process (set by main, or by _init_worker in a worker)
+
+
+def _init_worker(model_path):
+    import torch
+    from networks import load_model
+    torch.set_num_threads(1)
+    _WORKER["model"] = load_model(model_path)
+
+
+def score_scene(task):
+    """One held-out scene: (scene index, its poses, one record per reference), a record being
+    {(views, method): (confusion matrix, same in the overlap, same outside, mean entropy)}.
+    Saves the example figures of the references numbered below ``figures``."""
+    s, seed, refs, first_ref, figures, fig_dir, bounds = task
+    model = _WORKER["model"]
+    config = FusionConfig()
+    frames = list(SyntheticSequence(seed=seed, num_frames=FRAMES_PER_SEQUENCE,
+                                    width=model.config.width, height=model.config.height,
+                                    baseline=BASELINES[s % len(BASELINES)]))
+    records = []
+    for r in range(refs):
+        group = frames[5 * r: 5 * r + 4]
+        views = views_from_frames(model, group)
+        gt = group[0].labels
+        fused_by_n, record = {}, {}
+        for n in range(1, 5):
+            # as the paper's Table 2: without the prior only at 2 views
+            methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
+            fused = fuse_all(views[:n], config, methods)
+            if n == 2 and bounds:
+                fused.update(code_bounds(views, fused["multiplication"], gt, config))
+            fused_by_n[n] = fused
+            seen = overlap_mask(views[:n], config)
+            for m, prob in fused.items():
+                labels = (prob.argmax(-1) + 1).astype(np.uint8)
+                record[n, m] = (confusion_matrix(gt, labels), confusion_matrix(gt, labels, seen),
+                                confusion_matrix(gt, labels, ~seen),
+                                float(entropy(prob).mean()))
+        records.append(record)
+        if first_ref + r < figures:
+            example_figure(Path(fig_dir) / f"example_{first_ref + r:02d}.png", group, fused_by_n,
+                           views)
+    return s, [f.pose for f in frames], records
 
 
 def overlap_mask(views, config) -> np.ndarray:

@@ -1,0 +1,34 @@
+"""benchmarks.label_fusion: worker processes change the speed, never the table."""
+import json
+
+import pytest
+
+import benchmarks.common
+from benchmarks import label_fusion
+
+
+def _run(tmp_path, name, *extra, model):
+    label_fusion.main(["--references", "3", "--figures", "1", "--first-seed", "500000",
+                       "--model", str(model), "--result-name", name,
+                       "--out", str(tmp_path / name), *extra])
+    data = json.loads((tmp_path / f"{name}.json").read_text())
+    data.pop("seconds"), data.pop("command")
+    return data
+
+
+def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    one = _run(tmp_path, "one", model=untrained_model_path)
+    two = _run(tmp_path, "two", "--jobs", "2", model=untrained_model_path)
+    assert one == two
+    assert one["references"] == 3  # the second scene gives one reference, not two
+    assert set(one["paired_bootstrap"]["2"]) == {"code - multiplication", "code - average",
+                                                 "code - single", "multiplication - single"}
+    for name in ("one", "two"):  # the example figure, written by whichever process scored it
+        assert (tmp_path / name / "label_fusion_figures" / "example_00.png").is_file()
+
+
+def test_bad_jobs_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        label_fusion.main(["--jobs", "0"])
+    assert "--jobs" in capsys.readouterr().err
