@@ -1,6 +1,6 @@
 """Paper Table 2: multi-view semantic label fusion on held-out synthetic sequences.
 
-    python -m benchmarks.label_fusion [--references 500] [--model PATH]
+    python -m benchmarks.label_fusion [--references 500] [--model PATH] [--jobs N]
 
 Each held-out sequence gives reference frames, each extended with the next 1-3 frames (2-4
 views), with perfect depth and poses for data association (occluded pixels masked). Baselines
@@ -18,8 +18,13 @@ target compares (``paired_bootstrap`` in the JSON).
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import os
 import time
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -81,9 +86,12 @@ def main(argv=None):
     p.add_argument("--bounds", action="store_true",
                    help="also, at 2 views: the reference code fitted to the ground truth and to "
                         "the multiplication result (what a code could reach; fit_code)")
+    p.add_argument("--semantic-huber", type=float, default=FusionConfig().semantic.huber,
+                   help="Huber threshold of the semantic factors, in sigmas (0: none); the "
+                        "default is FusionConfig's")
     p.add_argument("--jobs", type=int, default=1,
-                   help="worker processes, one scene at a time each (results do not depend on "
-                        "it; each worker uses one thread)")
+                   help="worker processes, one scene at a time each, with one thread each "
+                        "(the same table as one job with one thread)")
     args = p.parse_args(argv)
     if args.jobs < 1 or args.references < 1:
         p.error("--jobs and --references must be at least 1")
@@ -91,6 +99,7 @@ def main(argv=None):
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
     config = FusionConfig()
+    config = replace(config, semantic=config.semantic.with_(huber=args.semantic_huber or None))
     methods_all = METHODS + (BOUNDS if args.bounds else ())
     acc = {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
     # the same split by region: pixels some other view sees, and those none does
@@ -103,21 +112,12 @@ def main(argv=None):
     fig_dir = Path(args.out) / "label_fusion_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
-    tasks = [(s, args.first_seed + s,
-              min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
-              REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds)
+    tasks = [SceneTask(s, args.first_seed + s,
+                       min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
+                       REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config)
              for s in range(n_seq)]
     done, t0 = 0, time.time()
-    if args.jobs == 1:
-        _WORKER["model"] = model
-        results = map(score_scene, tasks)
-        pool = None
-    else:
-        import multiprocessing
-        pool = multiprocessing.get_context("spawn").Pool(
-            args.jobs, initializer=_init_worker, initargs=(args.model,))
-        results = pool.imap(score_scene, tasks)  # in scene order: the same sums as one job
-    try:
+    with scene_results(tasks, model, args.model, args.jobs) as results:
         for s, poses, records in results:
             poses_all.append(poses)
             for record in records:
@@ -131,9 +131,6 @@ def main(argv=None):
                 done += 1
             print(f"\r{done}/{args.references} references, {time.time() - t0:.0f} s", end="",
                   flush=True)
-    finally:
-        if pool is not None:
-            pool.terminate()
     print()
     table = {}
     for n in range(1, 5):
@@ -163,23 +160,54 @@ def main(argv=None):
     return result
 
 
-_WORKER = {}  # the model of this process (set by main, or by _init_worker in a worker)
+class SceneTask(NamedTuple):
+    scene: int  # index in the benchmark (picks the baseline)
+    seed: int
+    references: int  # 1 or REFS_PER_SEQUENCE
+    first_reference: int  # number of its first reference in the benchmark
+    figures: int  # example figures are saved for references numbered below this
+    figure_dir: str
+    bounds: bool
+    config: FusionConfig
+
+
+_MODEL = {}  # the network of a worker process, loaded once by _init_worker
 
 
 def _init_worker(model_path):
     import torch
     from networks import load_model
     torch.set_num_threads(1)
-    _WORKER["model"] = load_model(model_path)
+    _MODEL["model"] = load_model(model_path)
 
 
-def score_scene(task):
-    """One held-out scene: (scene index, its poses, one record per reference), a record being
+def _score_in_worker(task: "SceneTask"):
+    return score_scene(task, _MODEL["model"])
+
+
+@contextmanager
+def scene_results(tasks, model, model_path, jobs: int):
+    """score_scene's results in scene order: here, or in ``jobs`` spawned processes (each with
+    one thread; a worker that dies raises BrokenProcessPool instead of hanging)."""
+    if jobs == 1:
+        yield (score_scene(t, model) for t in tasks)
+        return
+    from concurrent.futures import ProcessPoolExecutor
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = "1"  # read by the workers' BLAS at import; jobs x 1 thread
+    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker, initargs=(model_path,))
+    try:
+        yield pool.map(_score_in_worker, tasks)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def score_scene(task: SceneTask, model):
+    """One scene: (scene index, its poses, one record per reference), a record being
     {(views, method): (confusion matrix, same in the overlap, same outside, mean entropy)}.
-    Saves the example figures of the references numbered below ``figures``."""
-    s, seed, refs, first_ref, figures, fig_dir, bounds = task
-    model = _WORKER["model"]
-    config = FusionConfig()
+    Saves the example figures of the references numbered below ``task.figures``."""
+    s, seed, refs, first_ref, figures, fig_dir, bounds, config = task
     frames = list(SyntheticSequence(seed=seed, num_frames=FRAMES_PER_SEQUENCE,
                                     width=model.config.width, height=model.config.height,
                                     baseline=BASELINES[s % len(BASELINES)]))
@@ -267,7 +295,7 @@ def bootstrap_table(bootstrap) -> str:
         for name, r in rows.items():
             lo, hi = r["ci95"]
             lines.append(f"| {n} | {name} | {r['miou_difference']:+.2f} | {lo:+.2f} .. {hi:+.2f} "
-                         f"| {100 * r['fraction_positive']:.0f} % |")
+                         f"| {100 * r['fraction_positive']:.1f} % |")
     return "\n".join(lines)
 
 

@@ -60,16 +60,17 @@ def _main(argv=None) -> int:
                    help="sigma of the label-space prior of the code_label_prior method")
     p.add_argument("--semantic-huber", type=float,
                    default=FusionConfig().semantic.huber,
-                   help="Huber threshold of the semantic factors, in sigmas (sigma 0.2 of "
-                        "softmax difference); 0 for none (quadratic)")
+                   help="Huber threshold of the semantic factors (and of the label-space "
+                        "prior), in sigmas (sigma 0.2 of softmax difference); 0 for none")
     p.add_argument("--out", default="outputs/fuse_labels")
     args = p.parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
     try:  # before any work: a bad value is refused with the option's name
         config = FusionConfig(prior_sigma=args.prior_sigma,
-                              label_prior_sigma=args.label_prior_sigma)
-        config.semantic = config.semantic.with_(huber=args.semantic_huber or None)
+                              label_prior_sigma=args.label_prior_sigma,
+                              semantic=FusionConfig().semantic.with_(
+                                  huber=args.semantic_huber or None))
     except (ConfigError, FactorError) as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
     model = load_model(args.model)
@@ -87,7 +88,11 @@ def _main(argv=None) -> int:
     fused = fuse_all(views, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"frames": args.frames, "methods": {}}
+    summary = {"frames": args.frames,
+               "config": {"prior_sigma": config.prior_sigma,
+                          "semantic_huber": config.semantic.huber,
+                          "label_prior_sigma": config.label_prior_sigma},
+               "methods": {}}
     gt = frames[0].labels
     for method, prob in fused.items():
         labels = (prob.argmax(-1) + 1).astype(np.uint8)

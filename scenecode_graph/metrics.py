@@ -116,7 +116,8 @@ def paired_bootstrap_miou(cms_a, cms_b, groups=None, resamples: int = 2000,
     one scene, whose errors are correlated, count as one draw. Each resample sums the drawn
     matrices and takes mIoU as ``mean_iou`` does. Returns (fractions): ``difference`` (B - A
     on all images), ``low`` / ``high`` (2.5 / 97.5 % of the resampled differences) and
-    ``fraction_positive`` (share of resamples where B is ahead).
+    ``fraction_positive`` (share of resamples where B is ahead; ties are not). Groups without a
+    labelled pixel are refused: a resample of only those would have no mIoU.
     """
     a = np.asarray(cms_a, np.float64)
     b = np.asarray(cms_b, np.float64)
@@ -126,10 +127,17 @@ def paired_bootstrap_miou(cms_a, cms_b, groups=None, resamples: int = 2000,
     groups = np.arange(len(a)) if groups is None else np.asarray(groups)
     if groups.shape != (len(a),):
         raise DataError(f"groups must hold one id per image ({len(a)}), got {groups.shape}")
+    if int(resamples) != resamples or resamples < 1:
+        raise DataError(f"resamples must be an integer >= 1, got {resamples}")
     ids, inverse = np.unique(groups, return_inverse=True)
     per_group = [np.zeros((len(ids), N_IDS * N_IDS)) for _ in range(2)]
     for acc, cms in zip(per_group, (a, b)):
         np.add.at(acc, inverse, cms.reshape(len(cms), -1))
+    empty = ids[per_group[0].sum(1) == 0]
+    if len(empty):
+        raise DataError(f"paired_bootstrap_miou: group(s) {empty[:3].tolist()} have no labelled "
+                        f"pixel; leave them out")
+    resamples = int(resamples)
     draws = np.random.default_rng(seed).integers(0, len(ids), (resamples, len(ids)))
     counts = np.zeros((resamples, len(ids)))
     np.add.at(counts, (np.arange(resamples)[:, None], draws), 1.0)

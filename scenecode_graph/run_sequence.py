@@ -95,10 +95,12 @@ def open_frames(args, model):
     return source, indices
 
 
-# the files a run writes into --out (clear_previous_run removes exactly these and the PNGs)
+# what a run writes into --out: clear_previous_run removes these, the keyframe PNGs in
+# KEYFRAME_DIR and the temp files of both, nothing else
 TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", "metrics.json",
                                              "run.rrd")
 RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING)
+KEYFRAME_DIR = "keyframes"
 
 
 def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
@@ -116,12 +118,11 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
     atomic_write_text(out / KEYFRAMES, "\n".join(lines) + "\n")
     for i in (slam.kmap.indices if keyframes is None else keyframes):
         kf = slam.kmap[i]
-        write_keyframe_pngs(out / "keyframes", i, depth=slam.kmap.depth(i),
+        write_keyframe_pngs(out / KEYFRAME_DIR, i, depth=slam.kmap.depth(i),
                             labels=slam.kmap.labels(i), entropy=kf.semantic_entropy,
                             depth_std=kf.depth_std)
     if metrics is not None:
         write_metrics_json(out / METRICS, metrics)
-
 
 
 def clear_previous_run(out: Path) -> int:
@@ -131,8 +132,8 @@ def clear_previous_run(out: Path) -> int:
     old = [out / name for name in RUN_FILES]
     for name in RUN_FILES:
         old += out.glob(f".{name}.*.tmp")
-    old += (out / "keyframes").glob("kf_[0-9]*_*.png")
-    old += (out / "keyframes").glob(".kf_[0-9]*_*.png.*.tmp")
+    old += (out / KEYFRAME_DIR).glob("kf_[0-9]*_*.png")
+    old += (out / KEYFRAME_DIR).glob(".kf_[0-9]*_*.png.*.tmp")
     removed = 0
     for path in old:
         if path.is_file():

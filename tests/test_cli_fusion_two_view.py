@@ -20,6 +20,8 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     assert rc == 0
     summary = json.loads((out / "fusion.json").read_text())
     assert set(summary["methods"]) == set(METHODS)
+    assert summary["config"] == {"prior_sigma": 0.1, "semantic_huber": 2.0,
+                                 "label_prior_sigma": 0.2}
     for m in METHODS:
         assert (out / f"labels_{m}.png").is_file() and (out / f"entropy_{m}.png").is_file()
         assert 0 <= summary["methods"][m]["miou"] <= 1
@@ -43,6 +45,13 @@ def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path
     assert exc.value.code == 2
     assert "label_prior_sigma must be positive" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_fuse_labels_semantic_huber_zero_means_quadratic(tmp_path, untrained_model_path):
+    out = tmp_path / "fusion"
+    assert fuse_labels.main(["--frames", "0", "1", "--semantic-huber", "0", "--model",
+                             str(untrained_model_path), "--out", str(out)]) == 0
+    assert json.loads((out / "fusion.json").read_text())["config"]["semantic_huber"] is None
 
 
 def test_fuse_labels_refuses_a_negative_huber_threshold(tmp_path, untrained_model_path, capsys):

@@ -93,6 +93,14 @@ def test_paired_bootstrap_bad_input():
         M.paired_bootstrap_miou(a, a[:2])
     with pytest.raises(DataError, match="one id per image"):
         M.paired_bootstrap_miou(a, a, groups=[0, 1])
+    labelled = _noisy_matrices(np.random.default_rng(5), 3, 0.2)
+    labelled[1] = 0  # an image with no labelled pixel, alone in its group
+    with pytest.raises(DataError, match=r"group\(s\) \[1\] have no labelled pixel"):
+        M.paired_bootstrap_miou(labelled, labelled)
+    # the same image inside a labelled group is fine
+    assert M.paired_bootstrap_miou(labelled, labelled, groups=[0, 0, 2])["difference"] == 0.0
+    with pytest.raises(DataError, match="resamples"):
+        M.paired_bootstrap_miou(labelled, labelled, groups=[0, 0, 2], resamples=0)
 
 
 def test_depth_metrics_known_values():
