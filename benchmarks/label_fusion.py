@@ -41,7 +41,8 @@ from .common import save_figure, write_result
 
 BASELINES = ("small", "default", "large")
 SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the first held-out ones)
-BOUNDS = ("code_fit_truth", "code_fit_multiplication")  # with --bounds, 2 views only
+# with --bounds: the fit to the truth at 2 views, the fit to multiplication at 2-4 views
+BOUNDS = ("code_fit_truth", "code_fit_multiplication")
 REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
 # (B, A) pairs whose mIoU difference B - A the paired bootstrap reports
@@ -84,8 +85,9 @@ def main(argv=None):
                         "1000000 are the training range, e.g. 500000 for tuning)")
     p.add_argument("--result-name", default="label_fusion", help="results/<name>.json")
     p.add_argument("--bounds", action="store_true",
-                   help="also, at 2 views: the reference code fitted to the ground truth and to "
-                        "the multiplication result (what a code could reach; fit_code)")
+                   help="also the reference code fitted to the multiplication result (2-4 "
+                        "views) and to the ground truth (2 views): what a code could reach "
+                        "(fit_code)")
     p.add_argument("--semantic-huber", type=float, default=FusionConfig().semantic.huber,
                    help="Huber threshold of the semantic factors, in sigmas (0: none); the "
                         "default is FusionConfig's")
@@ -221,8 +223,9 @@ def score_scene(task: SceneTask, model):
             # as the paper's Table 2: without the prior only at 2 views
             methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
             fused = fuse_all(views[:n], config, methods)
-            if n == 2 and bounds:
-                fused.update(code_bounds(views, fused["multiplication"], gt, config))
+            if n >= 2 and bounds:  # the truth does not depend on n: fitted once
+                fused.update(code_bounds(views, fused["multiplication"], gt, config,
+                                         truth=n == 2))
             fused_by_n[n] = fused
             seen = overlap_mask(views[:n], config)
             for m, prob in fused.items():
@@ -245,17 +248,19 @@ def overlap_mask(views, config) -> np.ndarray:
     return seen
 
 
-def code_bounds(views, multiplication, gt, config):
+def code_bounds(views, multiplication, gt, config, truth: bool = True):
     """Reference-view probabilities of its code fitted (at the fusion level, with the fusion
-    prior) to the one-hot ground truth (labelled pixels) and to the multiplication result."""
+    prior) to the multiplication result and, with ``truth``, to the one-hot ground truth
+    (labelled pixels)."""
     L = config.level
-    c = views[0].levels[0].num_classes
-    valid = gt > 0
-    onehot = np.zeros(gt.shape + (c,))
-    onehot[valid, gt[valid] - 1] = 1.0
-    labelled = image_pyramid(valid.astype(float), L + 1)[L] > 0.999
-    targets = {"code_fit_truth": (image_pyramid(onehot, L + 1)[L], labelled),
-               "code_fit_multiplication": (image_pyramid(multiplication, L + 1)[L], None)}
+    targets = {"code_fit_multiplication": (image_pyramid(multiplication, L + 1)[L], None)}
+    if truth:
+        c = views[0].levels[0].num_classes
+        valid = gt > 0
+        onehot = np.zeros(gt.shape + (c,))
+        onehot[valid, gt[valid] - 1] = 1.0
+        labelled = image_pyramid(valid.astype(float), L + 1)[L] > 0.999
+        targets["code_fit_truth"] = (image_pyramid(onehot, L + 1)[L], labelled)
     out = {}
     for name, (target, mask) in targets.items():
         code = fit_code(views[0].levels[L], target, mask, config.prior_sigma,
