@@ -32,3 +32,16 @@ def test_bad_jobs_is_refused(capsys):
     with pytest.raises(SystemExit):
         label_fusion.main(["--jobs", "0"])
     assert "--jobs" in capsys.readouterr().err
+
+
+def test_bounds_fit_multiplication_at_every_number_of_views(tmp_path, monkeypatch,
+                                                            untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
+                       "--bounds", "--model", str(untrained_model_path), "--result-name", "b",
+                       "--out", str(tmp_path / "b")])
+    data = json.loads((tmp_path / "b.json").read_text())
+    for n in ("2", "3", "4"):
+        assert 0 <= data[n]["code_fit_multiplication"]["miou"] <= 100
+    assert "code_fit_truth" in data["2"]
+    assert "code_fit_truth" not in data["3"] and "code_fit_truth" not in data["4"]
