@@ -22,13 +22,13 @@ import multiprocessing
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.errors import FactorError
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
@@ -97,11 +97,13 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.jobs < 1 or args.references < 1:
         p.error("--jobs and --references must be at least 1")
+    try:
+        config = FusionConfig().with_semantic_huber(args.semantic_huber)
+    except FactorError as exc:
+        p.error(f"{exc} (--semantic-huber)")
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
-    config = FusionConfig()
-    config = replace(config, semantic=config.semantic.with_(huber=args.semantic_huber or None))
     methods_all = METHODS + (BOUNDS if args.bounds else ())
     acc = {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
     # the same split by region: pixels some other view sees, and those none does

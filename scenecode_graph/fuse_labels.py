@@ -68,9 +68,8 @@ def _main(argv=None) -> int:
         p.error("--frames needs at least two indices (reference and one more view)")
     try:  # before any work: a bad value is refused with the option's name
         config = FusionConfig(prior_sigma=args.prior_sigma,
-                              label_prior_sigma=args.label_prior_sigma,
-                              semantic=FusionConfig().semantic.with_(
-                                  huber=args.semantic_huber or None))
+                              label_prior_sigma=args.label_prior_sigma
+                              ).with_semantic_huber(args.semantic_huber)
     except (ConfigError, FactorError) as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
     model = load_model(args.model)

@@ -20,7 +20,7 @@ All methods start from the zero-code (monocular) predictions.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence
 
 import gtsam
@@ -59,6 +59,11 @@ class FusionConfig:
     # zero-code prior at 0.5: among 0.1 / 0.2 / 0.4 on seeds 500400+, 0.1 / 0.2 on 500030+
     label_prior_sigma: float = 0.2
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
+
+    def with_semantic_huber(self, huber: Optional[float]) -> "FusionConfig":
+        """This config with the semantic factors' Huber threshold (sigmas; 0 or None:
+        quadratic), which the label-space prior shares. A bad value raises FactorError."""
+        return replace(self, semantic=self.semantic.with_(huber=huber or None))
 
     def __post_init__(self):
         for name in ("prior_sigma", "label_prior_sigma"):

@@ -28,10 +28,13 @@ def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
         assert (tmp_path / name / "label_fusion_figures" / "example_00.png").is_file()
 
 
-def test_bad_jobs_is_refused(capsys):
+def test_bad_jobs_or_huber_is_refused(capsys):
     with pytest.raises(SystemExit):
         label_fusion.main(["--jobs", "0"])
     assert "--jobs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        label_fusion.main(["--semantic-huber", "-1"])
+    assert "--semantic-huber" in capsys.readouterr().err
 
 
 def test_bounds_fit_multiplication_at_every_number_of_views(tmp_path, monkeypatch,
