@@ -8,7 +8,8 @@ shift from small to large across sequences so that the set covers a wide spread 
 their consecutive-frame motion statistics are reported as Table 1 does. For every number of
 views: pixel accuracy, class accuracy and mIoU (percent) of the single view (zero code),
 element-wise multiplication and averaging, code fusion, code fusion without the zero-code
-prior, and code fusion with the label-space prior (not in the paper), all evaluated on the
+prior, code fusion with the label-space prior and code fusion linking every pair of views (both
+not in the paper; the latter at 3-4 views, where it differs), all evaluated on the
 reference view, over the whole image and split into the pixels that another view sees (the
 overlap) and those it does not; plus the mean entropy before and after fusion and example
 figures like the paper's Figures 6 and 7. How sure the rankings are: a paired bootstrap over
@@ -47,7 +48,8 @@ REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
 # (B, A) pairs whose mIoU difference B - A the paired bootstrap reports
 COMPARED = (("code", "multiplication"), ("code", "average"), ("code", "single"),
-            ("multiplication", "single"))
+            ("multiplication", "single"), ("code_all_pairs", "code"),
+            ("code_all_pairs", "multiplication"))
 
 
 def example_figure(path: Path, frames, fused_by_n, views):
@@ -156,7 +158,8 @@ def main(argv=None):
                          "semantic_sigma": config.semantic.sigma,
                          "semantic_huber": config.semantic.huber,
                          "iterations": config.solver.max_iterations,
-                         "label_prior_sigma": config.label_prior_sigma}}
+                         "label_prior_sigma": config.label_prior_sigma,
+                         "pairing": config.pairing}}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
     print(bootstrap_table(bootstrap))
@@ -222,8 +225,10 @@ def score_scene(task: SceneTask, model):
         gt = group[0].labels
         fused_by_n, record = {}, {}
         for n in range(1, 5):
-            # as the paper's Table 2: without the prior only at 2 views
-            methods = METHODS if n == 2 else [m for m in METHODS if m != "code_no_prior"]
+            # as the paper's Table 2: without the prior only at 2 views; all pairs are the
+            # reference pairs below 3 views
+            methods = [m for m in METHODS if (m != "code_no_prior" or n == 2)
+                       and (m != "code_all_pairs" or n >= 3)]
             fused = fuse_all(views[:n], config, methods)
             if n >= 2 and bounds:  # the truth does not depend on n: fitted once
                 fused.update(code_bounds(views, fused["multiplication"], gt, config,

@@ -42,8 +42,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.sources import open_sequence
-    from .metrics import SemanticAccumulator, entropy
-    from .outputs import atomic_write_json, write_entropy_png, write_label_pngs
+    from .outputs import output_folder_lock
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -85,14 +84,20 @@ def _main(argv=None) -> int:
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)
     fused = fuse_all(views, config)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    summary = {"frames": args.frames,
+    with output_folder_lock(args.out, "fuse_labels") as out:
+        write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
+    return 0
+
+
+def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, gt) -> None:
+    """The labels and entropy PNGs of every method, and ``fusion.json`` (written last)."""
+    from .metrics import SemanticAccumulator, entropy
+    from .outputs import atomic_write_json, write_entropy_png, write_label_pngs
+    summary = {"frames": frame_indices,
                "config": {"prior_sigma": config.prior_sigma,
                           "semantic_huber": config.semantic.huber,
                           "label_prior_sigma": config.label_prior_sigma},
                "methods": {}}
-    gt = frames[0].labels
     for method, prob in fused.items():
         labels = (prob.argmax(-1) + 1).astype(np.uint8)
         h = entropy(prob)
@@ -108,7 +113,6 @@ def _main(argv=None) -> int:
         print(f"{method:15s} " + "  ".join(f"{k} {v:.3f}" for k, v in rec.items()))
     atomic_write_json(out / "fusion.json", summary)
     print(f"outputs in {out}")
-    return 0
 
 
 if __name__ == "__main__":

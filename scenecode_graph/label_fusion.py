@@ -36,7 +36,11 @@ from .keys import S
 from .linear_decoding import LinearDecoding, softmax
 from .solver import SolverConfig, solve
 
-METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code_label_prior")
+METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code_label_prior",
+           "code_all_pairs")
+# which views the semantic factors link: "reference" (the paper's: every later view to the first)
+# or "all" (every pair of views; not in the paper), each pair in both directions
+PAIRINGS = ("reference", "all")
 
 
 @dataclass
@@ -59,6 +63,7 @@ class FusionConfig:
     # zero-code prior at 0.5: among 0.1 / 0.2 / 0.4 on seeds 500400+, 0.1 / 0.2 on 500030+
     label_prior_sigma: float = 0.2
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
+    pairing: str = "reference"
 
     def with_semantic_huber(self, huber: Optional[float]) -> "FusionConfig":
         """This config with the semantic factors' Huber threshold (sigmas; 0 or None:
@@ -70,6 +75,14 @@ class FusionConfig:
             value = getattr(self, name)
             check_config("FusionConfig", name, value, bool(np.isfinite(value) and value > 0),
                          "positive and finite")
+        check_config("FusionConfig", "pairing", self.pairing, self.pairing in PAIRINGS,
+                     f"one of {PAIRINGS}")
+
+    def pairs(self, n_views: int) -> List[tuple]:
+        """The (a, b) view pairs that get a semantic factor a -> b (each pair both ways)."""
+        firsts = range(n_views) if self.pairing == "all" else (0,)
+        linked = [(a, b) for a in firsts for b in range(a + 1, n_views)]
+        return [pair for a, b in linked for pair in ((a, b), (b, a))]
 
 
 @dataclass
@@ -145,11 +158,10 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
         if label_prior:
             graph.add(LabelPriorFactor(v.levels[L], S(i),
                                        config.semantic.with_(sigma=config.label_prior_sigma)))
-    for k in range(1, len(views)):
-        for a, b in ((0, k), (k, 0)):
-            graph.add(FixedAssociationSemanticFactor(
-                views[a].levels[L], views[b].levels[L], S(a), S(b), depths[a], views[a].pose,
-                views[b].pose, depth_b=depths[b], config=config.semantic))
+    for a, b in config.pairs(len(views)):
+        graph.add(FixedAssociationSemanticFactor(
+            views[a].levels[L], views[b].levels[L], S(a), S(b), depths[a], views[a].pose,
+            views[b].pose, depth_b=depths[b], config=config.semantic))
     result = solve(graph, values, config.solver)
     codes = [result.values.atVector(S(i)) for i in range(len(views))]
     return views[0].levels[0].logits(codes[0]), codes, result
@@ -217,4 +229,8 @@ def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
         out["code_no_prior"] = softmax(code_fusion(views, config, use_prior=False)[0])
     if "code_label_prior" in methods:
         out["code_label_prior"] = softmax(code_fusion(views, config, label_prior=True)[0])
+    if "code_all_pairs" in methods:
+        all_pairs = replace(config, pairing="all")
+        same = "code" in out and all_pairs.pairs(len(views)) == config.pairs(len(views))
+        out["code_all_pairs"] = out["code"] if same else softmax(code_fusion(views, all_pairs)[0])
     return out

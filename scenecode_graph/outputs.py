@@ -19,8 +19,10 @@ Formats
 from __future__ import annotations
 
 import math
+import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import gtsam
 import numpy as np
@@ -174,3 +176,31 @@ def metrics_record(**values) -> Dict[str, Optional[float]]:
 def write_metrics_json(path: PathLike, metrics: Mapping[str, Optional[float]]) -> Path:
     """metrics.json with exactly METRIC_KEYS (missing ones null, unknown ones refused)."""
     return atomic_write_json(path, metrics_record(**dict(metrics)))
+
+
+@contextmanager
+def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
+    """Hold ``out/.<command>.lock`` (an exclusive flock, created with ``out``) while a command
+    writes there: a second run into the same folder is refused with a DataError that names the
+    folder and the running process, instead of the two interleaving their files. The kernel
+    drops the lock when its holder dies, so a killed run never leaves the folder locked."""
+    import fcntl
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f".{command}.lock"
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise DataError(f"another {command} run ({holder}) is writing into this folder; "
+                            f"wait for it or choose another --out", out) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()}")
+        handle.flush()
+        try:
+            yield out
+        finally:
+            handle.truncate(0)

@@ -5,7 +5,7 @@
     replaces FILE.rrd on ``close()``, so an interrupted run never leaves half an .rrd there;
   * ``'spawn'``: start a viewer and stream to it;
   * ``'connect'`` or ``'connect:URL'``: stream to a running viewer (default
-    ``rerun+http://127.0.0.1:9876/proxy``);
+    ``rerun+http://127.0.0.1:9876/proxy``); a warning at the start says when no viewer answers;
   * ``None``: every method does nothing (the API can always be called).
 
 Entities (world is right-handed, z up; cameras x right, y down, z forward)::
@@ -117,6 +117,24 @@ def parse_target(target: str) -> Tuple[str, Optional[str]]:
                     f"connect or connect:URL")
 
 
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+
+def viewer_reachable(url: Optional[str], timeout: float = 1.0) -> bool:
+    """Whether anything accepts a TCP connection at the viewer URL's host and port (default
+    ``DEFAULT_VIEWER_URL``): rerun's connect returns at once and only fails when the run ends,
+    so this lets a run say at its start that nobody is listening."""
+    import socket
+    from urllib.parse import urlsplit
+    parts = urlsplit(url or DEFAULT_VIEWER_URL)
+    try:
+        port = parts.port or (443 if parts.scheme.endswith("https") else 9876)
+        with socket.create_connection((parts.hostname or "127.0.0.1", port), timeout=timeout):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
 class RerunLogger:
     """See the module docstring. All methods are no-ops when the target is None."""
 
@@ -143,6 +161,10 @@ class RerunLogger:
         elif kind == "spawn":
             rec.spawn()
         else:
+            if not viewer_reachable(where):
+                warnings.warn(f"rerun target {target!r}: no viewer answers at "
+                              f"{where or DEFAULT_VIEWER_URL} (start one with `rerun`); the run "
+                              f"goes on, and its recording is lost unless a viewer starts")
             rec.connect_grpc(where)
         self.rec = rec
         rec.log("/", rr.AnnotationContext(

@@ -161,22 +161,32 @@ def slam_config(args):
 
 def run(args) -> dict:
     from networks import load_model
-    from .evaluation import evaluate_run
-    from .rerun_log import RerunLogger, graph_elements, parse_target
-    from .slam import SemanticSlam
-    from .uncertainty import update_uncertainty
+    from .outputs import output_folder_lock
+    from .rerun_log import parse_target
 
     model = load_model(args.model)
     source, indices = open_frames(args, model)
+    out = Path(args.out)
+    target = rerun_target(args)
+    if target is not None:
+        parse_target(target)  # a malformed target is refused before the old run is cleared
+    # one run at a time per folder: a second would interleave its files with this one's
+    with output_folder_lock(out, "run_sequence"):
+        return run_into(out, args, model, source, indices, target)
+
+
+def run_into(out: Path, args, model, source, indices, target) -> dict:
+    """The run proper, once the inputs are checked and ``out`` is this run's alone."""
+    from .evaluation import evaluate_run
+    from .rerun_log import RerunLogger, graph_elements
+    from .slam import SemanticSlam
+    from .uncertainty import update_uncertainty
+
     decoder = model
     if args.oracle:
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
-    out = Path(args.out)
     config = slam_config(args)
-    target = rerun_target(args)
-    if target is not None:
-        parse_target(target)  # a malformed target is refused before the old run is cleared
     cleared = clear_previous_run(out)  # only now: bad input above must not cost the old run
     if cleared:
         print(f"replacing the previous run in {out} ({cleared} files)")

@@ -1,6 +1,7 @@
 """Backend on known truth: oracle decoders reproduce the truth at known codes
 (scenecode_graph.oracle)."""
 import warnings
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -238,3 +239,45 @@ def test_a_pose_that_is_no_longer_a_rotation_counts_as_divergence():
     bad = gtsam.Values()
     bad.insert(X(0), gtsam.Pose3(np.diag([1e17, 1e17, 1e17, 1.0])))  # as a huge Expmap step gives
     assert not _all_valid(bad)
+
+
+def test_fusion_pairings_link_the_views_they_name():
+    assert FusionConfig().pairs(3) == [(0, 1), (1, 0), (0, 2), (2, 0)]
+    assert FusionConfig(pairing="all").pairs(3) == [(0, 1), (1, 0), (0, 2), (2, 0), (1, 2),
+                                                    (2, 1)]
+    assert len(FusionConfig(pairing="all").pairs(4)) == 12 and len(FusionConfig().pairs(4)) == 6
+    assert FusionConfig(pairing="all").pairs(2) == FusionConfig().pairs(2)
+    with pytest.raises(ValueError, match="FusionConfig: pairing must be one of"):
+        FusionConfig(pairing="chain")
+
+
+def test_all_pairs_code_fusion_links_later_views_that_the_reference_does_not_see(frames):
+    """View 0 faces away from views 1 and 2, whose zero codes disagree: linked only to view 0
+    they stay where they are; linked to each other (all pairs) they come to agree. With two
+    views all pairs is code fusion."""
+    from scenecode_graph.geometry import downsample_depth
+    from scenecode_graph.label_fusion import code_fusion
+    from factors import FixedAssociationSemanticFactor
+    rng = np.random.default_rng(4)
+    views = [FusionView(oracle_decoding(f, rng, np.zeros(4), rng.normal(size=6),
+                                        logit_scale=1.5), f.depth.astype(float), f.pose)
+             for f in frames[:3]]
+    two = fuse_all(views[:2], FusionConfig(level=1), ("code", "code_all_pairs"))
+    np.testing.assert_array_equal(two["code"], two["code_all_pairs"])
+    turned = views[0].pose.compose(gtsam.Pose3(gtsam.Rot3.Ry(np.pi), np.zeros(3)))
+    views[0] = replace(views[0], pose=turned)
+    between = FixedAssociationSemanticFactor(  # the semantic error of view 1 against view 2
+        views[1].levels[1], views[2].levels[1], S(1), S(2), downsample_depth(views[1].depth, 1),
+        views[1].pose, views[2].pose, depth_b=downsample_depth(views[2].depth, 1))
+    errors = {}
+    for pairing in ("reference", "all"):
+        _, codes, _ = code_fusion(views, FusionConfig(level=1, prior_sigma=3.0, pairing=pairing))
+        values = gtsam.Values()
+        for i in (1, 2):
+            values.insert(S(i), codes[i])
+        errors[pairing] = between.error(values)
+    zero = gtsam.Values()
+    for i in (1, 2):
+        zero.insert(S(i), np.zeros(6))
+    assert errors["reference"] == pytest.approx(between.error(zero), rel=1e-6)  # unmoved
+    assert errors["all"] < 0.01 * errors["reference"], errors

@@ -24,6 +24,11 @@ def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
     assert one["references"] == 3  # the second scene gives one reference, not two
     assert set(one["paired_bootstrap"]["2"]) == {"code - multiplication", "code - average",
                                                  "code - single", "multiplication - single"}
+    # all pairs differ from the reference pairs only from 3 views on
+    assert "code_all_pairs" not in one["2"] and "code_all_pairs" in one["3"]
+    assert {"code_all_pairs - code", "code_all_pairs - multiplication"} <= set(
+        one["paired_bootstrap"]["4"])
+    assert one["config"]["pairing"] == "reference"  # the `code` rows are the paper's pairing
     for name in ("one", "two"):  # the example figure, written by whichever process scored it
         assert (tmp_path / name / "label_fusion_figures" / "example_00.png").is_file()
 

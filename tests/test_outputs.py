@@ -125,3 +125,21 @@ def test_atomic_write_json_is_strict(tmp_path):
 def test_written_files_get_the_ordinary_mode(tmp_path):
     p = O.atomic_write_text(tmp_path / "sub" / "a.txt", "x")  # parent folders are made
     assert (p.stat().st_mode & 0o777) == O.FILE_MODE
+
+
+def test_the_output_folder_lock_is_exclusive_and_released_on_error(tmp_path):
+    from scenecode_graph.errors import DataError
+    from scenecode_graph.outputs import output_folder_lock
+    out = tmp_path / "new" / "folder"
+    with output_folder_lock(out, "cmd") as held:
+        assert held == out and out.is_dir()  # created
+        with pytest.raises(DataError, match="another cmd run"):
+            with output_folder_lock(out, "cmd"):
+                pass
+        with output_folder_lock(out, "other"):  # another command's lock is independent
+            pass
+    with pytest.raises(RuntimeError):
+        with output_folder_lock(out, "cmd"):
+            raise RuntimeError("the run failed")
+    with output_folder_lock(out, "cmd"):  # free again after the failure
+        pass

@@ -6,7 +6,8 @@ from scenecode_graph.data.frame import Frame
 from scenecode_graph.errors import DataError
 from scenecode_graph.geometry import PinholeCamera
 from scenecode_graph.keys import D, X
-from scenecode_graph.rerun_log import RerunLogger, graph_elements, read_rrd_entities
+from scenecode_graph.rerun_log import (RerunLogger, graph_elements, read_rrd_entities,
+                                      viewer_reachable)
 
 
 def _tiny_scene(log: RerunLogger):
@@ -101,7 +102,19 @@ def test_disabled_and_bad_targets(tmp_path):
 
 
 def test_an_unreachable_viewer_warns_instead_of_failing_the_run():
-    logger = RerunLogger("connect:rerun+http://127.0.0.1:1/proxy")
+    with pytest.warns(UserWarning, match="no viewer answers at rerun\\+http://127.0.0.1:1/"):
+        logger = RerunLogger("connect:rerun+http://127.0.0.1:1/proxy")
     logger.log_factor_errors(0, {"total": 1.0})
     with pytest.warns(UserWarning, match="could not be delivered"):
         logger.close()
+
+
+def test_viewer_reachable_finds_a_listening_port_and_not_a_closed_one():
+    import socket
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+        assert viewer_reachable(f"rerun+http://127.0.0.1:{port}/proxy")
+    assert not viewer_reachable(f"rerun+http://127.0.0.1:{port}/proxy")  # closed now
+    assert not viewer_reachable("rerun+http://127.0.0.1:notaport/proxy")

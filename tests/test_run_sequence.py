@@ -210,3 +210,20 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
               if not line.startswith("#")}
     pngs = {p.name[3:9].lstrip("0") or "0" for p in (out / "keyframes").glob("kf_*_depth.png")}
     assert pngs == listed
+
+
+def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(
+        tmp_path, untrained_model_path, capsys):
+    import os
+    from scenecode_graph.outputs import output_folder_lock
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("the running run's")
+    args = ["--oracle", "--frames", "6", "--model", str(untrained_model_path), "--out", str(out),
+            "--rerun", "off", "--quiet", "--no-final-refinement"]
+    with output_folder_lock(out, "run_sequence"):  # stands for a run still going
+        assert run_sequence.main(args) == 2
+        err = capsys.readouterr().err
+        assert f"another run_sequence run (pid {os.getpid()})" in err and str(out) in err
+        assert (out / "metrics.json").read_text() == "the running run's"
+    assert run_sequence.main(args) == 0  # the lock went with its holder
