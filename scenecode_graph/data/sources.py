@@ -110,9 +110,12 @@ def open_sequence(kind: str, path=None, **options) -> FrameSource:
     if kind == "folder" and path is not None and "sequence" not in options \
             and (Path(path) / "dataset.json").is_file():
         from .folder_format import FolderDataset
-        names = FolderDataset(path).sequences
+        dataset = FolderDataset(path)  # dataset.json is read once, here
+        names = dataset.sequences
         if len(names) > 1:
             shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
             raise DataError(f"a dataset root with {len(names)} sequences ({shown}): this needs "
                             f"one sequence; pass its folder, e.g. {Path(path) / names[0]}", path)
+        if names:
+            return dataset.sequence(names[0])
     return open_source(kind, path, **options)
