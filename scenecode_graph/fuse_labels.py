@@ -2,13 +2,15 @@
 
     python -m scenecode_graph.fuse_labels --dataset folder --path DIR --frames 0 3 6 [--out DIR]
 
-The first listed frame is the reference view; every later one is paired with it. Each frame must
-have a depth image and a pose (e.g. from an RGB-D SLAM system). Writes, for every method (the
-zero-code single view, element-wise multiplication and averaging, code fusion with and without the
-zero-code prior, and code fusion with the label-space prior, ``code_label_prior``, not in the
-paper), the reference view's labels and entropy as PNGs, and ``fusion.json`` with the
-entropy before and after and, where the frames have ground-truth labels, pixel accuracy, class
-accuracy and mIoU per method.
+The first listed frame is the reference view; code fusion pairs every later one with it, as the
+paper does. Each frame must have a depth image and a pose (e.g. from an RGB-D SLAM system).
+Writes, for every method (the zero-code single view, element-wise multiplication and averaging,
+code fusion with and without the zero-code prior, and, not in the paper, code fusion with the
+label-space prior, ``code_label_prior``, and code fusion linking every pair of frames,
+``code_all_pairs``, which with two frames is code fusion), the reference view's labels and
+entropy as PNGs, and ``fusion.json`` with the entropy before and after and, where the frames
+have ground-truth labels, pixel accuracy, class accuracy and mIoU per method. One run at a time
+per --out (``.fuse_labels.lock``).
 """
 from __future__ import annotations
 
@@ -82,9 +84,9 @@ def _main(argv=None) -> int:
         raise DataError(f"frame index {outside[0]} is out of range: the sequence has "
                         f"{len(source)} frames (0..{len(source) - 1})", args.path or "synthetic")
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
-    views = views_from_frames(model, frames)
-    fused = fuse_all(views, config)
-    with output_folder_lock(args.out, "fuse_labels") as out:
+    views = views_from_frames(model, frames)  # refuses frames without depth or pose
+    with output_folder_lock(args.out, "fuse_labels") as out:  # one run at a time per folder
+        fused = fuse_all(views, config)
         write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
     return 0
 
@@ -96,7 +98,8 @@ def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, 
     summary = {"frames": frame_indices,
                "config": {"prior_sigma": config.prior_sigma,
                           "semantic_huber": config.semantic.huber,
-                          "label_prior_sigma": config.label_prior_sigma},
+                          "label_prior_sigma": config.label_prior_sigma,
+                          "pairing": config.pairing},
                "methods": {}}
     for method, prob in fused.items():
         labels = (prob.argmax(-1) + 1).astype(np.uint8)

@@ -5,11 +5,15 @@ their semantic predictions into the reference view (view 0):
 
 * ``code``: optimise only the semantic codes of all views, with semantic factors whose data
   association is fixed by the given depths and poses (FixedAssociationSemanticFactor), linking
-  every later view to the first in both directions, and a zero-code prior on each code; the
-  reference view's labels are decoded from its optimised code. ``code_no_prior`` drops the prior.
+  the views that ``FusionConfig.pairing`` names in both directions (by default the paper's:
+  every later view to the first), and a zero-code prior on each code; the reference view's
+  labels are decoded from its optimised code. ``code_no_prior`` drops the prior.
   ``code_label_prior`` (not in the paper) adds a label-space prior to each view
   (LabelPriorFactor: its labels stay near its own zero-code prediction), so that a code moved to
   agree with another view does not also rewrite the pixels no other view sees.
+  ``code_all_pairs`` (not in the paper) is ``code`` with ``pairing="all"``: every pair of views
+  linked; with two views it is ``code``. (``code_no_prior`` and ``code_label_prior`` follow
+  ``config.pairing``, like ``code``.)
 * ``multiplication``: element-wise recursive Bayesian update (SemanticFusion): the product of the
   reference probabilities and the other views' probabilities warped into the reference,
   renormalised.

@@ -180,27 +180,40 @@ def write_metrics_json(path: PathLike, metrics: Mapping[str, Optional[float]]) -
 
 @contextmanager
 def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
-    """Hold ``out/.<command>.lock`` (an exclusive flock, created with ``out``) while a command
-    writes there: a second run into the same folder is refused with a DataError that names the
-    folder and the running process, instead of the two interleaving their files. The kernel
-    drops the lock when its holder dies, so a killed run never leaves the folder locked."""
+    """Hold ``out/.<command>.lock`` (an exclusive flock; ``out`` is created) while a command
+    works into ``out``: a second run into the same folder is refused with a DataError that
+    names the folder and the running process, instead of the two interleaving their files.
+    The kernel drops the lock when its holder dies, so a killed run never leaves the folder
+    locked; the (empty) lock file stays, since removing it would let two runs lock two files.
+    A folder that cannot be written is a DataError; one on a filesystem without flock (some
+    network mounts) gets a warning and no lock."""
     import fcntl
+    import warnings
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f".{command}.lock"
-    with open(path, "a+") as handle:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        handle = open(out / f".{command}.lock", "a+")
+    except OSError as exc:
+        raise DataError(f"cannot write into this folder ({exc.strerror or exc})", out) from None
+    with handle:
+        locked = False
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            locked = True
         except BlockingIOError:
             handle.seek(0)
             holder = handle.read().strip() or "another process"
             raise DataError(f"another {command} run ({holder}) is writing into this folder; "
                             f"wait for it or choose another --out", out) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"pid {os.getpid()}")
-        handle.flush()
+        except OSError as exc:
+            warnings.warn(f"{out}: the folder cannot be locked ({exc.strerror or exc}); a "
+                          f"second {command} run into it would not be refused")
+        if locked:
+            handle.truncate(0)
+            handle.write(f"pid {os.getpid()}")  # "a+": written at 0 of the emptied file
+            handle.flush()
         try:
             yield out
         finally:
-            handle.truncate(0)
+            if locked:
+                handle.truncate(0)

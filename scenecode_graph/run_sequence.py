@@ -11,8 +11,9 @@ into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 none). Every file is written atomically; the trajectory, keyframe list and PNGs are refreshed
 after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
 leaves complete files. A run first removes an earlier run's files from --out (its own names
-only). After the last frame all keyframes are refined together once (``--no-final-refinement``
-skips that).
+only); while it runs it holds ``.run_sequence.lock`` there, so that a second run into the same
+folder is refused. After the last frame all keyframes are refined together once
+(``--no-final-refinement`` skips that).
 """
 from __future__ import annotations
 
@@ -166,31 +167,29 @@ def run(args) -> dict:
 
     model = load_model(args.model)
     source, indices = open_frames(args, model)
-    out = Path(args.out)
-    target = rerun_target(args)
-    if target is not None:
-        parse_target(target)  # a malformed target is refused before the old run is cleared
-    # one run at a time per folder: a second would interleave its files with this one's
-    with output_folder_lock(out, "run_sequence"):
-        return run_into(out, args, model, source, indices, target)
-
-
-def run_into(out: Path, args, model, source, indices, target) -> dict:
-    """The run proper, once the inputs are checked and ``out`` is this run's alone."""
-    from .evaluation import evaluate_run
-    from .rerun_log import RerunLogger, graph_elements
-    from .slam import SemanticSlam
-    from .uncertainty import update_uncertainty
-
     decoder = model
     if args.oracle:
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
     config = slam_config(args)
+    target = rerun_target(args)
+    if target is not None:
+        parse_target(target)  # a malformed target is refused before the old run is cleared
+    # one run at a time per folder: a second would interleave its files with this one's
+    with output_folder_lock(Path(args.out), "run_sequence") as out:
+        return run_into(out, args, model, decoder, config, source, indices, target)
+
+
+def run_into(out: Path, args, model, decoder, config, source, indices, target) -> dict:
+    """The run proper, once the inputs are checked and ``out`` (created) is this run's alone."""
+    from .evaluation import evaluate_run
+    from .rerun_log import RerunLogger, graph_elements
+    from .slam import SemanticSlam
+    from .uncertainty import update_uncertainty
+
     cleared = clear_previous_run(out)  # only now: bad input above must not cost the old run
     if cleared:
         print(f"replacing the previous run in {out} ({cleared} files)")
-    out.mkdir(parents=True, exist_ok=True)
     logger = RerunLogger(target)
     frames_by_index = {}
 

@@ -263,7 +263,7 @@ def test_all_pairs_code_fusion_links_later_views_that_the_reference_does_not_see
                                         logit_scale=1.5), f.depth.astype(float), f.pose)
              for f in frames[:3]]
     two = fuse_all(views[:2], FusionConfig(level=1), ("code", "code_all_pairs"))
-    np.testing.assert_array_equal(two["code"], two["code_all_pairs"])
+    assert two["code_all_pairs"] is two["code"]  # the same factors: not solved twice
     turned = views[0].pose.compose(gtsam.Pose3(gtsam.Rot3.Ry(np.pi), np.zeros(3)))
     views[0] = replace(views[0], pose=turned)
     between = FixedAssociationSemanticFactor(  # the semantic error of view 1 against view 2

@@ -21,10 +21,23 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     summary = json.loads((out / "fusion.json").read_text())
     assert set(summary["methods"]) == set(METHODS)
     assert summary["config"] == {"prior_sigma": 0.1, "semantic_huber": 2.0,
-                                 "label_prior_sigma": 0.2}
+                                 "label_prior_sigma": 0.2, "pairing": "reference"}
     for m in METHODS:
         assert (out / f"labels_{m}.png").is_file() and (out / f"entropy_{m}.png").is_file()
         assert 0 <= summary["methods"][m]["miou"] <= 1
+
+
+def test_fuse_labels_into_a_folder_in_use_is_refused(tmp_path, untrained_model_path, capsys):
+    from scenecode_graph.outputs import output_folder_lock
+    out = tmp_path / "fusion"
+    out.mkdir()
+    (out / "fusion.json").write_text("the running run's")
+    with output_folder_lock(out, "fuse_labels"):
+        rc = fuse_labels.main(["--frames", "0", "1", "--model", str(untrained_model_path),
+                               "--out", str(out)])
+    assert rc == 2 and "another fuse_labels run (pid" in capsys.readouterr().err
+    assert (out / "fusion.json").read_text() == "the running run's"
+    assert sorted(p.name for p in out.iterdir()) == [".fuse_labels.lock", "fusion.json"]
 
 
 def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_model_path, capsys):
@@ -36,6 +49,7 @@ def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_mo
     assert rc == 2
     err = capsys.readouterr().err
     assert "needs a depth image and a pose" in err and "000000.png" in err
+    assert not (tmp_path / "o").exists()  # refused before the output folder is made
 
 
 def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path, capsys):

@@ -143,3 +143,14 @@ def test_the_output_folder_lock_is_exclusive_and_released_on_error(tmp_path):
             raise RuntimeError("the run failed")
     with output_folder_lock(out, "cmd"):  # free again after the failure
         pass
+
+
+def test_the_output_folder_lock_names_an_unwritable_folder(tmp_path):
+    from scenecode_graph.errors import DataError
+    from scenecode_graph.outputs import output_folder_lock
+    a_file = tmp_path / "results.txt"
+    a_file.write_text("a user's file")
+    with pytest.raises(DataError, match="results.txt: cannot write into this folder"):
+        with output_folder_lock(a_file, "cmd"):
+            pass
+    assert a_file.read_text() == "a user's file"

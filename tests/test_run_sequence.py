@@ -227,3 +227,19 @@ def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(
         assert f"another run_sequence run (pid {os.getpid()})" in err and str(out) in err
         assert (out / "metrics.json").read_text() == "the running run's"
     assert run_sequence.main(args) == 0  # the lock went with its holder
+
+
+def test_a_run_holds_its_folder_for_the_whole_run(tmp_path, untrained_model_path,
+                                                  monkeypatch, capsys):
+    out = tmp_path / "out"
+    args = ["--oracle", "--frames", "6", "--model", str(untrained_model_path), "--out", str(out),
+            "--rerun", "off", "--quiet", "--no-final-refinement"]
+    inner = []
+    run_into = run_sequence.run_into
+
+    def run_into_with_a_second_run(*a, **kw):  # another run starts while this one works
+        inner.append(run_sequence.main(args))
+        return run_into(*a, **kw)
+    monkeypatch.setattr(run_sequence, "run_into", run_into_with_a_second_run)
+    assert run_sequence.main(args) == 0
+    assert inner == [2] and "another run_sequence run" in capsys.readouterr().err

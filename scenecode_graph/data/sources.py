@@ -116,6 +116,6 @@ def open_sequence(kind: str, path=None, **options) -> FrameSource:
             shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
             raise DataError(f"a dataset root with {len(names)} sequences ({shown}): this needs "
                             f"one sequence; pass its folder, e.g. {Path(path) / names[0]}", path)
-        if names:
+        if not options:  # (any other option goes to open_source, which checks it)
             return dataset.sequence(names[0])
     return open_source(kind, path, **options)
