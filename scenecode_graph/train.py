@@ -5,7 +5,9 @@ Data: ``--data synthetic`` (rendered on the fly; validation on held-out scenes),
 last frames, by ``--val-fraction``, are held out) or ``--data toy`` (a tiny procedural set for
 smoke tests). Writes to --out: checkpoint.pt (every --checkpoint-every steps and each epoch),
 model.pt + model.json (weights and config, what ``networks.load_model`` reads), history.json,
-curves.png and train.log. ``--resume`` continues from --out/checkpoint.pt exactly.
+curves.png and train.log; with ``--keep-epochs`` also epochN.pt, the checkpoint at the end of
+epoch N, to choose an epoch with ``python -m scenecode_graph.evaluate_model``. ``--resume``
+continues from --out/checkpoint.pt exactly (with a larger --epochs: an ended run, further).
 Under ``torchrun --nproc_per_node N`` it trains with DistributedDataParallel.
 """
 from __future__ import annotations
@@ -59,6 +61,9 @@ def parse_args(argv=None):
     p.add_argument("--no-flip", action="store_true")
     p.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every, help="steps")
     p.add_argument("--seed", type=int, default=t.seed)
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep each epoch's end as --out/epochN.pt (a full checkpoint: "
+                        "weights for evaluate_model and every --model, and resumable)")
     p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in an --out that holds a run (else refused: --resume "
@@ -112,6 +117,14 @@ def load_data(args, width, height):
     return allf[:len(allf) - nval], allf[len(allf) - nval:]
 
 
+def keep_copy(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` atomically (a stop never leaves half an epoch file)."""
+    import shutil
+    from .atomic import atomic_open
+    with open(src, "rb") as fin, atomic_open(dst, "wb") as fout:
+        shutil.copyfileobj(fin, fout)
+
+
 def setup_distributed(device_arg):
     world = int(os.environ.get("WORLD_SIZE", "1"))
     cuda = torch.cuda.is_available() and device_arg != "cpu"
@@ -152,6 +165,8 @@ def run(args) -> Trainer:
     if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
+        for kept in out.glob("epoch*.pt"):
+            kept.unlink()
     handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -192,8 +207,10 @@ def _train(args, out, device, rank, net_cfg, train_cfg):
                  "device %s", len(train), trainer.per_rank, 0 if val is None else len(val),
                  trainer.steps_per_epoch, device)
 
-    def on_epoch(_record):
+    def on_epoch(record):
         plot_history(trainer.history, out / "curves.png")
+        if args.keep_epochs:  # checkpoint.pt was just saved at the epoch's end
+            keep_copy(out / "checkpoint.pt", out / f"epoch{record['epoch']}.pt")
     trainer.run(args.abort_after_step, on_epoch)
     if rank == 0:
         save_checkpoint(out / "model.pt", trainer.model)

@@ -142,6 +142,28 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert (tmp_path / "held" / "model.pt").read_bytes() != b"the earlier run's model"
 
 
+def test_keep_epochs_keeps_each_epochs_end_and_overwrite_removes_them(tmp_path):
+    out = tmp_path / "kept"
+    assert main(TINY + ["--out", str(out), "--keep-epochs"]) == 0
+    first, last = params(out / "epoch1.pt"), params(out / "epoch2.pt")
+    final = params(out / "model.pt")
+    assert all(torch.equal(last[k], final[k]) for k in final)  # epoch 2 is the run's model
+    assert not all(torch.equal(first[k], final[k]) for k in final)
+    state = read_checkpoint(out / "epoch1.pt")["train"]  # resumable: the epoch's end
+    assert (state["epoch"], state["step_in_epoch"]) == (1, 0)
+    assert main(TINY + ["--out", str(out), "--overwrite", "--epochs", "1"]) == 0
+    assert sorted(p.name for p in out.glob("epoch*.pt")) == []  # no epoch of the old run
+
+
+def test_resuming_an_ended_run_with_more_epochs_is_the_longer_run(tmp_path):
+    longer, extended = tmp_path / "longer", tmp_path / "extended"
+    assert main(TINY + ["--out", str(longer)]) == 0  # 2 epochs
+    assert main(TINY + ["--out", str(extended), "--epochs", "1"]) == 0
+    assert main(TINY + ["--out", str(extended), "--resume"]) == 0  # on to epoch 2
+    a, b = params(longer / "model.pt"), params(extended / "model.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
     from scenecode_graph.data.folder_format import FolderWriter
     writer = FolderWriter(tmp_path / "ds")
