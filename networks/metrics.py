@@ -29,7 +29,7 @@ def evaluate(model, data, modes: Optional[Sequence[str]] = None,
     module = getattr(model, "module", model)
     cfg = module.config
     if not isinstance(data, TensorData):
-        data = TensorData.from_frames(list(data), cfg.width, cfg.height)
+        data = TensorData.from_frames(list(data), cfg.width, cfg.height, cfg.proximity_a)
     modes = tuple(modes or default_modes(module))
     for m in modes:
         if m not in ("discriminative", "zero_code", "encoded"):

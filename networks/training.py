@@ -100,6 +100,11 @@ class Trainer:
             if name != "epochs" and getattr(self.cfg, name) != value:
                 raise ModelError(f"{path}: checkpoint was trained with {name}={value!r}, "
                                  f"this run asks for {name}={getattr(self.cfg, name)!r}")
+        if tr["epoch"] > self.cfg.epochs:
+            raise TrainingError(f"{path}: the run has trained {tr['epoch']} epochs, more than "
+                                f"--epochs {self.cfg.epochs}; pass --epochs {tr['epoch']} or more "
+                                f"to continue it (an earlier epoch is kept only as epochN.pt, "
+                                f"with --keep-epochs)")
         load_state(self.model, data, str(path))
         self.opt.load_state_dict(tr["optimizer"])
         self.epoch, self.step_in_epoch, self.step = tr["epoch"], tr["step_in_epoch"], tr["step"]

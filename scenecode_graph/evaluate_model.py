@@ -20,36 +20,42 @@ frame needs depth and labels.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
+from pathlib import Path
 from typing import Dict, List, Sequence
 
 from .errors import DataError, int_at_least, run_cli
 
-# the model card's epoch-selection rooms: held out, and after the training run's 100
-# validation rooms (1,000,000..1,000,099); the benchmarks' test rooms start at 1,600,000
+# the model card's epoch-selection rooms: held out, and after the shipped training run's 10
+# validation rooms (1,000,000..1,000,009); the benchmarks' test rooms start at 1,600,000
 SELECTION_FIRST_SEED = 1_000_100
 METRICS = ("proximity_l1", "depth_abs_rel", "pixel_acc", "miou")
+SYNTHETIC_DEFAULTS = {"first_seed": SELECTION_FIRST_SEED, "scenes": 40, "sequence_length": 10,
+                      "baseline": "default"}
 
 
 def synthetic_frames(first_seed: int, scenes: int, length: int, width: int, height: int,
                      baseline: str = "default") -> List:
+    """Held-out rooms ``first_seed ..`` (seeds below 1,000,000 are mapped to held-out rooms)."""
     from .data.synthetic import SyntheticSequence
     return [f for s in range(scenes)
             for f in SyntheticSequence(seed=first_seed + s, num_frames=length, width=width,
                                        height=height, baseline=baseline, hold_out=True)]
 
 
-def source_frames(kind: str, path) -> List:
-    """Every frame of a source; each must carry depth and labels."""
-    from .data.sources import open_source
-    frames = list(open_source(kind, path))
-    if not frames:
-        raise DataError("no frames to evaluate", path)
-    for f in frames:
-        if f.depth is None or f.labels is None:
-            raise DataError("evaluation needs depth and labels in every frame (missing "
-                            f"{'depth' if f.depth is None else 'labels'})", f.source)
-    return frames
+def checked(frame):
+    if frame.depth is None or frame.labels is None:
+        raise DataError("evaluation needs depth and labels in every frame (missing "
+                        f"{'depth' if frame.depth is None else 'labels'})", frame.source)
+    return frame
+
+
+def source_frames(source, width: int, height: int, max_frames: int = 0) -> List:
+    """The first ``max_frames`` (0: all) frames of a source, each checked and resized to the
+    model's input as it is read (a large dataset is never held at full resolution)."""
+    n = len(source) if max_frames == 0 else min(max_frames, len(source))
+    return [checked(source[i]).resized(width, height) for i in range(n)]
 
 
 def evaluate_models(models: Dict[str, object], frames_for_size) -> Dict[str, dict]:
@@ -80,59 +86,109 @@ def parse_args(argv: Sequence[str] = None):
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.evaluate_model",
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", nargs="+", default=[None],
-                   help="model.pt, run folder or training checkpoint (default: the shipped model)")
+    p.add_argument("--model", nargs="+", action="extend", default=None,
+                   help="model.pt, run folder or training checkpoint; 'shipped' is the shipped "
+                        "model (the default)")
     p.add_argument("--dataset", default="synthetic",
                    help="synthetic (the selection rooms) | folder | nyuv2 | scenenet | 7scenes | "
                         "tum; the frames need depth and labels")
     p.add_argument("--path", default=None, help="the source's path (not for synthetic)")
-    p.add_argument("--first-seed", type=int, default=SELECTION_FIRST_SEED,
-                   help="synthetic: first held-out room (seeds below 1,000,000 are mapped to "
-                        "held-out rooms)")
-    p.add_argument("--scenes", type=int_at_least(1), default=40, help="synthetic: rooms")
-    p.add_argument("--sequence-length", type=int_at_least(1), default=10,
-                   help="synthetic: frames per room")
-    p.add_argument("--baseline", default="default", help="synthetic: small | default | large")
+    p.add_argument("--max-frames", type=int_at_least(0), default=0,
+                   help="another source: its first N frames only (0: all)")
+    p.add_argument("--first-seed", type=int, default=None,
+                   help=f"synthetic: first held-out room (default {SELECTION_FIRST_SEED:,}; "
+                        "seeds below 1,000,000 are mapped to held-out rooms)")
+    p.add_argument("--scenes", type=int_at_least(1), default=None,
+                   help="synthetic: rooms (default 40)")
+    p.add_argument("--sequence-length", type=int_at_least(1), default=None,
+                   help="synthetic: frames per room (default 10)")
+    p.add_argument("--baseline", default=None,
+                   help="synthetic: small | default (the default) | large")
+    p.add_argument("--threads", type=int_at_least(0), default=0,
+                   help="torch CPU threads (0: torch's default)")
     p.add_argument("--out", default=None, help="also write the results to this JSON file")
     return p.parse_args(argv)
 
 
+def _synthetic_options(args) -> dict:
+    given = {k: getattr(args, k) for k in SYNTHETIC_DEFAULTS if getattr(args, k) is not None}
+    if args.dataset != "synthetic":
+        if given:
+            names = ", ".join("--" + k.replace("_", "-") for k in given)
+            raise DataError(f"{names}: for --dataset synthetic only, not {args.dataset}")
+        return {}
+    if args.path is not None:
+        raise DataError("--path is not used with --dataset synthetic", args.path)
+    if args.max_frames:
+        raise DataError("--max-frames is for other sources; synthetic frames are set by "
+                        "--scenes and --sequence-length")
+    from .data.synthetic import BASELINES
+    options = {**SYNTHETIC_DEFAULTS, **given}
+    if options["baseline"] not in BASELINES:
+        raise DataError(f"unknown --baseline {options['baseline']!r}; known: "
+                        f"{', '.join(sorted(BASELINES))}")
+    return options
+
+
+def _check_out(out) -> None:
+    if out is None:
+        return
+    out = Path(out)
+    if out.is_dir() or not out.parent.is_dir():
+        raise DataError("--out must be a file in an existing folder", out)
+
+
 def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
     """Evaluate as the options say; prints the table, writes ``--out``; returns the results."""
-    from networks import load_model
-    from .atomic import atomic_write_json
-    from .data.synthetic import BASELINES
+    import torch
 
-    if args.dataset == "synthetic":
-        if args.path is not None:
-            raise DataError("--path is not used with --dataset synthetic", args.path)
-        if args.baseline not in BASELINES:
-            raise DataError(f"unknown --baseline {args.baseline!r}; known: "
-                            f"{', '.join(sorted(BASELINES))}")
+    from networks import DEFAULT_MODEL, load_model
+    from .atomic import atomic_write_json
+    from .data.synthetic import HOLD_OUT_SEED
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    synthetic = _synthetic_options(args)
+    _check_out(args.out)
+    if synthetic:
+        first = synthetic["first_seed"]
+        first += HOLD_OUT_SEED if first < HOLD_OUT_SEED else 0
+        frames_desc = {"dataset": "synthetic", "first_seed": first,
+                       "scenes": synthetic["scenes"],
+                       "sequence_length": synthetic["sequence_length"],
+                       "baseline": synthetic["baseline"], "hold_out": True,
+                       "frames": synthetic["scenes"] * synthetic["sequence_length"]}
 
         def frames_for_size(w, h):
-            return synthetic_frames(args.first_seed, args.scenes, args.sequence_length, w, h,
-                                    args.baseline)
-        frames_desc = {"dataset": "synthetic", "first_seed": args.first_seed,
-                       "scenes": args.scenes, "sequence_length": args.sequence_length,
-                       "baseline": args.baseline, "hold_out": True}
+            return synthetic_frames(first, synthetic["scenes"], synthetic["sequence_length"],
+                                    w, h, synthetic["baseline"])
     else:
-        frames = source_frames(args.dataset, args.path)  # checked before any model is loaded
+        from .data.sources import open_source
+        source = open_source(args.dataset, args.path)
+        if len(source) == 0:
+            raise DataError("no frames to evaluate", args.path)
+        checked(source[0])  # a source without labels is named before any model is loaded
+        frames_desc = {"dataset": args.dataset, "path": str(args.path),
+                       "frames": len(source) if args.max_frames == 0
+                       else min(args.max_frames, len(source))}
 
-        def frames_for_size(_w, _h):
-            return frames  # evaluate() resizes them to each model's input
-        frames_desc = {"dataset": args.dataset, "path": str(args.path), "frames": len(frames)}
-    names = ["shipped" if m is None else str(m) for m in args.model]
+        def frames_for_size(w, h):
+            return source_frames(source, w, h, args.max_frames)
+    names = args.model or ["shipped"]
     if len(set(names)) != len(names):
         raise DataError(f"a model is listed twice: {' '.join(names)}")
-    models = {name: load_model(m) for name, m in zip(names, args.model)}
+    paths = {n: DEFAULT_MODEL if n == "shipped" else Path(n) for n in names}
+    models = {n: load_model(p) for n, p in paths.items()}
     results = evaluate_models(models, frames_for_size)
     print(format_table(results))
     if args.out is not None:
         given = sys.argv[1:] if argv is None else list(argv)
-        command = " ".join(["python -m scenecode_graph.evaluate_model"] + given)
-        atomic_write_json(args.out, {"command": command, "frames": frames_desc,
-                                     "models": results})
+        atomic_write_json(args.out, {
+            "command": shlex.join(["python", "-m", "scenecode_graph.evaluate_model", *given]),
+            "frames": frames_desc,
+            "models": {n: {"path": str(paths[n]), "width": m.config.width,
+                           "height": m.config.height, "code_size": m.config.code_size,
+                           "metrics": results[n]} for n, m in models.items()}})
     return results
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -81,6 +82,25 @@ RUN_FILES = ("checkpoint.pt", "model.pt", "model.json", "history.json", "curves.
              "train.log")
 
 
+def training_room_seeds(args) -> range:
+    """The synthetic rooms a run trains on (``--seed`` x 100,000 onwards, one per walk)."""
+    rooms = -(-args.num_frames // args.sequence_length)
+    return range(args.seed * 100_000, args.seed * 100_000 + rooms)
+
+
+def check_training_rooms(args) -> None:
+    """Refuse a --seed whose training rooms would reach the held-out range (the validation,
+    selection and benchmark rooms, seeds >= 1,000,000)."""
+    from .data.synthetic import HOLD_OUT_SEED
+    from .errors import ConfigError
+    seeds = training_room_seeds(args)
+    if seeds.start < 0 or seeds.stop > HOLD_OUT_SEED:
+        raise ConfigError(f"train: --seed {args.seed} with --num-frames {args.num_frames} would "
+                          f"train on rooms {seeds.start:,}..{seeds.stop - 1:,}, outside the "
+                          f"training range 0..{HOLD_OUT_SEED - 1:,} (seeds from 1,000,000 are "
+                          f"held out for validation and benchmarks); use a smaller --seed")
+
+
 def load_data(args, width, height):
     """(train frames, val frames)."""
     if args.data == "toy":
@@ -115,6 +135,11 @@ def load_data(args, width, height):
     allf = list(ds.sequence(seqs[0]))
     nval = max(1, round(args.val_fraction * len(allf))) if args.val_fraction > 0 else 0
     return allf[:len(allf) - nval], allf[len(allf) - nval:]
+
+
+def kept_epoch_files(out: Path):
+    """The ``epochN.pt`` files of ``--keep-epochs`` in ``out`` (and no other file)."""
+    return [p for p in out.glob("epoch*.pt") if re.fullmatch(r"epoch[0-9]+\.pt", p.name)]
 
 
 def keep_copy(src: Path, dst: Path) -> None:
@@ -158,6 +183,8 @@ def run(args) -> Trainer:
                             flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
                             checkpoint_every=args.checkpoint_every,
                             zero_code_weight=args.zero_code_weight)
+    if args.data == "synthetic":
+        check_training_rooms(args)  # before anything is written
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
         from networks.training import TrainingError
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
@@ -165,7 +192,7 @@ def run(args) -> Trainer:
     if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
-        for kept in out.glob("epoch*.pt"):
+        for kept in kept_epoch_files(out):
             kept.unlink()
     handlers = []
     if rank == 0:
@@ -202,6 +229,10 @@ def _train(args, out, device, rank, net_cfg, train_cfg):
         trainer.resume(ckpt)
         if rank == 0:
             log.info("resumed from %s at epoch %d, step %d", ckpt, trainer.epoch, trainer.step)
+            kept = out / f"epoch{trainer.epoch}.pt"
+            if (args.keep_epochs and trainer.epoch > 0 and trainer.step_in_epoch == 0
+                    and not kept.exists()):  # stopped between an epoch's end and its copy
+                keep_copy(ckpt, kept)
     if rank == 0:
         log.info("%d training images (%d per process), %d validation, %d steps per epoch, "
                  "device %s", len(train), trainer.per_rank, 0 if val is None else len(val),

@@ -10,6 +10,7 @@ from networks import NetworkConfig, SceneCodeNet, evaluate, load_model
 from networks.checkpoint import save_checkpoint
 from scenecode_graph import evaluate_model
 from scenecode_graph.data.folder_format import FolderWriter
+from scenecode_graph.data.synthetic import SyntheticSequence
 
 
 def test_shipped_model_beats_an_untrained_one_and_the_json_matches_the_metrics(
@@ -23,17 +24,47 @@ def test_shipped_model_beats_an_untrained_one_and_the_json_matches_the_metrics(
     saved = json.loads(out.read_text())
     assert saved["command"].endswith(" ".join(argv))
     assert saved["frames"]["first_seed"] == evaluate_model.SELECTION_FIRST_SEED
-    shipped = saved["models"]["scenecode_graph/models/default.pt"]
-    untrained = saved["models"][str(untrained_model_path)]
+    shipped = saved["models"]["scenecode_graph/models/default.pt"]["metrics"]
+    untrained = saved["models"][str(untrained_model_path)]["metrics"]
     # each model is evaluated on its own: the trained one is far better on held-out rooms
     assert shipped["zero_code"]["miou"] > untrained["zero_code"]["miou"] + 0.1
     assert shipped["encoded"]["depth_abs_rel"] < untrained["encoded"]["depth_abs_rel"]
+    assert saved["models"]["scenecode_graph/models/default.pt"]["width"] == 128
     # and the numbers are networks.metrics.evaluate's on the selection rooms
-    frames = evaluate_model.synthetic_frames(evaluate_model.SELECTION_FIRST_SEED, 2, 2, 128, 96)
+    frames = [f for s in (1_000_100, 1_000_101) for f in SyntheticSequence(
+        seed=s, num_frames=2, width=128, height=96, baseline="default")]
     direct = evaluate(load_model(), frames)
     for mode in ("zero_code", "encoded"):
         for name in evaluate_model.METRICS:
             assert shipped[mode][name] == pytest.approx(direct[mode][name], rel=1e-9)
+
+
+def test_the_default_model_is_the_shipped_one_and_frames_are_made_once_per_size(
+        tmp_path, monkeypatch):
+    small = tmp_path / "small.pt"
+    torch.manual_seed(2)
+    save_checkpoint(small, SceneCodeNet(dataclasses.replace(NetworkConfig(), width=64,
+                                                            height=32)).eval())
+    sizes = []
+    real = evaluate_model.synthetic_frames
+
+    def counted(first, scenes, length, w, h, baseline):
+        sizes.append((w, h))
+        return real(first, scenes, length, w, h, baseline)
+    monkeypatch.setattr(evaluate_model, "synthetic_frames", counted)
+    out = tmp_path / "e.json"
+    args = ["--scenes", "1", "--sequence-length", "1", "--first-seed", "7", "--out", str(out)]
+    # "--model a --model b" keeps both
+    results = evaluate_model.run(evaluate_model.parse_args(
+        ["--model", "shipped", "--model", str(small)] + args))
+    assert sizes == [(128, 96), (64, 32)]
+    saved = json.loads(out.read_text())
+    assert saved["frames"]["first_seed"] == 1_000_007  # the rooms actually used
+    assert saved["models"]["shipped"]["path"].endswith("default.pt")
+    assert saved["models"][str(small)]["width"] == 64
+    assert set(results) == {"shipped", str(small)}
+    assert list(evaluate_model.run(evaluate_model.parse_args(
+        ["--scenes", "1", "--sequence-length", "1"]))) == ["shipped"]
 
 
 def test_a_training_checkpoint_is_accepted_and_a_code_size_0_model_is_discriminative(
@@ -73,3 +104,12 @@ def test_bad_models_and_frames_are_named(tmp_path, untrained_model_path, capsys)
     assert not out.exists()
     assert evaluate_model.main(["--baseline", "huge", "--scenes", "1"]) == 2
     assert "huge" in capsys.readouterr().err
+    assert evaluate_model.main(["--path", str(tmp_path)]) == 2
+    assert "--path is not used with --dataset synthetic" in capsys.readouterr().err
+    assert evaluate_model.main(["--dataset", "folder", "--path", str(tmp_path / "ds"),
+                                "--scenes", "3"]) == 2
+    assert "--scenes: for --dataset synthetic only" in capsys.readouterr().err
+    assert evaluate_model.main(["--dataset", "kinect", "--path", str(tmp_path)]) == 2
+    assert "unknown source kind 'kinect'" in capsys.readouterr().err
+    assert evaluate_model.main(["--scenes", "1", "--out", str(tmp_path)]) == 2  # a folder
+    assert "--out must be a file" in capsys.readouterr().err

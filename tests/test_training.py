@@ -140,9 +140,17 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     (tmp_path / "held" / "model.pt").write_bytes(b"the earlier run's model")
     assert main(TINY + ["--out", str(tmp_path / "held"), "--overwrite", "--epochs", "1"]) == 0
     assert (tmp_path / "held" / "model.pt").read_bytes() != b"the earlier run's model"
+    # synthetic training rooms never reach the held-out range (validation, benchmarks)
+    assert main(["--out", str(tmp_path / "s"), "--seed", "10", "--num-frames", "40"]) == 2
+    err = capsys.readouterr().err
+    assert "--seed 10" in err and "1,000,000..1,000,001" in err
+    assert not (tmp_path / "s").exists()
+    assert main(["--out", str(tmp_path / "s"), "--seed", "9", "--num-frames", "1000010",
+                 "--sequence-length", "10"]) == 2
+    assert "rooms 900,000..1,000,000" in capsys.readouterr().err  # one room too many
 
 
-def test_keep_epochs_keeps_each_epochs_end_and_overwrite_removes_them(tmp_path):
+def test_keep_epochs_keeps_each_epochs_end_and_overwrite_removes_them(tmp_path, capsys):
     out = tmp_path / "kept"
     assert main(TINY + ["--out", str(out), "--keep-epochs"]) == 0
     first, last = params(out / "epoch1.pt"), params(out / "epoch2.pt")
@@ -151,8 +159,23 @@ def test_keep_epochs_keeps_each_epochs_end_and_overwrite_removes_them(tmp_path):
     assert not all(torch.equal(first[k], final[k]) for k in final)
     state = read_checkpoint(out / "epoch1.pt")["train"]  # resumable: the epoch's end
     assert (state["epoch"], state["step_in_epoch"]) == (1, 0)
+    # an epoch file evaluates as the model it holds
+    from scenecode_graph import evaluate_model
+    results = evaluate_model.run(evaluate_model.parse_args(
+        ["--model", str(out / "epoch2.pt"), str(out), "--scenes", "1", "--sequence-length",
+         "2"]))
+    assert results[str(out / "epoch2.pt")] == results[str(out)]
+    # a stop between an epoch's end and its copy: the resumed run writes the missing copy
+    (out / "epoch2.pt").unlink()
+    assert main(TINY + ["--out", str(out), "--resume", "--keep-epochs"]) == 0
+    assert all(torch.equal(params(out / "epoch2.pt")[k], final[k]) for k in final)
+    # fewer epochs than the run has trained: refused, not silently the latest model
+    assert main(TINY + ["--out", str(out), "--resume", "--epochs", "1"]) == 2
+    assert "has trained 2 epochs, more than --epochs 1" in capsys.readouterr().err
+    (out / "epoch2_best.pt").write_bytes(b"a user's file")
     assert main(TINY + ["--out", str(out), "--overwrite", "--epochs", "1"]) == 0
-    assert sorted(p.name for p in out.glob("epoch*.pt")) == []  # no epoch of the old run
+    kept = sorted(p.name for p in out.glob("epoch*.pt"))
+    assert kept == ["epoch2_best.pt"]  # no epoch of the old run, and nothing else removed
 
 
 def test_resuming_an_ended_run_with_more_epochs_is_the_longer_run(tmp_path):
