@@ -23,13 +23,14 @@ import multiprocessing
 import os
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
-from scenecode_graph.errors import FactorError
+from scenecode_graph.errors import ConfigError, FactorError
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
@@ -93,6 +94,9 @@ def main(argv=None):
     p.add_argument("--semantic-huber", type=float, default=FusionConfig().semantic.huber,
                    help="Huber threshold of the semantic factors, in sigmas (0: none); the "
                         "default is FusionConfig's")
+    p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma,
+                   help="zero-code prior of code fusion (FusionConfig.prior_sigma, tuned for "
+                        "the shipped model; re-tune it for another model)")
     p.add_argument("--jobs", type=int, default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -103,6 +107,10 @@ def main(argv=None):
         config = FusionConfig().with_semantic_huber(args.semantic_huber)
     except FactorError as exc:
         p.error(f"{exc} (--semantic-huber)")
+    try:
+        config = replace(config, prior_sigma=args.prior_sigma)
+    except ConfigError as exc:
+        p.error(f"{exc} (--prior-sigma)")
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height

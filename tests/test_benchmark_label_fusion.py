@@ -40,6 +40,10 @@ def test_bad_jobs_or_huber_is_refused(capsys):
     with pytest.raises(SystemExit):
         label_fusion.main(["--semantic-huber", "-1"])
     assert "--semantic-huber" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        label_fusion.main(["--prior-sigma", "0"])
+    err = capsys.readouterr().err
+    assert "--prior-sigma" in err and "prior_sigma must be positive" in err
 
 
 def test_bounds_fit_multiplication_at_every_number_of_views(tmp_path, monkeypatch,
@@ -53,3 +57,15 @@ def test_bounds_fit_multiplication_at_every_number_of_views(tmp_path, monkeypatc
         assert 0 <= data[n]["code_fit_multiplication"]["miou"] <= 100
     assert "code_fit_truth" in data["2"]
     assert "code_fit_truth" not in data["3"] and "code_fit_truth" not in data["4"]
+
+
+def test_prior_sigma_reaches_code_fusion(tmp_path, monkeypatch, untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
+                       "--prior-sigma", "1e-6", "--model", str(untrained_model_path),
+                       "--result-name", "tight", "--out", str(tmp_path / "t")])
+    data = json.loads((tmp_path / "tight.json").read_text())
+    assert data["config"]["prior_sigma"] == 1e-6
+    for n in ("2", "3", "4"):  # a prior this tight holds every code at zero: the single view
+        assert data[n]["code"]["miou"] == pytest.approx(data[n]["single"]["miou"], abs=1e-9)
+        assert data[n]["multiplication"]["miou"] != pytest.approx(data[n]["single"]["miou"])
