@@ -144,7 +144,7 @@ def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
 
     from networks import DEFAULT_MODEL, load_model
     from .atomic import atomic_write_json
-    from .data.synthetic import HOLD_OUT_SEED
+    from .data.synthetic import HOLD_OUT_SEED, held_out_seed
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -152,7 +152,7 @@ def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
     _check_out(args.out)
     if synthetic:
         first = synthetic["first_seed"]
-        first += HOLD_OUT_SEED if first < HOLD_OUT_SEED else 0
+        first = first if first >= HOLD_OUT_SEED else held_out_seed(first)  # the rooms used
         frames_desc = {"dataset": "synthetic", "first_seed": first,
                        "scenes": synthetic["scenes"],
                        "sequence_length": synthetic["sequence_length"],

@@ -78,14 +78,16 @@ def parse_args(argv=None):
 
 
 # what a training run writes into --out (--overwrite removes them first)
+# synthetic training rooms of --seed s: s x ROOM_SEED_STRIDE onwards, one room per walk
+ROOM_SEED_STRIDE = 100_000
 RUN_FILES = ("checkpoint.pt", "model.pt", "model.json", "history.json", "curves.png",
              "train.log")
 
 
 def training_room_seeds(args) -> range:
-    """The synthetic rooms a run trains on (``--seed`` x 100,000 onwards, one per walk)."""
+    """The synthetic rooms a run trains on."""
     rooms = -(-args.num_frames // args.sequence_length)
-    return range(args.seed * 100_000, args.seed * 100_000 + rooms)
+    return range(args.seed * ROOM_SEED_STRIDE, args.seed * ROOM_SEED_STRIDE + rooms)
 
 
 def check_training_rooms(args) -> None:
@@ -115,7 +117,7 @@ def load_data(args, width, height):
             out, s = [], 0
             while len(out) < n:
                 m = min(args.sequence_length, n - len(out))
-                out.extend(SyntheticSequence(seed=args.seed * 100_000 + s, num_frames=m,
+                out.extend(SyntheticSequence(seed=args.seed * ROOM_SEED_STRIDE + s, num_frames=m,
                                              width=width, height=height, hold_out=hold_out))
                 s += 1
             return out
@@ -144,10 +146,8 @@ def kept_epoch_files(out: Path):
 
 def keep_copy(src: Path, dst: Path) -> None:
     """Copy ``src`` to ``dst`` atomically (a stop never leaves half an epoch file)."""
-    import shutil
-    from .atomic import atomic_open
-    with open(src, "rb") as fin, atomic_open(dst, "wb") as fout:
-        shutil.copyfileobj(fin, fout)
+    from .atomic import atomic_write_bytes
+    atomic_write_bytes(dst, src.read_bytes())
 
 
 def setup_distributed(device_arg):
