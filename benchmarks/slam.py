@@ -1,7 +1,7 @@
 """Monocular (and RGB-D) dense semantic SLAM on held-out synthetic sequences (paper section 5).
 
     python -m benchmarks.slam [--sequences 10] [--frames 100] [--modes mono rgbd] [--model PATH]
-                              [--final-refinement]
+                              [--final-refinement] [--backend window|isam2]
 
 Per sequence and mode: ATE RMSE (SE3 and Sim3 alignment), depth abs-rel and mIoU of zero-code and
 optimised keyframes, frames per second overall, tracking frames per second (frames that are not
@@ -36,12 +36,13 @@ REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_ab
                 "depth_abs_rel_optimised_median_scaled", "miou_fused", "seconds")
 
 
-def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None) -> SlamConfig:
+def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
+                backend: str = "window") -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
-    default, see benchmarks/README)."""
-    config = SlamConfig(rgbd=rgbd)
+    default, see benchmarks/README); ``backend``: SlamConfig.backend."""
+    config = SlamConfig(rgbd=rgbd, backend=backend)
     if photometric_occlusion is None:
         return config
     graph = config.mapping.graph
@@ -51,12 +52,12 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None) -> Sl
 
 
 def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
-                 photometric_occlusion: Optional[float] = None):
+                 photometric_occlusion: Optional[float] = None, backend: str = "window"):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
-    slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion))
+    slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend))
     track_s, mapping = [], []
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -205,6 +206,9 @@ def main(argv=None):
     p.add_argument("--photometric-occlusion", type=float, default=None, metavar="THRESHOLD",
                    help="mapping's photometric factors down-weight points more than THRESHOLD "
                         "(relative depth) behind the other keyframe's surface (default: off)")
+    p.add_argument("--backend", choices=("window", "isam2"), default="window",
+                   help="mapping backend (SlamConfig.backend): the sliding window (default) or "
+                        "one incremental iSAM2 over the whole map")
     p.add_argument("--merge", nargs="+", metavar="NAME",
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -220,7 +224,8 @@ def main(argv=None):
         for i in range(args.sequences):
             m = run_sequence(model, args.first_seed + i, args.frames, args.baseline,
                              mode == "rgbd", refine=args.final_refinement,
-                             photometric_occlusion=args.photometric_occlusion)
+                             photometric_occlusion=args.photometric_occlusion,
+                             backend=args.backend)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -233,7 +238,7 @@ def main(argv=None):
         results[mode] = {"sequences": per_seq, "summary": summarise(per_seq)}
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
-           "photometric_occlusion": args.photometric_occlusion}
+           "photometric_occlusion": args.photometric_occlusion, "backend": args.backend}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]
     out["summary"] = results[args.modes[0]]["summary"]

@@ -113,9 +113,30 @@ def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
     fixed = set(fixed)
     involved = sorted({k for p in pairs for k in p} | ({gauge} if gauge is not None else set()))
     graph = KeyframeGraph()
-    L = config.level
     geometry = stage in ("geometry", "joint")
     semantics = stage in ("semantics", "joint")
+    semantic = {"semantics": "fixed", "joint": "full"}.get(stage)
+    add_pair_factors(graph, kmap, pairs, config, geometry=geometry, semantic=semantic)
+    for i in involved:
+        add_keyframe_priors(graph, kmap, i, config, geometry=geometry, semantics=semantics)
+        if i in fixed:
+            _hold(graph, kmap, i, geometry, semantics and kmap[i].semantic_code_size > 0,
+                  config.fixed_sigma)
+            graph.held.append(i)
+    if geometry:
+        anchor = gauge if gauge is not None else min(set(involved) - fixed, default=None)
+        if anchor is not None and not (fixed & set(involved)):
+            add_pose_anchor(graph, kmap, anchor, config.gauge_sigma, "gauge")
+    return graph
+
+
+def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]],
+                     config: GraphConfig, geometry: bool, semantic: Optional[str]) -> None:
+    """The dense factors of ``pairs``: photometric and geometric ones when ``geometry``; the
+    semantic one when ``semantic`` is "full" (SemanticFactor: codes, poses and A's depth move)
+    or "fixed" (FixedAssociationSemanticFactor: the association frozen at the current
+    estimate, only the semantic codes move)."""
+    L = config.level
     for a, b in pairs:
         ka, kb = kmap[a], kmap[b]
         A, B = ka.level(L), kb.level(L)
@@ -130,44 +151,48 @@ def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
                                       config=config.geometric))
         # a keyframe decoded without semantics (semantic code size 0) has no semantic residual
         labelled = bool(ka.semantic_code_size and kb.semantic_code_size)
-        if stage == "joint" and config.semantic is not None and labelled:
+        if semantic is None or config.semantic is None or not labelled:
+            continue
+        if semantic == "full":
             graph.add(SemanticFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key, ka.semantic_key,
                                      kb.semantic_key, config=config.semantic))
-        if stage == "semantics" and config.semantic is not None and labelled:
+        else:
             graph.add(FixedAssociationSemanticFactor(
                 A, B, ka.semantic_key, kb.semantic_key, kmap.depth(a, L), kmap.pose(a),
                 kmap.pose(b), depth_b=kmap.depth(b, L), config=config.semantic))
-    for i in involved:
-        kf = kmap[i]
-        if geometry:
-            graph.add(CodePriorFactor(kf.depth_key, kf.depth_code_size, config.depth_prior_sigma))
-            if config.depth_measurement is not None and kf.frame.depth is not None:
-                graph.add(DepthMeasurementFactor(kf.level(L), kf.depth_key,
-                                                 downsample_depth(kf.frame.depth, L),
-                                                 config=config.depth_measurement))
-        if semantics and kf.semantic_code_size:
-            graph.add(CodePriorFactor(kf.semantic_key, kf.semantic_code_size,
-                                      config.semantic_prior_sigma))
-            if config.label_prior is not None:
-                graph.add(LabelPriorFactor(kf.level(L), kf.semantic_key, config.label_prior))
-        if i in fixed:
-            _hold(graph, kmap, i, geometry, semantics and kf.semantic_code_size > 0,
-                  config.fixed_sigma)
-            graph.held.append(i)
+
+
+def add_keyframe_priors(graph: KeyframeGraph, kmap: KeyframeMap, i: int, config: GraphConfig,
+                        geometry: bool, semantics: bool) -> None:
+    """Keyframe i's own factors: the zero-code prior on its depth code (and, in RGB-D mode, its
+    depth measurement) when ``geometry``; the prior on its semantic code (and the optional
+    label prior) when ``semantics`` and it has one."""
+    kf = kmap[i]
+    L = config.level
     if geometry:
-        anchor = gauge if gauge is not None else min(set(involved) - fixed, default=None)
-        if anchor is not None and not (fixed & set(involved)):
-            graph.add(gtsam.PriorFactorPose3(
-                kmap[anchor].pose_key, kmap.pose(anchor),
-                gtsam.noiseModel.Isotropic.Sigma(6, config.gauge_sigma)), "gauge")
-    return graph
+        graph.add(CodePriorFactor(kf.depth_key, kf.depth_code_size, config.depth_prior_sigma))
+        if config.depth_measurement is not None and kf.frame.depth is not None:
+            graph.add(DepthMeasurementFactor(kf.level(L), kf.depth_key,
+                                             downsample_depth(kf.frame.depth, L),
+                                             config=config.depth_measurement))
+    if semantics and kf.semantic_code_size:
+        graph.add(CodePriorFactor(kf.semantic_key, kf.semantic_code_size,
+                                  config.semantic_prior_sigma))
+        if config.label_prior is not None:
+            graph.add(LabelPriorFactor(kf.level(L), kf.semantic_key, config.label_prior))
+
+
+def add_pose_anchor(graph: KeyframeGraph, kmap: KeyframeMap, i: int, sigma: float,
+                    kind: str) -> None:
+    """A prior holding keyframe i's pose at its current estimate (the gauge: ``kind`` "gauge")."""
+    graph.add(gtsam.PriorFactorPose3(kmap[i].pose_key, kmap.pose(i),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, sigma)), kind)
 
 
 def _hold(graph, kmap, i, geometry, semantics, sigma):
     kf = kmap[i]
     if geometry:
-        graph.add(gtsam.PriorFactorPose3(kf.pose_key, kmap.pose(i),
-                                         gtsam.noiseModel.Isotropic.Sigma(6, sigma)), "fixed")
+        add_pose_anchor(graph, kmap, i, sigma, "fixed")
         graph.add(gtsam.PriorFactorVector(kf.depth_key, kmap.depth_code(i),
                                           gtsam.noiseModel.Isotropic.Sigma(kf.depth_code_size,
                                                                            sigma)), "fixed")

@@ -30,6 +30,9 @@ class StageReport:
     errors: List[float]
     faults: List[str]
     graph: gtsam.NonlinearFactorGraph
+    # marginals of the estimate, where the solver keeps them (the incremental backend's iSAM2:
+    # anything with ``marginalCovariance(key)``); None: computed from ``graph`` when needed
+    marginals: Optional[object] = None
 
     @property
     def improved(self) -> bool:

@@ -50,7 +50,12 @@ def parse_args(argv=None):
                    help="diagnostics: keyframe decoders built from ground-truth depth and labels "
                         "(scenecode_graph.oracle) instead of the network: isolates tracking and "
                         "mapping from the network's errors; needs depth and labels")
-    p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
+    p.add_argument("--solver", choices=("lm", "isam2"), default="lm",
+                   help="solver of each window update and of the final refinement")
+    p.add_argument("--backend", choices=("window", "isam2"), default="window",
+                   help="mapping: the sliding window (default; its updates use --solver) or "
+                        "one incremental iSAM2 over the whole map (more accurate on training "
+                        "rooms, but each update's cost grows with the map: benchmarks/README)")
     p.add_argument("--start", type=int_at_least(0), default=0, help="first frame")
     p.add_argument("--end", type=int, default=None, help="frame to stop before")
     p.add_argument("--stride", type=_positive, default=1, help="use every n-th frame")
@@ -158,7 +163,7 @@ def slam_config(args):
     mapping = replace(base.mapping, graph=replace(base.mapping.graph, level=args.mapping_level),
                       solver=replace(base.mapping.solver, method=args.solver))
     return replace(base, window=args.window, link_neighbours=args.link_neighbours,
-                   rgbd=args.rgbd, mapping=mapping)
+                   rgbd=args.rgbd, mapping=mapping, backend=args.backend)
 
 
 def run(args) -> dict:
@@ -215,7 +220,8 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
         if stages:
             final = stages[-1].graph
             changed = sorted(set(keyframes_moved_by(stages)) | set(changed))
-            update_uncertainty(slam.kmap, final, changed)
+            # the incremental backend's iSAM2 has the whole map's marginals at hand
+            update_uncertainty(slam.kmap, final, changed, marginals=stages[-1].marginals)
             nodes, edges = graph_elements(final, final.kinds)
             logger.log_graph(nodes, edges)
         for i in changed:

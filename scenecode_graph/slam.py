@@ -16,7 +16,10 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
 3. **Mapping** links every keyframe of the sliding window (the last ``window`` keyframes) to
    its ``link_neighbours`` predecessors where they overlap, in both directions, and optimises
    the window with the staged schedule (``mapping.optimise_map``); predecessors outside the
-   window are held fixed, so the cost of an update stays bounded as the map grows.
+   window are held fixed, so the cost of an update stays bounded as the map grows. With
+   ``backend="isam2"`` one iSAM2 holds the whole map instead (``incremental.IncrementalMap``):
+   each keyframe adds its links to its ``link_neighbours`` predecessors, nothing is held, and
+   iSAM2 relinearises only what moves.
 
 At the end of a sequence ``refine`` can optimise all keyframes together, once (offline: its cost
 grows with the map; not done by default, see benchmarks/README.md).
@@ -71,6 +74,14 @@ class SlamConfig:
     # tracked against the current keyframe
     keyframe_inlier_drop: float = 0.8
     rgbd: bool = False
+    # "window": the sliding window, solved afresh per keyframe (mapping.solver); "isam2": one
+    # incremental iSAM2 over the whole map (incremental.IncrementalMap), relinearising a
+    # variable when its step exceeds isam2_relinearize_threshold (rad, m or code units), and
+    # only in the last isam2_relinearize_window keyframes if that is set (None: in all; the
+    # cost of an update then grows with the map, see benchmarks/README.md)
+    backend: str = "window"
+    isam2_relinearize_threshold: float = 1e-3
+    isam2_relinearize_window: Optional[int] = None
 
     def __post_init__(self):
         # the keyframe rule and the pairs' overlap test work at pyramid level 2
@@ -88,6 +99,8 @@ class SlamConfig:
         check_config("SlamConfig", "keyframe_inlier_drop", self.keyframe_inlier_drop,
                      bool(np.isfinite(self.keyframe_inlier_drop)
                           and self.keyframe_inlier_drop >= 0), "finite and >= 0")
+        check_config("SlamConfig", "backend", self.backend,
+                     self.backend in ("window", "isam2"), "'window' or 'isam2'")
         levels = range(self.pyramid_levels)
         check_config("SlamConfig", "mapping.graph.level", self.mapping.graph.level,
                      self.mapping.graph.level in levels,
@@ -153,6 +166,12 @@ class SemanticSlam:
             # a copy: the caller's config is not changed
             graph = replace(config.mapping.graph, depth_measurement=ResidualConfig.default("depth"))
             self.config = replace(config, mapping=replace(config.mapping, graph=graph))
+        self.incremental = None
+        if self.config.backend == "isam2":
+            from .incremental import IncrementalMap
+            self.incremental = IncrementalMap(self.kmap, self.config.mapping,
+                                              self.config.isam2_relinearize_threshold,
+                                              self.config.isam2_relinearize_window)
 
     @property
     def trajectory(self) -> List[tuple]:
@@ -257,11 +276,15 @@ class SemanticSlam:
         after the last frame unless ``--no-final-refinement``). Each keyframe is linked as in
         mapping (to its ``link_neighbours`` predecessors where they overlap) and the first
         keyframe's pose is the gauge. Unlike a window update its cost grows with the map.
+        It is a batch solve with either backend (the incremental one is rebuilt at its result
+        before the next keyframe).
         Frames follow their keyframes (``trajectory``). A map whose links fall apart into
         groups (no link crosses from one to the other) is refined group by group, each with its
         own gauge. Returns one list of stage reports per group, oldest group first ([] with no
         links)."""
         pairs = self._pairs(range(len(self.kmap)))
+        if self.incremental is not None:
+            self.incremental.stale = True
         return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
                              gauge=min(k for p in group for k in p),
                              callback=self.stage_callback)
@@ -283,6 +306,14 @@ class SemanticSlam:
         """Optimise the sliding window around the new keyframe."""
         cfg = self.config
         indices = self.kmap.indices
+        if self.incremental is not None:
+            pairs = self._pairs([len(indices) - 1])
+            if not pairs and len(indices) > 1:
+                warnings.warn(f"keyframe {new} overlaps none of its {cfg.link_neighbours} "
+                              f"predecessors; not linked (a weak prior holds its pose)")
+            reports = self.incremental.add(new, pairs, callback=self.stage_callback)
+            touched = {gtsam.Symbol(k).index() for r in reports for k in r.graph.keyVector()}
+            return reports, len(touched)
         window = indices[-cfg.window:]
         pairs = self._pairs(range(max(0, len(indices) - cfg.window), len(indices)))
         if not pairs:

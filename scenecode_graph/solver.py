@@ -93,9 +93,9 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             result.faults = faults + result.faults
             return result
         except RuntimeError as exc:
-            if not _is_indeterminate(exc):
+            if not is_indeterminate(exc):
                 raise
-            name = _offending_symbol(str(exc))
+            name = offending_symbol(str(exc))
             if attempt == 0:
                 fault = (f"indeterminate system near {name}: retried with weak priors on "
                          f"every variable (sigma {config.fallback_prior_sigma})")
@@ -154,7 +154,7 @@ def _run(graph, values, config, callback) -> SolveResult:
             current, e = None, math.inf
             warnings.warn(f"scenecode_graph.solver: {exc}")
         if not math.isfinite(e) or e > config.divergence_factor * max(e0, 1e-12) or \
-                not _all_valid(current):
+                not all_valid(current):
             warnings.warn(f"scenecode_graph.solver: diverged at iteration {it} (error {e:.4g}, "
                           f"initial {e0:.4g}); returning the last good estimate")
             faults.append(f"diverged at iteration {it}")
@@ -184,16 +184,16 @@ def _undetermined(graph, values) -> List[str]:
     except FactorError as exc:  # its cost was finite there, but not its linearisation
         fault = f"the determinacy check could not linearise the solution ({exc})"
     except RuntimeError as exc:
-        if not _is_indeterminate(exc):
+        if not is_indeterminate(exc):
             raise
-        fault = (f"indeterminate system near {_offending_symbol(str(exc))}: "
+        fault = (f"indeterminate system near {offending_symbol(str(exc))}: "
                  f"Levenberg-Marquardt's damping gave it no step in the undetermined "
                  f"direction, which kept its starting value")
     warnings.warn(f"scenecode_graph.solver: {fault}")
     return [fault]
 
 
-def _is_indeterminate(exc: RuntimeError) -> bool:
+def is_indeterminate(exc: RuntimeError) -> bool:
     msg = str(exc)
     return "Indeterminate" in msg or "indeterminant" in msg.lower()
 
@@ -202,7 +202,7 @@ def _error(graph, values) -> float:
     return float(graph.error(values))
 
 
-def _all_valid(values: gtsam.Values) -> bool:
+def all_valid(values: gtsam.Values) -> bool:
     """Every value finite and every rotation still orthonormal (to 1e-6): a pose that has
     drifted off SO(3) is a fault, not an estimate (see ``slam._orthonormal``)."""
     for key in values.keys():
@@ -239,7 +239,7 @@ def _without_key(graph, key) -> gtsam.NonlinearFactorGraph:
     return g
 
 
-def _offending_symbol(message: str) -> str:
+def offending_symbol(message: str) -> str:
     m = re.search(r"Symbol:\s*([A-Za-z])(\d+)", message)
     return f"{m.group(1)}{m.group(2)}" if m else "an unknown variable"
 

@@ -28,8 +28,11 @@ def depth_std_map(prox_jacobian: np.ndarray, prox: np.ndarray, covariance: np.nd
 
 
 def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
-                       indices: Iterable[int], level: int = 0) -> Dict[int, bool]:
-    """Compute depth-std and entropy maps of keyframes ``indices`` from ``graph``'s marginals.
+                       indices: Iterable[int], level: int = 0,
+                       marginals=None) -> Dict[int, bool]:
+    """Compute depth-std and entropy maps of keyframes ``indices`` from ``graph``'s marginals
+    (or from ``marginals``, anything with ``marginalCovariance(key)`` such as the incremental
+    backend's iSAM2, which holds the whole map's).
 
     Returns, per keyframe, whether its covariance was available (an indeterminate system
     leaves the keyframe's previous maps in place, with a warning, instead of failing). A
@@ -41,12 +44,13 @@ def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
     ok = {i: False for i in indices if i in held}
     indices = [i for i in indices if i not in held]
     values = values_used_by(kmap.values, graph)
-    try:
-        marginals = gtsam.Marginals(graph, values)
-    except RuntimeError as exc:
-        warnings.warn(f"marginals unavailable ({str(exc).strip().splitlines()[0]}); "
-                      "uncertainty maps not updated")
-        return ok | {i: False for i in indices}
+    if marginals is None:
+        try:
+            marginals = gtsam.Marginals(graph, values)
+        except RuntimeError as exc:
+            warnings.warn(f"marginals unavailable ({str(exc).strip().splitlines()[0]}); "
+                          "uncertainty maps not updated")
+            return ok | {i: False for i in indices}
     for i in indices:
         kf = kmap[i]
         kf.semantic_entropy = entropy_from_logits(kmap.logits(i, level))

@@ -283,14 +283,14 @@ def test_divergence_returns_last_good_estimate():
 
 
 def test_a_pose_that_is_no_longer_a_rotation_counts_as_divergence():
-    from scenecode_graph.solver import _all_valid
+    from scenecode_graph.solver import all_valid
     good = gtsam.Values()
     good.insert(X(0), gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, 2.0, 3.0])))
     good.insert(S(0), np.zeros(3))
-    assert _all_valid(good)
+    assert all_valid(good)
     bad = gtsam.Values()
     bad.insert(X(0), gtsam.Pose3(np.diag([1e17, 1e17, 1e17, 1.0])))  # as a huge Expmap step gives
-    assert not _all_valid(bad)
+    assert not all_valid(bad)
 
 
 def test_fusion_pairings_link_the_views_they_name():

@@ -65,3 +65,9 @@ def test_photometric_occlusion_option_reaches_the_mapping_config_and_is_off_by_d
     photometric = config.mapping.graph.photometric
     assert (photometric.occlusion_threshold, photometric.occlusion_weight) == (0.1, 0.1)
     assert config.rgbd and photometric.stride == slam.SlamConfig().mapping.graph.photometric.stride
+
+
+def test_backend_option_reaches_the_slam_config_and_is_the_window_by_default():
+    assert slam.slam_config(False).backend == "window"
+    config = slam.slam_config(False, None, "isam2")
+    assert config.backend == "isam2" and config.mapping == slam.SlamConfig().mapping

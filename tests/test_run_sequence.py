@@ -43,6 +43,36 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
 
 
+def test_the_incremental_backend_runs_end_to_end_with_its_own_uncertainty(tmp_path,
+                                                                          untrained_model_path,
+                                                                          monkeypatch):
+    from scenecode_graph import uncertainty
+    calls = []
+    real = uncertainty.update_uncertainty
+
+    def spy(kmap, graph, indices, level=0, marginals=None):
+        calls.append(marginals)
+        ok = real(kmap, graph, indices, level, marginals)
+        assert all(ok.values())  # iSAM2 holds no keyframe fixed: every map is updated
+        for i in ok:
+            std = kmap[i].depth_std
+            assert np.isfinite(std).all() and np.median(std) > 1e-4
+        return ok
+    monkeypatch.setattr(uncertainty, "update_uncertainty", spy)
+    out = tmp_path / "out"
+    rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", "off", "--quiet",
+                            "--no-final-refinement", "--backend", "isam2"])
+    assert rc == 0
+    assert calls and all(m is not None for m in calls)  # from iSAM2, not a Marginals rebuild
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["ate_rmse_m"] < 0.1
+    assert metrics["depth_abs_rel_optimised"] < metrics["depth_abs_rel_zero_code"]
+    keyframes = (out / "keyframes.txt").read_text().splitlines()[1:]
+    for line in keyframes:
+        assert (out / "keyframes" / f"kf_{int(line.split()[0]):06d}_depth_std.png").exists()
+
+
 def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
                                                                        untrained_model_path):
     def run(name, *extra):
@@ -148,10 +178,11 @@ def test_options_change_only_what_they_name_in_the_library_config():
     assert not run_sequence.parse_args(["--no-final-refinement"]).final_refinement
     cfg = run_sequence.slam_config(run_sequence.parse_args(
         ["--solver", "isam2", "--window", "3", "--mapping-level", "2", "--rgbd",
-         "--link-neighbours", "3"]))
+         "--link-neighbours", "3", "--backend", "isam2"]))
     default = SlamConfig()
     assert (cfg.mapping.solver.method, cfg.window, cfg.mapping.graph.level, cfg.rgbd,
-            cfg.link_neighbours) == ("isam2", 3, 2, True, 3)
+            cfg.link_neighbours, cfg.backend) == ("isam2", 3, 2, True, 3, "isam2")
+    assert default.backend == "window"
     assert cfg.mapping.graph.semantic == default.mapping.graph.semantic  # stride kept
     assert cfg.mapping.solver.max_iterations == default.mapping.solver.max_iterations
 

@@ -18,10 +18,11 @@ def frames():
                                   baseline="small"))
 
 
-@pytest.mark.parametrize("method", ["lm", "isam2"])
-def test_slam_tracks_maps_and_fuses(frames, method):
+@pytest.mark.parametrize("method, backend", [("lm", "window"), ("isam2", "window"),
+                                             ("lm", "isam2")])
+def test_slam_tracks_maps_and_fuses(frames, method, backend):
     from dataclasses import replace
-    config = SlamConfig()
+    config = SlamConfig(backend=backend)
     config = replace(config, mapping=replace(
         config.mapping, solver=replace(config.mapping.solver, method=method)))
     slam = SemanticSlam(OracleDecoder(), config)

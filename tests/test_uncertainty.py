@@ -88,9 +88,9 @@ def test_run_sequence_leaves_the_maps_of_held_keyframes_alone(tmp_path, monkeypa
     from scenecode_graph import run_sequence, uncertainty
     calls, real = [], uncertainty.update_uncertainty
 
-    def spy(kmap, graph, indices, level=0):
+    def spy(kmap, graph, indices, level=0, marginals=None):
         calls.append((list(graph.held), list(indices)))
-        return real(kmap, graph, indices, level)
+        return real(kmap, graph, indices, level, marginals)
     monkeypatch.setattr(uncertainty, "update_uncertainty", spy)
     assert run_sequence.main(["--oracle", "--frames", "20", "--window", "2", "--model",
                               str(untrained_model_path), "--out", str(tmp_path / "out"),

@@ -1,0 +1,243 @@
+"""The incremental backend (one iSAM2 over the whole map) on known truth: oracle decoders."""
+import warnings
+from collections import Counter
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors import ResidualConfig
+from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.graph_builder import GraphConfig, build_graph
+from scenecode_graph.incremental import IncrementalMap
+from scenecode_graph.keyframes import KeyframeMap
+from scenecode_graph.keys import X, value_at
+from scenecode_graph.mapping import MappingConfig
+from scenecode_graph.oracle import oracle_decoding
+from scenecode_graph.solver import SolverConfig, solve
+from scenecode_graph.uncertainty import update_uncertainty
+
+W, H = 64, 48
+PAIRS = {1: [(0, 1), (1, 0)], 2: [(0, 2), (2, 0), (1, 2), (2, 1)]}
+# oracle codes are drawn from N(0, I) and oracle depths agree exactly between views (as in
+# test_backend): loose code priors and a sensor-like geometric sigma
+GRAPH = GraphConfig(level=2, depth_prior_sigma=10.0, semantic_prior_sigma=10.0,
+                    geometric=ResidualConfig.default("geometric").with_(sigma=0.05))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(SyntheticSequence(seed=5, num_frames=3, width=W, height=H, baseline="small"))
+
+
+def three_view_map(frames, seed=0, cs=4):
+    rng = np.random.default_rng(seed)
+    kmap = KeyframeMap()
+    for i, f in enumerate(frames[:3]):
+        kmap.add(f, oracle_decoding(f, rng, rng.normal(size=8), rng.normal(size=cs)), f.pose,
+                 index=i)
+    for i, d in ((1, [0.01, -0.01, 0.01, 0.02, -0.02, 0.01]),
+                 (2, [-0.01, 0.01, 0.0, -0.02, 0.01, 0.02])):
+        kmap.values.update(X(i), frames[i].pose.retract(np.array(d)))  # start off the truth
+    return kmap
+
+
+def grow(kmap, iterations=30, **kwargs):
+    config = MappingConfig(graph=GRAPH, solver=SolverConfig(max_iterations=iterations,
+                                                            relative_tolerance=1e-9))
+    inc = IncrementalMap(kmap, config, relinearize_threshold=kwargs.pop("threshold", 0.0),
+                         **kwargs)
+    reports = [inc.add(k, PAIRS.get(k, [])) for k in (0, 1, 2)]
+    return inc, reports
+
+
+def test_incremental_graph_is_the_batch_graph_and_reaches_its_optimum(frames):
+    batch_map, inc_map = three_view_map(frames), three_view_map(frames)
+    pairs = PAIRS[1] + PAIRS[2]
+    graph = build_graph(batch_map, pairs, "joint", GRAPH, gauge=0)
+    lm = solve(graph, batch_map.values, SolverConfig("lm", max_iterations=40,
+                                                     relative_tolerance=1e-9))
+    inc, reports = grow(inc_map)
+    # the same factors as the batch joint stage, added a keyframe at a time
+    assert Counter(inc.factors.kinds) == Counter(graph.kinds)
+    assert [r.stage for r in reports[2]] == ["geometry", "joint"]
+    for step in reports[1] + reports[2]:
+        assert step.errors[-1] < step.errors[0], step.stage
+        assert step.faults == []
+    # the map holds iSAM2's estimate
+    estimate = inc.isam.calculateEstimate()
+    for key in inc_map.values.keys():
+        a, b = value_at(inc_map.values, key), value_at(estimate, key)
+        assert (a.equals(b, 1e-12) if isinstance(a, gtsam.Pose3)
+                else np.allclose(a, b, atol=1e-12))
+    # both end at the optimum of the whole graph. The dense cost is only piecewise smooth
+    # (bilinear cells, pixels entering the view) and flat along the valley the random oracle
+    # semantics leave: within 1 % in cost and 6 mm / 0.2 deg in pose (measured: 0.2 %, 5 mm),
+    # and as near the truth as LM, to 3 mm (both 2-3 cm: the semantic terms pull)
+    e_lm, e_inc = graph.error(lm.values), graph.error(inc_map.values)
+    assert e_lm < 0.15 * lm.errors[0]
+    assert e_inc == pytest.approx(e_lm, rel=0.01)
+    for i in (1, 2):
+        d = lm.values.atPose3(X(i)).localCoordinates(inc_map.pose(i))
+        assert np.abs(d[:3]).max() < np.deg2rad(0.2) and np.abs(d[3:]).max() < 6e-3
+        off_inc = np.linalg.norm(frames[i].pose.localCoordinates(inc_map.pose(i))[3:])
+        off_lm = np.linalg.norm(frames[i].pose.localCoordinates(lm.values.atPose3(X(i)))[3:])
+        assert off_inc < off_lm + 3e-3
+
+
+@pytest.mark.parametrize("window", [1, None])
+def test_a_relinearisation_window_bounds_what_is_relinearised(frames, window):
+    kmap = three_view_map(frames)
+    inc, _ = grow(kmap, iterations=3, relinearize_window=window)
+    before = inc.isam.calculateEstimate()
+    result = inc._update()
+    # threshold 0: every variable is due; the window keeps keyframes 0 and 1 (3 variables
+    # each) at their linearisation point ...
+    assert result.getVariablesRelinearized() == (3 if window == 1 else 9)
+    # ... and they still move, through the linear system
+    d = before.atPose3(X(1)).localCoordinates(inc.isam.calculateEstimate().atPose3(X(1)))
+    assert np.abs(d).max() > 0
+
+
+def test_refused_links_and_keyframes(frames):
+    kmap = three_view_map(frames)
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH))
+    inc.add(0, [])
+    with pytest.raises(ValueError, match="keyframe 0 was already added"):
+        inc.add(0, [])
+    with pytest.raises(ValueError, match=r"missing: \[1\]"):
+        inc.add(2, [(1, 2), (2, 1)])
+    with pytest.raises(ValueError, match="must each involve 1"):
+        inc.add(1, [(0, 2)])
+    with pytest.raises(Exception, match="relinearize_threshold"):
+        IncrementalMap(kmap, relinearize_threshold=-1.0)
+
+
+def test_an_unlinked_keyframe_gets_a_weak_pose_prior_and_stays_determined(frames):
+    kmap = three_view_map(frames)
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH))
+    inc.add(0, [])
+    reports = inc.add(1, [])  # no links: only its own priors, and a weak one on its pose
+    assert inc.factors.kinds.count("prior_pose") == 1 and inc.factors.kinds.count("gauge") == 1
+    assert all(r.faults == [] for r in reports)
+    assert kmap.pose(1).equals(frames[1].pose.retract(
+        np.array([0.01, -0.01, 0.01, 0.02, -0.02, 0.01])), 1e-9)
+    inc.add(2, PAIRS[2])  # later links still reach it
+
+
+def test_an_indeterminate_update_is_retried_with_weak_priors_then_without_links(frames,
+                                                                                monkeypatch):
+    kmap = three_view_map(frames)
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH))
+    inc.add(0, [])
+    real_update, real_rebuild = IncrementalMap._update, IncrementalMap._rebuild
+    raised = {"update": set(), "rebuild": 0}
+
+    def indeterminate(name):
+        return RuntimeError(f"\nIndeterminant linear system detected while working near "
+                            f"variable\n8646911284551352321 (Symbol: {name}).\n")
+
+    def update(self, new=None, values=None):  # each keyframe's first update fails, once
+        k = self.keyframes[-1]
+        if new is not None and new.size() and k not in raised["update"]:
+            raised["update"].add(k)
+            raise indeterminate(f"x{k}")
+        return real_update(self, new, values)
+    monkeypatch.setattr(IncrementalMap, "_update", update)
+    with pytest.warns(UserWarning, match="indeterminate system near x1: retried with weak"):
+        reports = inc.add(1, PAIRS[1])
+    assert len(reports[0].faults) == 1 and "retried with weak priors" in reports[0].faults[0]
+    assert inc.factors.kinds.count("fallback_prior") == 2  # pose and depth code of keyframe 1
+    assert reports[0].errors[-1] < reports[0].errors[0]
+
+    def rebuild(self, extra):  # the weak priors do not help either, the first time
+        if raised["rebuild"] == 0:
+            raised["rebuild"] += 1
+            raise indeterminate("x2")
+        return real_rebuild(self, extra)
+    monkeypatch.setattr(IncrementalMap, "_rebuild", rebuild)
+    links = inc.factors.kinds.count("photometric")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reports = inc.add(2, PAIRS[2])
+    said = [str(w.message) for w in caught]
+    assert any("x2: retried with weak priors" in m for m in said)
+    assert any(m.endswith("dropped keyframe 2's links") for m in said)
+    assert reports[0].faults[-1].endswith("dropped keyframe 2's links")
+    # none of keyframe 2's links, in either step
+    assert inc.factors.kinds.count("photometric") == links
+    assert not any(2 in {gtsam.Symbol(k).index() for k in inc.factors.at(i).keys()}
+                   and len(inc.factors.at(i).keys()) > 1 for i in range(inc.factors.size()))
+    assert np.isfinite(reports[0].errors).all() and np.isfinite(reports[1].errors).all()
+
+
+def test_a_diverging_update_keeps_the_last_good_estimate_and_rebuilds(frames, monkeypatch):
+    kmap = three_view_map(frames, cs=0)  # no semantic step after the geometry one
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH, solver=SolverConfig(max_iterations=5)))
+    inc.add(0, [])
+    seen = []
+    real_error = IncrementalMap._error
+
+    def explodes_at_the_second_iterate(graph, values):
+        seen.append(values)
+        return np.inf if len(seen) == 3 else real_error(graph, values)
+    monkeypatch.setattr(IncrementalMap, "_error", staticmethod(explodes_at_the_second_iterate))
+    with pytest.warns(UserWarning, match="diverged at iteration 2"):
+        report = inc.add(1, PAIRS[1])[0]
+    assert report.stage == "geometry"
+    assert report.faults[0].startswith("keyframe 1, geometry: diverged at iteration 2")
+    assert len(report.errors) == 2 and np.isfinite(report.errors).all()
+    assert kmap.pose(1).equals(seen[1].atPose3(X(1)), 1e-12)  # the first iterate, kept
+    monkeypatch.setattr(IncrementalMap, "_error", staticmethod(real_error))
+    inc.add(2, PAIRS[2])  # the rebuilt iSAM2 goes on
+    assert np.isfinite(inc.factors.error(kmap.values))
+
+
+def test_uncertainty_from_isam2_matches_the_whole_graphs_marginals(frames):
+    kmap = three_view_map(frames)
+    inc, reports = grow(kmap)
+    last = reports[-1][-1]
+    assert last.marginals is inc.isam
+    ok = update_uncertainty(kmap, last.graph, [0, 1, 2], level=2, marginals=last.marginals)
+    assert all(ok.values())
+    from_isam = [kmap[i].depth_std.copy() for i in (0, 1, 2)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert all(update_uncertainty(kmap, inc.factors, [0, 1, 2], level=2).values())
+    # iSAM2's marginals are at its linearisation point, one Gauss-Newton step from the
+    # estimate that gtsam.Marginals linearises at: 0.2 % apart (measured)
+    for i, std in enumerate(from_isam):
+        np.testing.assert_allclose(std, kmap[i].depth_std, rtol=5e-3, atol=1e-6)
+
+
+def test_slam_refine_then_more_frames_rebuilds_isam2_at_the_refined_map(monkeypatch):
+    from scenecode_graph.data.synthetic import held_out_seed
+    from scenecode_graph.oracle import OracleDecoder
+    from scenecode_graph.slam import SemanticSlam, SlamConfig
+    seq = list(SyntheticSequence(seed=held_out_seed(1), num_frames=16, width=128, height=96,
+                                 baseline="small"))
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(backend="isam2"))
+    for f in seq[:9]:
+        slam.process(f)
+    assert len(slam.kmap) >= 2 and slam.incremental.keyframes == slam.kmap.indices
+    slam.refine()
+    assert slam.incremental.stale
+    refined = gtsam.Values(slam.kmap.values)
+    rebuilt_at = []
+    real_rebuild = IncrementalMap._rebuild
+
+    def spy(self, extra):
+        rebuilt_at.append(gtsam.Values(self.kmap.values))
+        return real_rebuild(self, extra)
+    monkeypatch.setattr(IncrementalMap, "_rebuild", spy)
+    reports = [slam.process(f) for f in seq[9:]]
+    assert any(r.is_keyframe for r in reports) and not slam.incremental.stale
+    assert slam.incremental.keyframes == slam.kmap.indices
+    # rebuilt once, at the refined map (not at iSAM2's own older estimate)
+    assert len(rebuilt_at) == 1
+    for key in refined.keys():
+        a, b = value_at(refined, key), value_at(rebuilt_at[0], key)
+        assert (a.equals(b, 0) if isinstance(a, gtsam.Pose3) else np.array_equal(a, b))
+    estimate = slam.incremental.isam.calculateEstimate()
+    for k in slam.kmap.indices:
+        assert slam.kmap.pose(k).equals(estimate.atPose3(X(k)), 1e-12)
