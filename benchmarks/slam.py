@@ -6,8 +6,9 @@
 Per sequence and mode: ATE RMSE (SE3 and Sim3 alignment), depth abs-rel and mIoU of zero-code and
 optimised keyframes, frames per second overall, tracking frames per second (frames that are not
 keyframes), and the time of each mapping update against the number of keyframes in its window
-and in the map (the sliding window keeps it bounded). Writes ``benchmarks/results/slam.json``
-and ``benchmarks/results/slam_mapping.png``.
+and in the map (the sliding window keeps it bounded; with ``--backend isam2`` the "window" is
+the keyframes whose factors the update's error covers, and nothing bounds the cost). Writes
+``benchmarks/results/slam.json`` and ``benchmarks/results/slam_mapping.png``.
 """
 from __future__ import annotations
 
@@ -150,7 +151,7 @@ def plot(results, path: Path):
             ax.scatter(n, ms, s=6, label=mode, alpha=0.6)
     ax.set_xlabel("keyframes in the map")
     ax.set_ylabel("mapping update (ms)")
-    ax.set_title("sliding-window mapping cost as the map grows", fontsize=9)
+    ax.set_title("mapping cost as the map grows", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path)

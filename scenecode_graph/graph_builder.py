@@ -136,6 +136,9 @@ def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tu
     semantic one when ``semantic`` is "full" (SemanticFactor: codes, poses and A's depth move)
     or "fixed" (FixedAssociationSemanticFactor: the association frozen at the current
     estimate, only the semantic codes move)."""
+    if semantic not in (None, "full", "fixed"):
+        raise ValueError(f"add_pair_factors: semantic must be None, 'full' or 'fixed', "
+                         f"not {semantic!r}")
     L = config.level
     for a, b in pairs:
         ka, kb = kmap[a], kmap[b]

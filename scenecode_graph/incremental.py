@@ -25,11 +25,19 @@ overlaps none of its predecessors gets a weak prior at its tracked pose
 
 The error recorded per iteration is that of the factors on the keyframes the new links join (the
 part of the map the update is about; the whole map's error would evaluate every dense factor on
-every iteration). Faults, as in ``solver``, reported in the stage's faults with a warning, never
-a crash: an indeterminate system is retried with weak priors on the new keyframe's variables,
-then without its links; an update that diverges (error not finite or above
-``divergence_factor`` x its start, a pose off SO(3), a factor refusing the trial point) keeps
-the last good estimate, and iSAM2 is rebuilt there from all its factors.
+every iteration). Faults, as in ``solver``, are reported in the stage's faults with a warning,
+not raised:
+
+* the update adding a keyframe's factors fails (an indeterminate system, or a factor refusing
+  the start as not finite): iSAM2 is rebuilt from its factors with weak priors
+  (``fallback_prior_sigma``) on the new variables; failing that, without the keyframe's links
+  (in both steps); failing that, with weak priors on every variable as well;
+* a later update diverges (error not finite or above ``divergence_factor`` x the step's start,
+  a pose off SO(3), a factor refusing the trial point, an indeterminate system): the map keeps
+  the last good estimate, and iSAM2 is rebuilt there with Powell's dogleg steps (a trust
+  region) from then on; the map takes the rebuild's first step only if it lowers the error,
+  else iSAM2 is rebuilt at the map again before its next update. After every step the map holds
+  iSAM2's estimate, or ``stale`` says it does not.
 """
 from __future__ import annotations
 
@@ -97,8 +105,6 @@ class IncrementalMap:
         if missing or any(k not in p for p in pairs):
             raise ValueError(f"IncrementalMap: keyframe {k}'s links {list(pairs)} must each "
                              f"involve {k} and a keyframe already added (missing: {missing})")
-        if self.stale:
-            self._rebuild(gtsam.NonlinearFactorGraph())
         kf = kmap[k]
         linked = others | {k}
         geometry = KeyframeGraph()
@@ -129,37 +135,40 @@ class IncrementalMap:
               linked: Set[int], callback) -> StageReport:
         cfg = self.config.solver
         faults: List[str] = []
+        if self.stale:
+            self._rebuild_or_anchor(k, faults)
         new_values = gtsam.Values()
         for key in new_keys:
             new_values.insert(key, value_at(self.kmap.values, key))
         try:
             self._update(new, new_values)
-        except RuntimeError as exc:
-            if not is_indeterminate(exc):
+        except (RuntimeError, FactorError) as exc:
+            if isinstance(exc, RuntimeError) and not is_indeterminate(exc):
                 raise
-            new = self._recover(new, new_keys, k, str(exc), faults)
+            new = self._recover(new, new_keys, k, exc, faults)
         self._append(new)
         local = self._local_graph(linked)
         good = gtsam.Values(self.kmap.values)  # the last good estimate: the map's, to start
         errors = [self._error(local, good)]
         for it in range(1, cfg.max_iterations + 1):
-            try:
-                if it > 1:
-                    self._update()
-                current = self.isam.calculateEstimate()
-                e = self._error(local, current)
-            except FactorError as exc:  # a trial point the factors refuse as not finite
-                current, e = None, math.inf
-                warnings.warn(f"scenecode_graph.incremental: {exc}")
-            if not math.isfinite(e) or e > cfg.divergence_factor * max(errors[0], 1e-12) or \
-                    not all_valid(current):
+            current, e = self._iterate(local, first=it == 1)
+            if not self._acceptable(e, errors[0], current):
                 fault = (f"keyframe {k}, {stage}: diverged at iteration {it} (error {e:.4g}, "
                          f"start {errors[0]:.4g}); kept the last good estimate and rebuilt "
-                         f"iSAM2 there")
+                         f"iSAM2 there, with dogleg steps from now on")
                 warnings.warn(f"scenecode_graph.incremental: {fault}")
                 faults.append(fault)
                 self.kmap.update(good)
-                self._rebuild(gtsam.NonlinearFactorGraph())
+                self.dogleg = True  # a trust region: the undamped step is what broke
+                self._rebuild_or_anchor(k, faults)
+                # the rebuild steps from the kept estimate; the map follows only if that
+                # lowers the error, else iSAM2 is rebuilt again before its next update
+                current, e = self._iterate(local, first=True)
+                if self._acceptable(e, errors[0], current) and e <= errors[-1]:
+                    errors.append(e)
+                    good = current
+                else:
+                    self.stale = True
                 break
             errors.append(e)
             good = current
@@ -168,15 +177,40 @@ class IncrementalMap:
             if abs(errors[-2] - e) <= cfg.relative_tolerance * max(errors[-2], 1e-12):
                 break
         self.kmap.update(good)
+        # the live iSAM2: its marginals are this estimate's until its next update
         return StageReport(stage, errors, faults, local, marginals=self.isam)
 
+    def _iterate(self, local, first: bool):
+        """iSAM2's estimate after one more update (none when ``first``: the update that added
+        the factors was the first) and the local error there; (None, inf) when a factor
+        refuses the trial point as not finite or the update finds the system indeterminate."""
+        try:
+            if not first:
+                self._update()
+            current = self.isam.calculateEstimate()
+            return current, self._error(local, current)
+        except FactorError as exc:
+            warnings.warn(f"scenecode_graph.incremental: {exc}")
+        except RuntimeError as exc:
+            if not is_indeterminate(exc):
+                raise
+            warnings.warn(f"scenecode_graph.incremental: indeterminate update near "
+                          f"{offending_symbol(str(exc))}")
+        return None, math.inf
+
+    def _acceptable(self, e: float, start: float, current) -> bool:
+        return (math.isfinite(e) and e <= self.config.solver.divergence_factor * max(start, 1e-12)
+                and all_valid(current))
+
     # -- faults -----------------------------------------------------------------------------
-    def _recover(self, new: KeyframeGraph, new_keys: List[int], k: int, message: str,
+    def _recover(self, new: KeyframeGraph, new_keys: List[int], k: int, exc: Exception,
                  faults: List[str]) -> KeyframeGraph:
-        """An indeterminate update: iSAM2 is rebuilt from its factors, first with the new ones
-        and weak priors on the new variables, then with the new keyframe's own factors only."""
+        """The update adding keyframe k's factors failed (an indeterminate system, or a factor
+        refusing the start): iSAM2 is rebuilt from its factors, first with the new ones and
+        weak priors on the new variables, then with the new keyframe's own factors only, and
+        last with weak priors on every variable. Returns the factors that were kept."""
         sigma = self.config.solver.fallback_prior_sigma
-        name = offending_symbol(message)
+        name = _fault_name(exc)
         anchored = _copy(new)
         for key in new_keys:
             _add_anchor(anchored, self.kmap.values, key, sigma)
@@ -186,27 +220,53 @@ class IncrementalMap:
                 own.add(new.at(i), new.kinds[i])
         for key in new_keys:
             _add_anchor(own, self.kmap.values, key, sigma)
-        for attempt, (graph, what) in enumerate(
-                ((anchored, f"retried with weak priors on keyframe {k}'s new variables "
-                             f"(sigma {sigma})"),
-                 (own, f"dropped keyframe {k}'s links"))):
-            fault = f"keyframe {k}: indeterminate system near {name}: {what}"
+        everything = _copy(own)
+        for key in self.factors.keyVector():
+            _add_anchor(everything, self.kmap.values, key, sigma)
+        attempts = ((anchored, f"retried with weak priors on keyframe {k}'s new variables "
+                               f"(sigma {sigma})"),
+                    (own, f"dropped keyframe {k}'s links"),
+                    (everything, f"dropped keyframe {k}'s links and put weak priors on every "
+                                 f"variable (sigma {sigma})"))
+        for attempt, (graph, what) in enumerate(attempts):
+            fault = f"keyframe {k}: {name}: {what}"
             warnings.warn(f"scenecode_graph.incremental: {fault}")
             faults.append(fault)
             try:
                 self._rebuild(graph)
-                self._links_dropped = attempt == 1
+                self._links_dropped = attempt > 0
                 return graph
-            except RuntimeError as exc:
-                if not is_indeterminate(exc):
+            except (RuntimeError, FactorError) as again:
+                if isinstance(again, RuntimeError) and not is_indeterminate(again):
                     raise
-                name = offending_symbol(str(exc))
-        raise RuntimeError(f"IncrementalMap: keyframe {k} leaves the system indeterminate "
-                           f"near {name} even without its links")
+                name = _fault_name(again)
+        raise RuntimeError(f"IncrementalMap: keyframe {k}: {name}, even with weak priors on "
+                           f"every variable and without its links")
+
+    def _rebuild_or_anchor(self, k: int, faults: List[str]) -> None:
+        """Rebuild iSAM2 at the map's estimate; if its factors alone leave the system
+        indeterminate there, with weak priors on every variable (kept from then on)."""
+        try:
+            self._rebuild(gtsam.NonlinearFactorGraph())
+            return
+        except RuntimeError as exc:
+            if not is_indeterminate(exc):
+                raise
+            name = _fault_name(exc)
+        sigma = self.config.solver.fallback_prior_sigma
+        anchors = KeyframeGraph()
+        for key in self.factors.keyVector():
+            _add_anchor(anchors, self.kmap.values, key, sigma)
+        fault = (f"keyframe {k}: rebuilding iSAM2: {name}: weak priors on every variable "
+                 f"(sigma {sigma})")
+        warnings.warn(f"scenecode_graph.incremental: {fault}")
+        faults.append(fault)
+        self._rebuild(anchors)
+        self._append(anchors)
 
     def _rebuild(self, extra: gtsam.NonlinearFactorGraph) -> None:
         """A fresh iSAM2 from all the factors so far and ``extra``, linearised at the map's
-        estimate (one batch elimination)."""
+        estimate (one batch elimination, and one step from there)."""
         graph = gtsam.NonlinearFactorGraph(self.factors)
         graph.push_back(extra)
         values = gtsam.Values()
@@ -281,3 +341,9 @@ def _add_anchor(graph: KeyframeGraph, values: gtsam.Values, key: int, sigma: flo
         graph.add(gtsam.PriorFactorVector(key, value,
                                           gtsam.noiseModel.Isotropic.Sigma(len(value), sigma)),
                   "fallback_prior")
+
+
+def _fault_name(exc: Exception) -> str:
+    if isinstance(exc, FactorError):
+        return f"a factor refused the start ({exc})"
+    return f"indeterminate system near {offending_symbol(str(exc))}"

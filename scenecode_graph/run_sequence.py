@@ -211,6 +211,12 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
         if report.is_keyframe:
             on_map_update(slam, report.mapping, [slam.kmap.indices[-1]])
 
+    def log_keyframe(slam, i):
+        kf = slam.kmap[i]
+        logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
+                            slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
+                            kf.depth_std)
+
     def on_map_update(slam, stages, new):
         """Only the keyframes this update moved (and ``new``) are re-logged and re-written;
         every caller passes stages or a new keyframe, so something always changed. Keyframes
@@ -220,15 +226,12 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
         if stages:
             final = stages[-1].graph
             changed = sorted(set(keyframes_moved_by(stages)) | set(changed))
-            # the incremental backend's iSAM2 has the whole map's marginals at hand
+            # the incremental backend's iSAM2 holds the marginals itself (no Marginals rebuild)
             update_uncertainty(slam.kmap, final, changed, marginals=stages[-1].marginals)
             nodes, edges = graph_elements(final, final.kinds)
             logger.log_graph(nodes, edges)
         for i in changed:
-            kf = slam.kmap[i]
-            logger.log_keyframe(i, kf.frame.rgb, kf.frame.camera, slam.kmap.pose(i),
-                                slam.kmap.depth(i), slam.kmap.labels(i), kf.semantic_entropy,
-                                kf.depth_std)
+            log_keyframe(slam, i)
         write_outputs(out, slam, frames_by_index, keyframes=changed)
         # the frames as tracked are the white strip (log_frame); this one follows the map
         logger.log_trajectory("optimised", [p for _, _, p in slam.trajectory])
@@ -266,6 +269,12 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
         if progress is not None:
             progress.close()
     seconds = time.perf_counter() - t0  # uncertainty maps were updated with each window
+    if slam.incremental is not None and not args.final_refinement and len(slam.kmap):
+        # iSAM2 moves keyframes beyond each update's links: every map from its final marginals
+        update_uncertainty(slam.kmap, slam.incremental.factors, slam.kmap.indices,
+                           marginals=slam.incremental.isam)
+        for i in slam.kmap.indices:
+            log_keyframe(slam, i)
     refine_seconds = None
     if args.final_refinement:
         t1 = time.perf_counter()
@@ -284,7 +293,9 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 
 def keyframes_moved_by(stages) -> List[int]:
     """The keyframes a map update's stage graphs estimate: those they touch, less those they
-    hold fixed (``KeyframeGraph.held``)."""
+    hold fixed (``KeyframeGraph.held``). With the incremental backend the graphs are the
+    factors on the new links' keyframes: iSAM2 may also move others a little, which are
+    re-logged when a later update reaches them, and all of them after the last frame."""
     import gtsam
     touched = {gtsam.Symbol(k).index() for a in stages for k in a.graph.keyVector()}
     return sorted(touched - {i for a in stages for i in a.graph.held})

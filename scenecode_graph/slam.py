@@ -276,8 +276,10 @@ class SemanticSlam:
         after the last frame unless ``--no-final-refinement``). Each keyframe is linked as in
         mapping (to its ``link_neighbours`` predecessors where they overlap) and the first
         keyframe's pose is the gauge. Unlike a window update its cost grows with the map.
-        It is a batch solve with either backend (the incremental one is rebuilt at its result
-        before the next keyframe).
+        It is a batch solve with either backend. The incremental one is rebuilt at its result
+        before the next keyframe, but keeps its own factors (each keyframe's links as they were
+        chosen when it was added, no semantics-only stage), so later updates pull the map back
+        towards that graph's optimum.
         Frames follow their keyframes (``trajectory``). A map whose links fall apart into
         groups (no link crosses from one to the other) is refined group by group, each with its
         own gauge. Returns one list of stage reports per group, oldest group first ([] with no
@@ -303,7 +305,8 @@ class SemanticSlam:
         return pairs
 
     def _map(self, new: int):
-        """Optimise the sliding window around the new keyframe."""
+        """Optimise the sliding window around the new keyframe (with the incremental backend:
+        add the keyframe and its links to the map's iSAM2)."""
         cfg = self.config
         indices = self.kmap.indices
         if self.incremental is not None:

@@ -120,9 +120,12 @@ def test_an_unlinked_keyframe_gets_a_weak_pose_prior_and_stays_determined(frames
     reports = inc.add(1, [])  # no links: only its own priors, and a weak one on its pose
     assert inc.factors.kinds.count("prior_pose") == 1 and inc.factors.kinds.count("gauge") == 1
     assert all(r.faults == [] for r in reports)
-    assert kmap.pose(1).equals(frames[1].pose.retract(
+    before = kmap.pose(1)
+    assert before.equals(frames[1].pose.retract(
         np.array([0.01, -0.01, 0.01, 0.02, -0.02, 0.01])), 1e-9)
-    inc.add(2, PAIRS[2])  # later links still reach it
+    reports = inc.add(2, PAIRS[2])  # later links still reach it: the weak prior yields
+    assert all(r.faults == [] for r in reports)
+    assert np.linalg.norm(before.localCoordinates(kmap.pose(1))) > 1e-3
 
 
 def test_an_indeterminate_update_is_retried_with_weak_priors_then_without_links(frames,
@@ -186,11 +189,53 @@ def test_a_diverging_update_keeps_the_last_good_estimate_and_rebuilds(frames, mo
         report = inc.add(1, PAIRS[1])[0]
     assert report.stage == "geometry"
     assert report.faults[0].startswith("keyframe 1, geometry: diverged at iteration 2")
-    assert len(report.errors) == 2 and np.isfinite(report.errors).all()
-    assert kmap.pose(1).equals(seen[1].atPose3(X(1)), 1e-12)  # the first iterate, kept
+    assert np.isfinite(report.errors).all()
+    if len(report.errors) == 2:  # the first iterate, kept (the rebuild's step was worse)
+        assert kmap.pose(1).equals(seen[1].atPose3(X(1)), 1e-12) and inc.stale
+    else:  # the rebuild's trust-region step from it lowered the error: taken
+        assert len(report.errors) == 3 and report.errors[2] <= report.errors[1]
+    assert inc.dogleg  # a trust region from now on
+    # the map holds iSAM2's estimate, or says that it does not
+    estimate = inc.isam.calculateEstimate()
+    assert inc.stale or kmap.pose(1).equals(estimate.atPose3(X(1)), 1e-12)
     monkeypatch.setattr(IncrementalMap, "_error", staticmethod(real_error))
-    inc.add(2, PAIRS[2])  # the rebuilt iSAM2 goes on
-    assert np.isfinite(inc.factors.error(kmap.values))
+    reports = inc.add(2, PAIRS[2])  # the rebuilt iSAM2 goes on
+    assert reports[0].faults == [] and reports[0].errors[-1] < reports[0].errors[0]
+    assert not inc.stale
+    estimate = inc.isam.calculateEstimate()
+    for k in (0, 1, 2):
+        assert kmap.pose(k).equals(estimate.atPose3(X(k)), 1e-12)
+
+
+def test_a_factor_refusing_the_start_drops_the_new_keyframes_links(frames, monkeypatch):
+    from scenecode_graph.errors import FactorError
+    kmap = three_view_map(frames)
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH))
+    inc.add(0, [])
+    real_update, real_rebuild = IncrementalMap._update, IncrementalMap._rebuild
+
+    def refuses(self, new=None, values=None):
+        if new is not None and new.size() > 2:  # the links' factors are in it
+            raise FactorError("photometric factor x1->x0: the cost is not finite")
+        return real_update(self, new, values)
+
+    def rebuild(self, extra):
+        if any(kind == "photometric" for kind in getattr(extra, "kinds", ())):
+            raise FactorError("photometric factor x1->x0: the cost is not finite")
+        return real_rebuild(self, extra)
+    monkeypatch.setattr(IncrementalMap, "_update", refuses)
+    monkeypatch.setattr(IncrementalMap, "_rebuild", rebuild)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reports = inc.add(1, PAIRS[1])
+    assert [f.split(": ", 1)[1] for f in reports[0].faults] == [
+        "a factor refused the start (photometric factor x1->x0: the cost is not finite): "
+        "retried with weak priors on keyframe 1's new variables (sigma 1.0)",
+        "a factor refused the start (photometric factor x1->x0: the cost is not finite): "
+        "dropped keyframe 1's links"]
+    assert len(caught) >= 2
+    assert not any(len(inc.factors.at(i).keys()) > 1 for i in range(inc.factors.size()))
+    assert np.isfinite(reports[0].errors).all() and len(reports) == 2
 
 
 def test_uncertainty_from_isam2_matches_the_whole_graphs_marginals(frames):
@@ -241,3 +286,28 @@ def test_slam_refine_then_more_frames_rebuilds_isam2_at_the_refined_map(monkeypa
     estimate = slam.incremental.isam.calculateEstimate()
     for k in slam.kmap.indices:
         assert slam.kmap.pose(k).equals(estimate.atPose3(X(k)), 1e-12)
+
+
+@pytest.mark.parametrize("rgbd, semantic_code", [(True, 8), (False, 0)])
+def test_slam_incremental_backend_in_rgbd_mode_and_without_semantics(rgbd, semantic_code):
+    from scenecode_graph.data.synthetic import held_out_seed
+    from scenecode_graph.evaluation import evaluate_run
+    from scenecode_graph.oracle import OracleDecoder
+    from scenecode_graph.slam import SemanticSlam, SlamConfig
+    seq = list(SyntheticSequence(seed=held_out_seed(1), num_frames=12, width=128, height=96,
+                                 baseline="small"))
+    slam = SemanticSlam(OracleDecoder(semantic_code=semantic_code),
+                        SlamConfig(backend="isam2", rgbd=rgbd))
+    reports = [slam.process(f) for f in seq]
+    kinds = Counter(slam.incremental.factors.kinds)
+    n = len(slam.kmap)
+    assert n >= 2
+    assert kinds["depth"] == (n if rgbd else 0)
+    assert kinds["semantic"] == 0 if not semantic_code else kinds["semantic"] > 0
+    for r in reports:
+        assert [s.stage for s in r.mapping] in ([], ["geometry"] if not semantic_code
+                                                else ["geometry", "joint"])
+        assert all(s.faults == [] for s in r.mapping)
+    m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in seq}, 1.0, len(seq))
+    assert m["depth_abs_rel_optimised"] < 0.5 * m["depth_abs_rel_zero_code"]
+    assert (m["miou_fused"] is None) == (semantic_code == 0)
