@@ -19,7 +19,9 @@ The paper's schedule (section 5), per new keyframe:
 
 The batch schedule's middle stage (only semantic codes move, the association frozen at the
 current estimate) has no counterpart: iSAM2 keeps its factors, and a frozen association would go
-stale as poses and depths move. The first keyframe's pose is the gauge; a later keyframe that
+stale as poses and depths move (for the same reason the photometric factors' optional occlusion
+test, off by default, keeps the other keyframe's depth as it was when the link was added). The
+first keyframe's pose is the gauge; a later keyframe that
 overlaps none of its predecessors gets a weak prior at its tracked pose
 (``fallback_prior_sigma``), so that it is determined and later links can still move it.
 

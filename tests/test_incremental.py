@@ -58,8 +58,10 @@ def test_incremental_graph_is_the_batch_graph_and_reaches_its_optimum(frames):
     lm = solve(graph, batch_map.values, SolverConfig("lm", max_iterations=40,
                                                      relative_tolerance=1e-9))
     inc, reports = grow(inc_map)
-    # the same factors as the batch joint stage, added a keyframe at a time
-    assert Counter(inc.factors.kinds) == Counter(graph.kinds)
+    # the same factors as the batch joint stage (kinds and keys), added a keyframe at a time
+    def factors(g):
+        return Counter((g.kinds[i], tuple(g.at(i).keys())) for i in range(g.size()))
+    assert factors(inc.factors) == factors(graph)
     assert [r.stage for r in reports[2]] == ["geometry", "joint"]
     for step in reports[1] + reports[2]:
         assert step.errors[-1] < step.errors[0], step.stage
