@@ -88,8 +88,9 @@ class IncrementalMap:
         self.factors = KeyframeGraph()  # every factor iSAM2 holds, in the order it got them
         self._on: Dict[int, List[int]] = {}  # keyframe -> positions in self.factors touching it
         self.keyframes: List[int] = []  # keyframes in the system, in the order they were added
-        # the map's estimate was changed from outside (e.g. SemanticSlam.refine): rebuild iSAM2
-        # at it before the next keyframe
+        # the map no longer holds iSAM2's estimate (changed from outside, e.g. by
+        # SemanticSlam.refine, or a divergence kept an older one): rebuild iSAM2 at the map
+        # before its next update
         self.stale = False
         self._links_dropped = False  # set by the fault path for the keyframe being added
         self.isam = self._new_isam()
