@@ -68,8 +68,8 @@ class IncrementalMap:
     ``relinearize_window``: only the last so many keyframes are relinearised, older ones keep
     their linearisation point (None: all may be). ``dogleg``: Powell's dogleg steps instead of
     Gauss-Newton; on two training rooms it gave the same estimates, at 1.6x the time where it
-    was timed (iSAM2's dogleg evaluates the whole graph's error on every update), and the divergence test here
-    catches what an undamped step would break.
+    was timed (iSAM2's dogleg evaluates the whole graph's error on every update); the backend
+    switches to it after a divergence.
     """
 
     def __init__(self, kmap: KeyframeMap, config: MappingConfig = MappingConfig(),

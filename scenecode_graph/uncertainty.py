@@ -57,7 +57,13 @@ def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
         if not values.exists(kf.depth_key):
             ok[i] = False
             continue
-        cov = marginals.marginalCovariance(kf.depth_key)
+        try:
+            cov = marginals.marginalCovariance(kf.depth_key)
+        except RuntimeError as exc:  # e.g. an iSAM2 that holds no such variable
+            warnings.warn(f"keyframe {i}: marginal unavailable "
+                          f"({str(exc).strip().splitlines()[0]}); its maps are not updated")
+            ok[i] = False
+            continue
         dec = kf.level(level)
         kf.depth_std = depth_std_map(dec.prox_jacobian, dec.proximity(kmap.depth_code(i)), cov)
         ok[i] = True

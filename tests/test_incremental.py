@@ -313,3 +313,19 @@ def test_slam_incremental_backend_in_rgbd_mode_and_without_semantics(rgbd, seman
     m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in seq}, 1.0, len(seq))
     assert m["depth_abs_rel_optimised"] < 0.5 * m["depth_abs_rel_zero_code"]
     assert (m["miou_fused"] is None) == (semantic_code == 0)
+
+
+def test_a_marginal_the_solver_cannot_give_leaves_that_keyframes_maps(frames):
+    kmap = three_view_map(frames)
+    inc, reports = grow(kmap, iterations=2)
+    kmap[1].depth_std = np.full((2, 2), 7.0)  # a map from before
+
+    class Missing:
+        def marginalCovariance(self, key):
+            if gtsam.Symbol(key).index() == 1:
+                raise RuntimeError("Requested variable 'd1' is not in this iSAM2")
+            return inc.isam.marginalCovariance(key)
+    with pytest.warns(UserWarning, match="keyframe 1: marginal unavailable"):
+        ok = update_uncertainty(kmap, inc.factors, [0, 1, 2], level=2, marginals=Missing())
+    assert ok == {0: True, 1: False, 2: True}
+    assert (kmap[1].depth_std == 7.0).all()
