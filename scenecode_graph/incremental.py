@@ -79,7 +79,8 @@ class IncrementalMap:
                      bool(math.isfinite(relinearize_threshold) and relinearize_threshold >= 0),
                      "finite and >= 0")
         check_config("IncrementalMap", "relinearize_window", relinearize_window,
-                     relinearize_window is None or relinearize_window >= 1,
+                     relinearize_window is None
+                     or (isinstance(relinearize_window, int) and relinearize_window >= 1),
                      "None or an integer >= 1")
         self.kmap, self.config = kmap, config
         self.relinearize_threshold = relinearize_threshold

@@ -22,6 +22,10 @@ from scenecode_graph.tracking import TrackingConfig
     ("keyframe_min_overlap", 1.5, r"in \[0, 1\]"),
     ("keyframe_min_overlap", -0.1, r"in \[0, 1\]"),
     ("keyframe_inlier_drop", -1.0, "finite and >= 0"),
+    ("backend", "batch", "'window' or 'isam2'"),
+    ("isam2_relinearize_threshold", float("nan"), "finite and >= 0"),
+    ("isam2_relinearize_window", 0, "None or an integer >= 1"),
+    ("isam2_relinearize_window", 2.5, "None or an integer >= 1"),
 ])
 def test_slam_config_refuses_out_of_range_values(field, value, expected):
     with pytest.raises(ConfigError, match=f"SlamConfig: {field} must be {expected}, got"):
