@@ -4,8 +4,8 @@ ATE RMSE of the tracked frames, with the poses where the map finally places them
 (``SemanticSlam.trajectory``; rigid and similarity alignment, TUM protocol), depth abs-rel of
 each keyframe's zero-code and optimised depth, semantic mIoU of zero-code and fused labels (all
 at the model's resolution, unknown pixels masked), and frames per second. A metric whose ground
-truth (or, for keyframes decoded without semantics, whose estimate) is missing is None (null in
-metrics.json).
+truth (or, for keyframes decoded without a semantic output, whose estimate) is missing is None
+(null in metrics.json).
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def evaluate_run(kmap: KeyframeMap, trajectory, frames_by_index: Dict[int, objec
             zero.update(kmap.depth(kf.index, zero_code=True), f.depth, valid)
             opt.update(kmap.depth(kf.index), f.depth, valid)
             have_depth = True
-        if f.labels is not None and kf.semantic_code_size:  # a depth-only decoding: no labels
+        if f.labels is not None and kf.level(0).num_classes:  # a depth-only decoding: none
             sem_zero.update(f.labels, kmap.labels(kf.index, zero_code=True))
             sem_fused.update(f.labels, kmap.labels(kf.index))
             have_labels = True

@@ -119,7 +119,11 @@ class KeyframeMap:
 
     def logits(self, i: int, level: int = 0, zero_code: bool = False) -> np.ndarray:
         kf = self.keyframes[i]
-        code = np.zeros(kf.semantic_code_size) if zero_code else self.semantic_code(i)
+        if kf.level(level).num_classes == 0:
+            raise SceneCodeError(f"keyframe {i}: its decoding has no semantic output")
+        # a semantic code of size 0 has no variable: the labels are the network's S0
+        code = (np.zeros(kf.semantic_code_size) if zero_code or not kf.semantic_code_size
+                else self.semantic_code(i))
         return kf.level(level).logits(code)
 
     def probabilities(self, i: int, level: int = 0, zero_code: bool = False) -> np.ndarray:

@@ -312,7 +312,10 @@ def test_slam_incremental_backend_in_rgbd_mode_and_without_semantics(rgbd, seman
         assert all(s.faults == [] for s in r.mapping)
     m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in seq}, 1.0, len(seq))
     assert m["depth_abs_rel_optimised"] < 0.5 * m["depth_abs_rel_zero_code"]
-    assert (m["miou_fused"] is None) == (semantic_code == 0)
+    # without a semantic code the labels are the oracle network's S0: fused = zero code
+    assert m["miou_fused"] is not None
+    if not semantic_code:
+        assert m["miou_fused"] == m["miou_zero_code"]
 
 
 def test_a_marginal_the_solver_cannot_give_leaves_that_keyframes_maps(frames):
