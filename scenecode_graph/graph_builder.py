@@ -27,6 +27,7 @@ from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSe
 
 from .geometry import correspondences, downsample_depth, relative_pose
 from .keyframes import KeyframeMap
+from .keys import prior_at
 
 STAGES = ("geometry", "semantics", "joint")
 
@@ -188,18 +189,13 @@ def add_keyframe_priors(graph: KeyframeGraph, kmap: KeyframeMap, i: int, config:
 def add_pose_anchor(graph: KeyframeGraph, kmap: KeyframeMap, i: int, sigma: float,
                     kind: str) -> None:
     """A prior holding keyframe i's pose at its current estimate (the gauge: ``kind`` "gauge")."""
-    graph.add(gtsam.PriorFactorPose3(kmap[i].pose_key, kmap.pose(i),
-                                     gtsam.noiseModel.Isotropic.Sigma(6, sigma)), kind)
+    graph.add(prior_at(kmap.values, kmap[i].pose_key, sigma), kind)
 
 
 def _hold(graph, kmap, i, geometry, semantics, sigma):
     kf = kmap[i]
     if geometry:
         add_pose_anchor(graph, kmap, i, sigma, "fixed")
-        graph.add(gtsam.PriorFactorVector(kf.depth_key, kmap.depth_code(i),
-                                          gtsam.noiseModel.Isotropic.Sigma(kf.depth_code_size,
-                                                                           sigma)), "fixed")
+        graph.add(prior_at(kmap.values, kf.depth_key, sigma), "fixed")
     if semantics:
-        graph.add(gtsam.PriorFactorVector(kf.semantic_key, kmap.semantic_code(i),
-                                          gtsam.noiseModel.Isotropic.Sigma(kf.semantic_code_size,
-                                                                           sigma)), "fixed")
+        graph.add(prior_at(kmap.values, kf.semantic_key, sigma), "fixed")

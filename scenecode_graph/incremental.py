@@ -52,7 +52,7 @@ import gtsam
 from .errors import FactorError, check_config
 from .graph_builder import KeyframeGraph, add_keyframe_priors, add_pair_factors, add_pose_anchor
 from .keyframes import KeyframeMap
-from .keys import value_at
+from .keys import prior_at, value_at, values_used_by
 from .mapping import MappingConfig, StageCallback, StageReport
 from .solver import all_valid, is_indeterminate, offending_symbol
 
@@ -215,18 +215,10 @@ class IncrementalMap:
         last with weak priors on every variable. Returns the factors that were kept."""
         sigma = self.config.solver.fallback_prior_sigma
         name = _fault_name(exc)
-        anchored = _copy(new)
-        for key in new_keys:
-            _add_anchor(anchored, self.kmap.values, key, sigma)
-        own = KeyframeGraph()
-        for i in range(new.size()):
-            if set(new.at(i).keys()) <= set(new_keys):
-                own.add(new.at(i), new.kinds[i])
-        for key in new_keys:
-            _add_anchor(own, self.kmap.values, key, sigma)
-        everything = _copy(own)
-        for key in self.factors.keyVector():
-            _add_anchor(everything, self.kmap.values, key, sigma)
+        its_own = [i for i in range(new.size()) if set(new.at(i).keys()) <= set(new_keys)]
+        anchored = self._anchored(new, range(new.size()), new_keys)
+        own = self._anchored(new, its_own, new_keys)
+        everything = self._anchored(own, range(own.size()), self.factors.keyVector())
         attempts = ((anchored, f"retried with weak priors on keyframe {k}'s new variables "
                                f"(sigma {sigma})"),
                     (own, f"dropped keyframe {k}'s links"),
@@ -258,9 +250,7 @@ class IncrementalMap:
                 raise
             name = _fault_name(exc)
         sigma = self.config.solver.fallback_prior_sigma
-        anchors = KeyframeGraph()
-        for key in self.factors.keyVector():
-            _add_anchor(anchors, self.kmap.values, key, sigma)
+        anchors = self._anchored(KeyframeGraph(), [], self.factors.keyVector())
         fault = (f"keyframe {k}: rebuilding iSAM2: {name}: weak priors on every variable "
                  f"(sigma {sigma})")
         warnings.warn(f"scenecode_graph.incremental: {fault}")
@@ -273,13 +263,8 @@ class IncrementalMap:
         estimate (one batch elimination, and one step from there)."""
         graph = gtsam.NonlinearFactorGraph(self.factors)
         graph.push_back(extra)
-        values = gtsam.Values()
-        used = set(graph.keyVector())
-        for key in self.kmap.values.keys():
-            if key in used:
-                values.insert(key, value_at(self.kmap.values, key))
         isam = self._new_isam()
-        isam.update(graph, values)
+        isam.update(graph, values_used_by(self.kmap.values, graph))
         self.isam, self.stale = isam, False
 
     # -- bookkeeping ------------------------------------------------------------------------
@@ -324,27 +309,20 @@ class IncrementalMap:
             local.add(self.factors.at(position), self.factors.kinds[position])
         return local
 
+    def _anchored(self, graph: KeyframeGraph, positions, keys) -> KeyframeGraph:
+        """The factors of ``graph`` at ``positions``, and a weak prior (the fallback sigma)
+        at the map's estimate on each of ``keys``."""
+        out = KeyframeGraph()
+        for i in positions:
+            out.add(graph.at(i), graph.kinds[i])
+        for key in keys:
+            out.add(prior_at(self.kmap.values, key, self.config.solver.fallback_prior_sigma),
+                    "fallback_prior")
+        return out
+
     @staticmethod
     def _error(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
         return float(graph.error(values))
-
-
-def _copy(graph: KeyframeGraph) -> KeyframeGraph:
-    out = KeyframeGraph()
-    for i in range(graph.size()):
-        out.add(graph.at(i), graph.kinds[i])
-    return out
-
-
-def _add_anchor(graph: KeyframeGraph, values: gtsam.Values, key: int, sigma: float) -> None:
-    value = value_at(values, key)
-    if isinstance(value, gtsam.Pose3):
-        graph.add(gtsam.PriorFactorPose3(key, value, gtsam.noiseModel.Isotropic.Sigma(6, sigma)),
-                  "fallback_prior")
-    else:
-        graph.add(gtsam.PriorFactorVector(key, value,
-                                          gtsam.noiseModel.Isotropic.Sigma(len(value), sigma)),
-                  "fallback_prior")
 
 
 def _fault_name(exc: Exception) -> str:

@@ -41,3 +41,12 @@ def values_used_by(values: gtsam.Values, graph) -> gtsam.Values:
         if key in used:
             out.insert(key, value_at(values, key))
     return out
+
+
+def prior_at(values: gtsam.Values, key: int, sigma: float):
+    """An isotropic prior (sigma) holding the variable at ``key`` at its value in ``values``
+    (PriorFactorPose3 or PriorFactorVector): the fixed, gauge and fallback priors."""
+    value = value_at(values, key)
+    if is_pose_key(key):
+        return gtsam.PriorFactorPose3(key, value, gtsam.noiseModel.Isotropic.Sigma(6, sigma))
+    return gtsam.PriorFactorVector(key, value, gtsam.noiseModel.Isotropic.Sigma(len(value), sigma))

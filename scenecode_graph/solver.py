@@ -30,7 +30,7 @@ import gtsam
 import numpy as np
 
 from .errors import FactorError, check_config
-from .keys import is_pose_key, values_used_by
+from .keys import prior_at, values_used_by
 
 
 @dataclass
@@ -221,12 +221,7 @@ def all_valid(values: gtsam.Values) -> bool:
 def _with_anchor_priors(graph, values, sigma) -> gtsam.NonlinearFactorGraph:
     g = gtsam.NonlinearFactorGraph(graph)
     for key in values.keys():
-        if is_pose_key(key):
-            g.add(gtsam.PriorFactorPose3(key, values.atPose3(key),
-                                         gtsam.noiseModel.Isotropic.Sigma(6, sigma)))
-        else:
-            v = values.atVector(key)
-            g.add(gtsam.PriorFactorVector(key, v, gtsam.noiseModel.Isotropic.Sigma(len(v), sigma)))
+        g.add(prior_at(values, key, sigma))
     return g
 
 
