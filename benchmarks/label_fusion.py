@@ -42,6 +42,7 @@ from scenecode_graph.metrics import (SemanticAccumulator, confusion_matrix, entr
 from .common import save_figure, write_result
 
 BASELINES = ("small", "default", "large")
+FIGURE_METHODS = ("single", "multiplication", "average", "code", "code_label_prior")
 SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the first held-out ones)
 # with --bounds: the fit to the truth at 2 views, the fit to multiplication at 2-4 views
 BOUNDS = ("code_fit_truth", "code_fit_multiplication")
@@ -53,6 +54,15 @@ COMPARED = (("code", "multiplication"), ("code", "average"), ("code", "single"),
             ("code_all_pairs", "multiplication"))
 
 
+def parse_methods(text: str):
+    """The methods named in a comma-separated list, in METHODS' order with "single" always
+    first; None if a name is not one of METHODS."""
+    names = {m.strip() for m in text.split(",") if m.strip()}
+    if not names <= set(METHODS):
+        return None
+    return tuple(m for m in METHODS if m == "single" or m in names)
+
+
 def example_figure(path: Path, frames, fused_by_n, views):
     """Paper Fig. 7/8 style: image, ground truth, zero code, fused (per method), entropies."""
     import matplotlib
@@ -61,7 +71,7 @@ def example_figure(path: Path, frames, fused_by_n, views):
     from scenecode_graph.classes import colourise
     probs = fused_by_n[max(fused_by_n)]
     cols = [("input", frames[0].rgb), ("ground truth", colourise(frames[0].labels))]
-    for m in ("single", "multiplication", "average", "code", "code_label_prior"):
+    for m in FIGURE_METHODS:
         cols.append((m if m != "single" else "zero code", colourise(probs[m].argmax(-1) + 1)))
     cols.append(("entropy zero code", entropy(probs["single"])))
     cols.append(("entropy code fusion", entropy(probs["code"])))
@@ -97,12 +107,24 @@ def main(argv=None):
     p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma,
                    help="zero-code prior of code fusion (FusionConfig.prior_sigma, tuned for "
                         "the shipped model; re-tune it for another model)")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="comma-separated methods to run (single is always run; fewer methods "
+                        "run faster, e.g. single,multiplication,average,code to compare models)")
     p.add_argument("--jobs", type=int, default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
     args = p.parse_args(argv)
     if args.jobs < 1 or args.references < 1:
         p.error("--jobs and --references must be at least 1")
+    methods = parse_methods(args.methods)
+    if methods is None:
+        p.error(f"--methods {args.methods!r}: choose from {', '.join(METHODS)}")
+    if args.bounds and "multiplication" not in methods:
+        p.error("--bounds fits the code to the multiplication result: add multiplication to "
+                "--methods")
+    if args.figures and not set(FIGURE_METHODS) <= set(methods):
+        p.error(f"--figures needs the methods {', '.join(FIGURE_METHODS)}: add them to "
+                "--methods, or pass --figures 0")
     try:
         config = FusionConfig().with_semantic_huber(args.semantic_huber)
     except FactorError as exc:
@@ -114,7 +136,7 @@ def main(argv=None):
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
-    methods_all = METHODS + (BOUNDS if args.bounds else ())
+    methods_all = methods + (BOUNDS if args.bounds else ())
     acc = {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
     # the same split by region: pixels some other view sees, and those none does
     regions = {r: {n: {m: SemanticAccumulator() for m in methods_all} for n in range(1, 5)}
@@ -128,7 +150,8 @@ def main(argv=None):
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
     tasks = [SceneTask(s, args.first_seed + s,
                        min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
-                       REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config)
+                       REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config,
+                       methods)
              for s in range(n_seq)]
     done, t0 = 0, time.time()
     with scene_results(tasks, model, args.model, args.jobs) as results:
@@ -167,7 +190,8 @@ def main(argv=None):
                          "semantic_huber": config.semantic.huber,
                          "iterations": config.solver.max_iterations,
                          "label_prior_sigma": config.label_prior_sigma,
-                         "pairing": config.pairing}}
+                         "pairing": config.pairing},
+              "methods": list(methods)}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
     print(bootstrap_table(bootstrap))
@@ -184,6 +208,7 @@ class SceneTask(NamedTuple):
     figure_dir: str
     bounds: bool
     config: FusionConfig
+    methods: tuple  # of METHODS, "single" first
 
 
 _MODEL = {}  # the network of a worker process, loaded once by _init_worker
@@ -222,7 +247,7 @@ def score_scene(task: SceneTask, model):
     """One scene: (scene index, its poses, one record per reference), a record being
     {(views, method): (confusion matrix, same in the overlap, same outside, mean entropy)}.
     Saves the example figures of the references numbered below ``task.figures``."""
-    s, seed, refs, first_ref, figures, fig_dir, bounds, config = task
+    s, seed, refs, first_ref, figures, fig_dir, bounds, config, scene_methods = task
     frames = list(SyntheticSequence(seed=seed, num_frames=FRAMES_PER_SEQUENCE,
                                     width=model.config.width, height=model.config.height,
                                     baseline=BASELINES[s % len(BASELINES)]))
@@ -235,7 +260,7 @@ def score_scene(task: SceneTask, model):
         for n in range(1, 5):
             # as the paper's Table 2: without the prior only at 2 views; all pairs are the
             # reference pairs below 3 views
-            methods = [m for m in METHODS if (m != "code_no_prior" or n == 2)
+            methods = [m for m in scene_methods if (m != "code_no_prior" or n == 2)
                        and (m != "code_all_pairs" or n >= 3)]
             fused = fuse_all(views[:n], config, methods)
             if n >= 2 and bounds:  # the truth does not depend on n: fitted once
@@ -299,7 +324,7 @@ def paired_differences(per_image, scene_of_image):
     for n in range(2, 5):
         rows = {}
         for b, a in COMPARED:
-            if per_image[n][a] and per_image[n][b]:
+            if per_image[n].get(a) and per_image[n].get(b):  # both run (--methods)
                 r = paired_bootstrap_miou(per_image[n][a], per_image[n][b], scene_of_image)
                 rows[f"{b} - {a}"] = {"miou_difference": 100 * r["difference"],
                                       "ci95": [100 * r["low"], 100 * r["high"]],

@@ -69,3 +69,31 @@ def test_prior_sigma_reaches_code_fusion(tmp_path, monkeypatch, untrained_model_
     for n in ("2", "3", "4"):  # a prior this tight holds every code at zero: the single view
         assert data[n]["code"]["miou"] == pytest.approx(data[n]["single"]["miou"], abs=1e-9)
         assert data[n]["multiplication"]["miou"] != pytest.approx(data[n]["single"]["miou"])
+
+
+def test_a_subset_of_methods_gives_the_same_rows(tmp_path, monkeypatch, untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    full = _run(tmp_path, "full", "--figures", "0", model=untrained_model_path)
+    part = _run(tmp_path, "part", "--figures", "0", "--methods", "code, multiplication",
+                model=untrained_model_path)
+    assert part["methods"] == ["single", "multiplication", "code"]
+    for n in ("1", "2", "3", "4"):
+        assert set(part[n]) == ({"single"} if n == "1" else {"single", "multiplication", "code"})
+        for m in part[n]:
+            assert part[n][m] == full[n][m]
+    assert set(part["paired_bootstrap"]["3"]) == {"code - multiplication", "code - single",
+                                                  "multiplication - single"}
+    for n in ("2", "3", "4"):
+        for name, row in part["paired_bootstrap"][n].items():
+            assert row == full["paired_bootstrap"][n][name]
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--methods", "code,product"], "--methods 'code,product'"),
+    (["--methods", "code"], "--figures needs the methods"),
+    (["--methods", "code", "--figures", "0", "--bounds"], "add multiplication to --methods"),
+])
+def test_bad_methods_are_refused(capsys, extra, named):
+    with pytest.raises(SystemExit):
+        label_fusion.main(extra)
+    assert named in capsys.readouterr().err
