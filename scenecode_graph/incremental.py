@@ -44,6 +44,7 @@ not raised:
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from typing import Dict, List, Optional, Sequence, Set, Tuple
 
@@ -55,6 +56,18 @@ from .keyframes import KeyframeMap
 from .keys import prior_at, value_at, values_used_by
 from .mapping import MappingConfig, StageCallback, StageReport
 from .solver import all_valid, is_indeterminate, offending_symbol
+
+
+def check_relinearization(owner: str, threshold_name: str, threshold: float,
+                          window_name: str, window: Optional[int]) -> None:
+    """The relinearisation settings' checks, for IncrementalMap and SlamConfig alike: the
+    threshold finite and >= 0, the window None or an integer (numpy's too) >= 1."""
+    check_config(owner, threshold_name, threshold,
+                 bool(math.isfinite(threshold) and threshold >= 0), "finite and >= 0")
+    check_config(owner, window_name, window,
+                 window is None or (isinstance(window, numbers.Integral)
+                                    and not isinstance(window, bool) and window >= 1),
+                 "None or an integer >= 1")
 
 
 class IncrementalMap:
@@ -75,13 +88,8 @@ class IncrementalMap:
     def __init__(self, kmap: KeyframeMap, config: MappingConfig = MappingConfig(),
                  relinearize_threshold: float = 1e-3, relinearize_window: Optional[int] = None,
                  dogleg: bool = False):
-        check_config("IncrementalMap", "relinearize_threshold", relinearize_threshold,
-                     bool(math.isfinite(relinearize_threshold) and relinearize_threshold >= 0),
-                     "finite and >= 0")
-        check_config("IncrementalMap", "relinearize_window", relinearize_window,
-                     relinearize_window is None
-                     or (isinstance(relinearize_window, int) and relinearize_window >= 1),
-                     "None or an integer >= 1")
+        check_relinearization("IncrementalMap", "relinearize_threshold", relinearize_threshold,
+                              "relinearize_window", relinearize_window)
         self.kmap, self.config = kmap, config
         self.relinearize_threshold = relinearize_threshold
         self.relinearize_window = relinearize_window

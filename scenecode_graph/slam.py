@@ -101,14 +101,10 @@ class SlamConfig:
                           and self.keyframe_inlier_drop >= 0), "finite and >= 0")
         check_config("SlamConfig", "backend", self.backend,
                      self.backend in ("window", "isam2"), "'window' or 'isam2'")
-        check_config("SlamConfig", "isam2_relinearize_threshold",
-                     self.isam2_relinearize_threshold,
-                     bool(np.isfinite(self.isam2_relinearize_threshold)
-                          and self.isam2_relinearize_threshold >= 0), "finite and >= 0")
-        window = self.isam2_relinearize_window
-        check_config("SlamConfig", "isam2_relinearize_window", window,
-                     window is None or (isinstance(window, (int, np.integer)) and window >= 1),
-                     "None or an integer >= 1")
+        from .incremental import check_relinearization
+        check_relinearization("SlamConfig", "isam2_relinearize_threshold",
+                              self.isam2_relinearize_threshold, "isam2_relinearize_window",
+                              self.isam2_relinearize_window)
         levels = range(self.pyramid_levels)
         check_config("SlamConfig", "mapping.graph.level", self.mapping.graph.level,
                      self.mapping.graph.level in levels,

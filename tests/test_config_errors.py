@@ -26,6 +26,7 @@ from scenecode_graph.tracking import TrackingConfig
     ("isam2_relinearize_threshold", float("nan"), "finite and >= 0"),
     ("isam2_relinearize_window", 0, "None or an integer >= 1"),
     ("isam2_relinearize_window", 2.5, "None or an integer >= 1"),
+    ("isam2_relinearize_window", True, "None or an integer >= 1"),
 ])
 def test_slam_config_refuses_out_of_range_values(field, value, expected):
     with pytest.raises(ConfigError, match=f"SlamConfig: {field} must be {expected}, got"):

@@ -113,6 +113,10 @@ def test_refused_links_and_keyframes(frames):
         inc.add(1, [(0, 2)])
     with pytest.raises(Exception, match="relinearize_threshold"):
         IncrementalMap(kmap, relinearize_threshold=-1.0)
+    with pytest.raises(Exception, match="relinearize_window must be None or an integer"):
+        IncrementalMap(kmap, relinearize_window=True)
+    # the same check as SlamConfig's (one helper): a numpy integer is an integer for both
+    assert IncrementalMap(kmap, relinearize_window=np.int64(2)).relinearize_window == 2
 
 
 def test_an_unlinked_keyframe_gets_a_weak_pose_prior_and_stays_determined(frames):
