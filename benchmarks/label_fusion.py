@@ -39,7 +39,9 @@ from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.metrics import (SemanticAccumulator, confusion_matrix, entropy,
                                      motion_statistics, paired_bootstrap_miou)
 
+from . import common
 from .common import save_figure, write_result
+from .per_image import save_per_image
 
 BASELINES = ("small", "default", "large")
 FIGURE_METHODS = ("single", "multiplication", "average", "code", "code_label_prior")
@@ -110,6 +112,10 @@ def main(argv=None):
     p.add_argument("--methods", default=",".join(METHODS),
                    help="comma-separated methods to run (single is always run; fewer methods "
                         "run faster, e.g. single,multiplication,average,code to compare models)")
+    p.add_argument("--per-image", action="store_true",
+                   help="also save every reference's confusion matrices to "
+                        "results/<name>_per_image.npz, to compare two runs on the same "
+                        "references later (python -m benchmarks.compare_label_fusion)")
     p.add_argument("--jobs", type=int, default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -183,15 +189,22 @@ def main(argv=None):
                                    for r in regions if n > 1}}
     motion = _motion_statistics(poses_all)
     bootstrap = paired_differences(per_image, scene_of_image)
+    config_record = {"level": config.level, "prior_sigma": config.prior_sigma,
+                     "semantic_sigma": config.semantic.sigma,
+                     "semantic_huber": config.semantic.huber,
+                     "iterations": config.solver.max_iterations,
+                     "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing}
     result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "seconds": time.time() - t0,
-              "config": {"level": config.level, "prior_sigma": config.prior_sigma,
-                         "semantic_sigma": config.semantic.sigma,
-                         "semantic_huber": config.semantic.huber,
-                         "iterations": config.solver.max_iterations,
-                         "label_prior_sigma": config.label_prior_sigma,
-                         "pairing": config.pairing},
-              "methods": list(methods)}
+              "config": config_record, "methods": list(methods)}
+    if args.per_image:  # first, so that the JSON never names a file that is not there
+        result["per_image"] = f"{args.result_name}_per_image.npz"
+        saved = save_per_image(
+            Path(common.RESULTS_DIR) / result["per_image"], per_image,
+            [args.first_seed + s for s in scene_of_image],
+            {"model": args.model or "shipped", "first_seed": args.first_seed,
+             "references": done, "methods": list(methods_all), "config": config_record})
+        print(f"wrote {saved}")
     path = write_result(args.result_name, result)
     print(markdown_table(table))
     print(bootstrap_table(bootstrap))

@@ -121,21 +121,41 @@ def paired_bootstrap_miou(cms_a, cms_b, groups=None, resamples: int = 2000,
     ``fraction_positive`` (share of resamples where B is ahead; ties are not). Groups without a
     labelled pixel are refused: a resample of only those would have no mIoU.
     """
-    a = np.asarray(cms_a, np.float64)
-    b = np.asarray(cms_b, np.float64)
-    if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (N_IDS, N_IDS) or len(a) == 0:
-        raise DataError(f"paired_bootstrap_miou needs two equal stacks of {N_IDS}x{N_IDS} "
-                        f"confusion matrices, got {a.shape} and {b.shape}")
-    groups = np.arange(len(a)) if groups is None else np.asarray(groups)
-    if groups.shape != (len(a),):
-        raise DataError(f"groups must hold one id per image ({len(a)}), got {groups.shape}")
+    return paired_bootstrap_contrast([cms_a, cms_b], [-1.0, 1.0], groups, resamples, seed)
+
+
+def paired_bootstrap_contrast(stacks, weights, groups=None, resamples: int = 2000,
+                              seed: int = 0) -> Dict[str, float]:
+    """The paired bootstrap of ``paired_bootstrap_miou`` for any weighted sum of dataset mIoUs,
+    sum_k weights[k] * mIoU(stacks[k]), the stacks being per-image confusion matrices of the
+    same images (n x 14 x 14 each). With weights (-1, 1) on (A, B) it is B - A; with
+    (1, -1, -1, 1) on (B code, B multiplication, A code, A multiplication) it is a difference of
+    differences: how much more model B's code fusion gains over multiplication than model A's.
+    Every resample draws
+    the same groups for every stack, so what the images share cancels. Returns ``difference``
+    (the statistic on all images), ``low`` / ``high`` (2.5 / 97.5 %) and ``fraction_positive``.
+    """
+    stacks = [np.asarray(s, np.float64) for s in stacks]
+    weights = np.asarray(weights, np.float64)
+    if len(stacks) < 1 or weights.shape != (len(stacks),) or not np.all(np.isfinite(weights)):
+        raise DataError(f"paired_bootstrap_contrast needs one finite weight per stack, got "
+                        f"{weights.shape} weights for {len(stacks)} stacks")
+    first = stacks[0]
+    if (first.ndim != 3 or first.shape[1:] != (N_IDS, N_IDS) or len(first) == 0
+            or any(s.shape != first.shape for s in stacks)):
+        raise DataError(f"paired_bootstrap_miou needs equal stacks of {N_IDS}x{N_IDS} "
+                        f"confusion matrices, got {[s.shape for s in stacks]} "
+                        f"(two equal stacks for a difference)")
+    groups = np.arange(len(first)) if groups is None else np.asarray(groups)
+    if groups.shape != (len(first),):
+        raise DataError(f"groups must hold one id per image ({len(first)}), got {groups.shape}")
     if int(resamples) != resamples or resamples < 1:
         raise DataError(f"resamples must be an integer >= 1, got {resamples}")
     ids, inverse = np.unique(groups, return_inverse=True)
-    per_group = [np.zeros((len(ids), N_IDS * N_IDS)) for _ in range(2)]
-    for acc, cms in zip(per_group, (a, b)):
+    per_group = [np.zeros((len(ids), N_IDS * N_IDS)) for _ in stacks]
+    for acc, cms in zip(per_group, stacks):
         np.add.at(acc, inverse, cms.reshape(len(cms), -1))
-    empty = ids[per_group[0].sum(1) == 0]
+    empty = ids[np.min([acc.sum(1) for acc in per_group], axis=0) == 0]
     if len(empty):
         raise DataError(f"paired_bootstrap_miou: group(s) {empty[:3].tolist()} have no labelled "
                         f"pixel; leave them out")
@@ -147,10 +167,11 @@ def paired_bootstrap_miou(cms_a, cms_b, groups=None, resamples: int = 2000,
     def miou(stack):  # mean over the classes present, as mean_iou
         return np.nanmean(_iou(stack.reshape(-1, N_IDS, N_IDS)), axis=-1)
 
-    diff = miou(counts @ per_group[1]) - miou(counts @ per_group[0])
-    return {"difference": mean_iou(b.sum(0)) - mean_iou(a.sum(0)),
-            "low": float(np.percentile(diff, 2.5)), "high": float(np.percentile(diff, 97.5)),
-            "fraction_positive": float(np.mean(diff > 0))}
+    stat = sum(w * miou(counts @ acc) for w, acc in zip(weights, per_group))
+    whole = sum(w * mean_iou(s.sum(0)) for w, s in zip(weights, stacks))
+    return {"difference": float(whole),
+            "low": float(np.percentile(stat, 2.5)), "high": float(np.percentile(stat, 97.5)),
+            "fraction_positive": float(np.mean(stat > 0))}
 
 
 def semantic_scores(cm: np.ndarray) -> Dict[str, object]:

@@ -1,10 +1,14 @@
 """benchmarks.label_fusion: worker processes change the speed, never the table."""
 import json
 
+import numpy as np
 import pytest
 
 import benchmarks.common
-from benchmarks import label_fusion
+from benchmarks import compare_label_fusion, label_fusion
+from benchmarks.per_image import load_per_image, save_per_image
+from scenecode_graph.errors import DataError
+from scenecode_graph.metrics import mean_iou
 
 
 def _run(tmp_path, name, *extra, model):
@@ -97,3 +101,70 @@ def test_bad_methods_are_refused(capsys, extra, named):
     with pytest.raises(SystemExit):
         label_fusion.main(extra)
     assert named in capsys.readouterr().err
+
+
+def _per_image_run(tmp_path, name, *extra, model):
+    label_fusion.main(["--references", "3", "--figures", "0", "--first-seed", "500000",
+                       "--methods", "single,multiplication,average,code", "--per-image",
+                       "--model", str(model), "--result-name", name, *extra])
+    return json.loads((tmp_path / f"{name}.json").read_text())
+
+
+def test_per_image_runs_compare_image_by_image(tmp_path, monkeypatch, untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    loose = _per_image_run(tmp_path, "loose", model=untrained_model_path)
+    tight = _per_image_run(tmp_path, "tight", "--prior-sigma", "1e-6", model=untrained_model_path)
+    assert loose["per_image"] == "loose_per_image.npz"
+    meta, seeds, stacks = load_per_image(tmp_path / "loose_per_image.npz")
+    assert meta["references"] == 3 and meta["config"]["prior_sigma"] == 0.1
+    assert seeds.tolist() == [500000, 500000, 500001]  # two references of the first scene
+    for (n, m), stack in stacks.items():  # the per-image matrices sum to the table's rows
+        assert 100 * mean_iou(stack.sum(0)) == pytest.approx(loose[str(n)][m]["miou"], abs=1e-9)
+
+    result = compare_label_fusion.main(["loose", "tight", "--resamples", "200"])
+    assert json.loads((tmp_path / "compare_loose_tight.json").read_text())["references"] == 3
+    for n in ("2", "3", "4"):
+        rows, contrasts = result["views"][n]["methods"], result["views"][n]["contrasts"]
+        assert set(rows) == {"single", "multiplication", "average", "code"}
+        for m in ("single", "multiplication", "average"):  # they do not use the prior
+            assert rows[m]["miou_difference"] == 0.0 and rows[m]["ci95"] == [0.0, 0.0]
+        # the tight prior holds the codes at zero: B's code fusion is the single view
+        assert rows["code"]["miou_b"] == pytest.approx(tight[n]["single"]["miou"], abs=1e-9)
+        assert rows["code"]["miou_a"] == pytest.approx(loose[n]["code"]["miou"], abs=1e-9)
+        code_gain = rows["code"]["miou_b"] - rows["code"]["miou_a"]
+        assert rows["code"]["miou_difference"] == pytest.approx(code_gain, abs=1e-9)
+        # multiplication is the same in both runs, so the contrast is B's code minus A's
+        assert contrasts["code - multiplication"]["miou_difference"] == pytest.approx(
+            code_gain, abs=1e-9)
+        lo, hi = contrasts["code - multiplication"]["ci95"]
+        assert lo <= contrasts["code - multiplication"]["miou_difference"] <= hi
+    assert set(result["views"]["1"]["methods"]) == {"single"}
+    assert result["views"]["1"]["contrasts"] == {}
+
+    # a run on other references is refused, naming both files
+    _per_image_run(tmp_path, "other", "--first-seed", "500100", model=untrained_model_path)
+    with pytest.raises(DataError, match="reference 0 is from scene seed 500000"):
+        compare_label_fusion.compare(tmp_path / "loose_per_image.npz",
+                                     tmp_path / "other_per_image.npz")
+    # ... and so is one whose ground truth differs (the same seeds, other images)
+    stacks[1, "single"][2, 3, 3] += 1
+    save_per_image(tmp_path / "edited_per_image.npz",
+                   {n: {m: list(stacks[n, m]) for (k, m) in stacks if k == n} for n in range(1, 5)},
+                   seeds, meta)
+    with pytest.raises(DataError, match=r"reference 2 \(scene seed 500001\) has different "
+                                        r"ground truth"):
+        compare_label_fusion.compare(tmp_path / "loose_per_image.npz",
+                                     tmp_path / "edited_per_image.npz")
+
+
+def test_compare_refuses_missing_or_foreign_files(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        compare_label_fusion.main([str(tmp_path / "none.npz"), str(tmp_path / "none.npz")])
+    err = capsys.readouterr().err
+    assert "none.npz: no such per-image file" in err
+    (tmp_path / "text.npz").write_text("not an archive")
+    with pytest.raises(DataError, match="text.npz: not a NumPy archive"):
+        load_per_image(tmp_path / "text.npz")
+    np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
+    with pytest.raises(DataError, match="foreign.npz: not a label-fusion per-image file"):
+        load_per_image(tmp_path / "foreign.npz")

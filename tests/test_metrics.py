@@ -103,6 +103,31 @@ def test_paired_bootstrap_bad_input():
         M.paired_bootstrap_miou(labelled, labelled, groups=[0, 0, 2], resamples=0)
 
 
+def test_paired_bootstrap_contrast_of_two_models():
+    """(B code - B mult) - (A code - A mult) on images of very unequal difficulty."""
+    rng = np.random.default_rng(6)
+    rates = rng.uniform(0.05, 0.6, 30)  # per image: what every method finds hard
+    def run(scale):
+        return np.concatenate([_noisy_matrices(rng, 1, scale * r) for r in rates])
+    a_mult, a_code, b_mult, b_code = run(1.0), run(1.0), run(1.0), run(0.6)
+    stacks, weights = [b_code, b_mult, a_code, a_mult], [1, -1, -1, 1]
+    r = M.paired_bootstrap_contrast(stacks, weights, resamples=500)
+    whole = (M.mean_iou(b_code.sum(0)) - M.mean_iou(b_mult.sum(0))
+             - M.mean_iou(a_code.sum(0)) + M.mean_iou(a_mult.sum(0)))
+    assert r["difference"] == pytest.approx(whole)
+    assert 0 < r["low"] < r["difference"] < r["high"] and r["fraction_positive"] == 1.0
+    # the same model twice: no difference in any resample
+    same = M.paired_bootstrap_contrast([a_code, a_mult, a_code, a_mult], weights)
+    assert same["difference"] == same["low"] == same["high"] == 0.0
+    # a plain difference is paired_bootstrap_miou's
+    assert M.paired_bootstrap_contrast([a_mult, b_code], [-1, 1]) == \
+        M.paired_bootstrap_miou(a_mult, b_code)
+    with pytest.raises(DataError, match="one finite weight per stack"):
+        M.paired_bootstrap_contrast(stacks, [1, -1])
+    with pytest.raises(DataError, match="equal stacks"):
+        M.paired_bootstrap_contrast([a_mult, b_code[:5]], [-1, 1])
+
+
 def test_depth_metrics_known_values():
     gt = np.array([[1.0, 2.0], [4.0, 0.0]])       # last pixel invalid
     pred = np.array([[1.1, 1.8], [4.0, 9.0]])
