@@ -9,7 +9,8 @@ A factor type is two small classes (see docs/adding_a_factor.md):
   the points ``sl`` (the base walks the points in chunks, so no N x n matrix is ever formed);
 * a :class:`DenseFactor` subclass (a ``gtsam.CustomFactor``) that builds the core.
 
-Optional fast path (the built-in two-view factors use it): instead of ``rows``, implement
+Optional fast path (the photometric, geometric and full semantic factors use it; the
+fixed-association semantic factor and the priors implement ``rows``): instead of ``rows``, implement
 ``residuals`` and ``fill_jacobians``, which writes the robustly scaled Jacobian rows straight
 into the reduction buffer, and optionally ``column_map`` (J = J_red T with fewer columns in
 J_red, so the per-chunk reduction is narrower; H and g follow as T^T (J_red^T [J_red r])).
@@ -59,6 +60,10 @@ from .warp import DepthDecoder
 POSE = "pose"  # variable kind of a gtsam.Pose3 key; an int kind is a vector of that size
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class ResidualConfig:
     """How one residual type is weighted and sampled.
@@ -67,9 +72,15 @@ class ResidualConfig:
     huber: Huber threshold on the whitened per-point residual norm; None = quadratic.
     stride: use every stride-th pixel in u and v (the pyramid level is the LinearDecoding given).
     min_depth: points closer than this (metres) in the target camera are dropped ("behind").
-    slant_max_deg: surfaces more slanted than this w.r.t. the viewing ray are down-weighted.
-    occlusion_threshold / occlusion_weight: weight of points lying behind the target view's
-        surface by more than this relative depth (where that depth is known).
+    slant_max_deg: surfaces more slanted than this (0-90 degrees) w.r.t. the viewing ray are
+        down-weighted (photometric, geometric, full semantic factor).
+    occlusion_threshold / occlusion_weight: weight (0-1) of points lying behind the target
+        view's surface by more than this relative depth, where that depth is given: the
+        geometric factor (B's decoded depth), the photometric factor (its ``depth_b``) and the
+        fixed-association semantic factor (its ``depth_b``; it drops such points, weight 0,
+        threshold 0.1 when None, and takes no slant weight). The full semantic factor has no
+        occlusion test. A target depth <= 0 (a hole in a measured depth map) counts as a surface
+        in front, so the point is treated as hidden, as the element-wise label fusion drops it.
     compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
     chunk_rows: rows reduced per BLAS call (4096: the chunk buffer stays near the cache,
         measured faster than 8192 and 2048 on 256x192 and 128x96). rank_tol: relative
@@ -93,10 +104,28 @@ class ResidualConfig:
                               f"got {self.sigma}")
         if self.huber is not None and not (np.isfinite(self.huber) and self.huber > 0):
             raise FactorError(f"ResidualConfig: huber must be positive or None, got {self.huber}")
-        if int(self.stride) != self.stride or self.stride < 1:
-            raise FactorError(f"ResidualConfig: stride must be an integer >= 1, got {self.stride}")
-        if self.chunk_rows < 1:
-            raise FactorError(f"ResidualConfig: chunk_rows must be >= 1, got {self.chunk_rows}")
+        if not _is_int(self.stride) or self.stride < 1:
+            raise FactorError(f"ResidualConfig: stride must be an integer >= 1, got "
+                              f"{self.stride!r}")
+        if not _is_int(self.chunk_rows) or self.chunk_rows < 1:
+            raise FactorError(f"ResidualConfig: chunk_rows must be an integer >= 1, got "
+                              f"{self.chunk_rows!r}")
+        if not (np.isfinite(self.min_depth) and self.min_depth > 0):
+            raise FactorError(f"ResidualConfig: min_depth must be positive (metres), got "
+                              f"{self.min_depth}")
+        if self.slant_max_deg is not None and not 0 < self.slant_max_deg < 90:
+            raise FactorError(f"ResidualConfig: slant_max_deg must lie in (0, 90) degrees or be "
+                              f"None, got {self.slant_max_deg}")
+        if self.occlusion_threshold is not None and not (
+                np.isfinite(self.occlusion_threshold) and self.occlusion_threshold > 0):
+            raise FactorError(f"ResidualConfig: occlusion_threshold must be positive or None, "
+                              f"got {self.occlusion_threshold}")
+        if not 0 <= self.occlusion_weight <= 1:
+            raise FactorError(f"ResidualConfig: occlusion_weight must lie in [0, 1], got "
+                              f"{self.occlusion_weight}")
+        if not 0 <= self.rank_tol < 1:
+            raise FactorError(f"ResidualConfig: rank_tol must lie in [0, 1), got "
+                              f"{self.rank_tol}")
 
     def with_(self, **changes) -> "ResidualConfig":
         return replace(self, **changes)
@@ -110,7 +139,7 @@ class ResidualConfig:
 
 
 DEFAULTS = {
-    # intensity in [0, 1]; Huber at 0.1 grey levels
+    # intensity in [0, 1]; Huber at 2 sigma = 0.1 (about 25 of 255 grey levels)
     "photometric": ResidualConfig(sigma=0.05, huber=2.0, slant_max_deg=80.0),
     # metres. Both sides are *predicted* depths whose errors are correlated over the image and
     # between views (one network), so thousands of pixels are far from independent evidence:

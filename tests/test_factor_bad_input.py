@@ -117,3 +117,22 @@ def test_bad_configuration_and_keys(scene):
                          S(0))
     with pytest.raises(FactorError, match=r"code_prior factor \(d0\): dim"):
         CodePriorFactor(D(0), 0, 1.0)
+
+
+@pytest.mark.parametrize("field, value, named", [
+    ("stride", 2.0, "stride must be an integer"),
+    ("stride", True, "stride must be an integer"),
+    ("chunk_rows", 0, "chunk_rows must be an integer >= 1"),
+    ("min_depth", -1.0, "min_depth must be positive"),
+    ("min_depth", float("nan"), "min_depth must be positive"),
+    ("slant_max_deg", 120.0, r"slant_max_deg must lie in \(0, 90\)"),
+    ("slant_max_deg", 0.0, r"slant_max_deg must lie in \(0, 90\)"),
+    ("occlusion_threshold", -0.1, "occlusion_threshold must be positive"),
+    ("occlusion_weight", -1.0, r"occlusion_weight must lie in \[0, 1\]"),
+    ("occlusion_weight", 2.0, r"occlusion_weight must lie in \[0, 1\]"),
+    ("rank_tol", -1e-3, r"rank_tol must lie in \[0, 1\)"),
+])
+def test_residual_config_values_out_of_range_are_refused(field, value, named):
+    # e.g. a slant limit above 90 degrees made negative weights and a NaN error
+    with pytest.raises(FactorError, match=named):
+        ResidualConfig.default("photometric").with_(**{field: value})

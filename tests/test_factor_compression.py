@@ -143,3 +143,20 @@ def test_pyramid_level_is_the_decoding_given():
     H0, g0, E0 = f0.normal_equations(T_a, T_b, np.zeros(8))
     H1, g1, E1 = f1.normal_equations(T_a, T_b, np.zeros(8))
     assert H1.shape == H0.shape and 0 < E1 < E0  # same variables, a quarter of the pixels
+
+
+def test_semantic_compressed_equals_full():
+    """Several rows per point (one per class): the compressed form is still the full one."""
+    kf_a, kf_b, T_a, T_b = two_views(11, semantic_code=5, classes=4)
+    v = initial((kf_a, kf_b, T_a, T_b))
+    rng = np.random.default_rng(12)
+    v.insert(S(0), rng.normal(size=5))
+    v.insert(S(1), rng.normal(size=5))
+    forms = [SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1),
+                            ResidualConfig.default("semantic").with_(compress=c, chunk_rows=150))
+             for c in (False, True)]
+    (Hf, gf, ef), (Hc, gc, ec) = (normal_eq(f, v) for f in forms)
+    scale = np.abs(Hf).max()
+    np.testing.assert_allclose(Hc, Hf, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(gc, gf, rtol=0, atol=1e-10 * scale)
+    assert ec == pytest.approx(ef, rel=1e-12) and forms[1].dim() < forms[0].dim()

@@ -37,7 +37,7 @@ def check_blocks(factor, variables, min_valid=50):
     r, blocks, _ = factor.linearize_arrays(*variables)
     np.testing.assert_allclose(r, res.weighted_residual(variables, res.point_weights(variables)),
                                rtol=1e-12, atol=1e-12)
-    # rows of kink points are zeroed in the analytic blocks too
+    # the rows of kink points are left out of both sides of the comparison
     keep = np.repeat(w > 0, res.rows_per_point)
     for i, var in enumerate(variables):
         def h(x, i=i):
@@ -138,3 +138,39 @@ def test_depth_measurement_turns_lm_into_rgbd():
     result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
     np.testing.assert_allclose(result.atVector(D(0)), truth, atol=1e-3)
     assert f.evaluate(result).cost < 1e-6 and f.kind == "depth"
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_strided_factors(stride):
+    """Every other (third) pixel: the strided branch of the slant weights and of the warp."""
+    kf_a, kf_b, T_a, T_b = two_views(5, semantic_code=5, classes=4)
+    rng = np.random.default_rng(70 + stride)
+    cd, ca, sa, sb = (rng.normal(size=n) for n in (8, 8, 5, 5))
+    cfg = {k: ResidualConfig.default(k).with_(stride=stride)
+           for k in ("photometric", "geometric", "semantic")}
+    check_blocks(PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg["photometric"]),
+                 [T_a, T_b, cd], min_valid=20)
+    check_blocks(GeometricFactor(kf_a, kf_b, X(0), X(1), D(0), D(1), cfg["geometric"]),
+                 [T_a, T_b, cd, ca], min_valid=20)
+    check_blocks(SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), cfg["semantic"]),
+                 [T_a, T_b, cd, sa, sb], min_valid=20)
+
+
+def test_photometric_with_occlusion_depth():
+    """With B's depth given, occluded points get the (frozen) occlusion weight."""
+    kf_a, kf_b, T_a, T_b = two_views(6)
+    rng = np.random.default_rng(80)
+    code = rng.normal(size=8)
+    depth_b = kf_b.depth(rng.normal(size=8))
+    depth_b[:, : depth_b.shape[1] // 2] *= 0.5  # a surface in front over half of B
+    cfg = ResidualConfig.default("photometric").with_(occlusion_threshold=0.1)
+    f = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg, depth_b=depth_b)
+    plain = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg)
+    w, w_plain = f.residual.point_weights([T_a, T_b, code]), plain.residual.point_weights(
+        [T_a, T_b, code])
+    hidden = (w > 0) & (w < w_plain)
+    assert hidden.sum() > 20  # some points are down-weighted ...
+    np.testing.assert_allclose(w[hidden], 0.1 * w_plain[hidden], rtol=1e-9)  # ... by 0.1
+    check_blocks(f, [T_a, T_b, code])
+    f.residual.set_depth_b(np.full_like(depth_b, 1e3))  # nothing in front: the plain weights
+    np.testing.assert_allclose(f.residual.point_weights([T_a, T_b, code]), w_plain)
