@@ -5,9 +5,10 @@ first and after every iteration. Faults are handled here, in one place, never as
 
 * an indeterminate system (gtsam raises RuntimeError "Indeterminate linear system ... Symbol: d3")
   is retried once with every variable softly anchored at its current value (a weak prior per
-  variable, ``fallback_prior_sigma``); if that fails too the factors touching the named variable
-  are dropped; both are reported in ``SolveResult.faults``, with a warning. That is iSAM2's
-  path. GTSAM's Levenberg-Marquardt never raises it: its damping (diag(H), at least 1e-6)
+  variable, ``fallback_prior_sigma``); if that fails too, the factors touching the named variable
+  are dropped and the rest solved again, up to ``MAX_DROPS`` variables; each step is reported
+  in ``SolveResult.faults``, with a warning. A dropped variable keeps its starting value in the
+  result. That is iSAM2's path. GTSAM's Levenberg-Marquardt never raises it: its damping (diag(H), at least 1e-6)
   keeps every damped system solvable, so an undetermined direction simply gets no step and
   keeps its starting value. To report that too, LM's solution is checked once at the end
   (``check_determinacy``: one more linearisation and elimination) and a fault and a warning
@@ -16,7 +17,11 @@ first and after every iteration. Faults are handled here, in one place, never as
   rotation is no longer orthonormal, or a factor refusing the optimiser's trial point as not
   finite) returns the last good estimate with a warning;
 * the estimate returned is the best one seen (lowest error), never a NaN one. LM never accepts
-  a worse step; iSAM2's steps are not damped, so it stops when its error rises twice in a row.
+  a worse step; iSAM2 (dogleg by default, Gauss-Newton with ``isam2_dogleg=False``) can take
+  one, so it stops when its error rises twice in a row.
+
+A starting estimate that is not finite is bad input, not a fault: ``solve`` raises DataError
+naming the variable; a start that a factor refuses raises that factor's FactorError.
 """
 from __future__ import annotations
 
@@ -29,8 +34,11 @@ from typing import Callable, List, Optional
 import gtsam
 import numpy as np
 
-from .errors import FactorError, check_config
-from .keys import prior_at, values_used_by
+from .errors import DataError, FactorError, check_config
+from .keys import describe, prior_at, value_at, values_used_by
+
+
+MAX_DROPS = 3  # variables whose factors the fallback may drop in one solve
 
 
 @dataclass
@@ -86,23 +94,34 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
           callback: Optional[IterationCallback] = None) -> SolveResult:
     """Optimise ``graph`` from ``values`` (only the keys the graph uses are optimised)."""
     values = values_used_by(values, graph)
+    start = values
+    bad = [k for k in values.keys() if not valid_at(values, k)]
+    if bad:
+        raise DataError(f"solve: the starting value of {describe(bad[0])} is not finite (or "
+                        f"its rotation is not orthonormal)")
     faults: List[str] = []
-    for attempt in range(3):
+    attempts = 2 + MAX_DROPS  # as given, with anchor priors, then one drop per attempt
+    for attempt in range(attempts):
         try:
             result = _run(graph, values, config, callback)
             result.faults = faults + result.faults
+            for key in start.keys():  # a dropped variable keeps its starting value
+                if not result.values.exists(key):
+                    result.values.insert(key, value_at(start, key))
             return result
         except RuntimeError as exc:
             if not is_indeterminate(exc):
                 raise
             name = offending_symbol(str(exc))
+            if attempt == attempts - 1:
+                break
             if attempt == 0:
                 fault = (f"indeterminate system near {name}: retried with weak priors on "
                          f"every variable (sigma {config.fallback_prior_sigma})")
                 graph = _with_anchor_priors(graph, values, config.fallback_prior_sigma)
             else:
                 key = _symbol_key(name)
-                if key is None:
+                if key is None or key not in graph.keyVector():  # unknown, or dropped already
                     break
                 fault = f"indeterminate system near {name}: dropped its factors"
                 graph = _without_key(graph, key)
@@ -111,7 +130,7 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             faults.append(fault)
     warnings.warn("scenecode_graph.solver: optimisation failed; returning the initial estimate")
     faults.append("optimisation failed; initial estimate returned")
-    return SolveResult(values, [_error(graph, values)], faults)
+    return SolveResult(gtsam.Values(start), [_error(graph, values)], faults)
 
 
 def _run(graph, values, config, callback) -> SolveResult:
@@ -205,17 +224,19 @@ def _error(graph, values) -> float:
 def all_valid(values: gtsam.Values) -> bool:
     """Every value finite and every rotation still orthonormal (to 1e-6): a pose that has
     drifted off SO(3) is a fault, not an estimate (see ``slam._orthonormal``)."""
-    for key in values.keys():
-        try:
-            v, R = values.atVector(key), None
-        except RuntimeError:
-            v = values.atPose3(key).matrix()
-            R = v[:3, :3]
-        if not np.all(np.isfinite(v)):
-            return False
-        if R is not None and not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
-            return False
-    return True
+    return all(valid_at(values, key) for key in values.keys())
+
+
+def valid_at(values: gtsam.Values, key: int) -> bool:
+    """The value at ``key`` finite and, for a pose, its rotation orthonormal (to 1e-6)."""
+    try:
+        v, R = values.atVector(key), None
+    except RuntimeError:
+        v = values.atPose3(key).matrix()
+        R = v[:3, :3]
+    if not np.all(np.isfinite(v)):
+        return False
+    return R is None or bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6))
 
 
 def _with_anchor_priors(graph, values, sigma) -> gtsam.NonlinearFactorGraph:

@@ -370,3 +370,82 @@ def test_photometric_occlusion_weighting_uses_the_other_keyframes_depth(frames, 
                         depth(i, level, zero_code) * (0.5 if i == 1 else 1.0))
     assert error(ResidualConfig.default("photometric")) == pytest.approx(plain)
     assert error(occluding) < 0.2 * plain
+
+
+def _indeterminate_while(graph_has):
+    """A stand-in for solver._run that raises iSAM2's indeterminate error naming s0 while
+    ``graph_has(graph)``, and records the graphs it was asked to solve."""
+    from scenecode_graph import solver as solver_module
+    real, seen = solver_module._run, []
+
+    def run(graph, values, config, callback):
+        seen.append(graph.size())
+        if graph_has(graph):
+            raise RuntimeError("Indeterminate linear system detected ... Symbol: s0")
+        return real(graph, values, config, callback)
+    return run, seen
+
+
+def test_the_fallback_drops_the_named_variable_and_solves_the_rest(monkeypatch):
+    from scenecode_graph import solver as solver_module
+    graph, values = undetermined_graph()
+    run, seen = _indeterminate_while(lambda g: S(0) in g.keyVector())
+    monkeypatch.setattr(solver_module, "_run", run)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig("isam2", max_iterations=3))
+    assert result.faults[:2] == [
+        "indeterminate system near s0: retried with weak priors on every variable (sigma 1.0)",
+        "indeterminate system near s0: dropped its factors"]
+    # as given; with a weak prior per variable; without s0's factors (its prior with them)
+    assert seen == [2, 4, 2]
+    # solved: half way from its start to its prior, as the weak anchor stays in the graph
+    np.testing.assert_allclose(result.values.atVector(S(1)), 0.5, atol=1e-6)
+    np.testing.assert_allclose(result.values.atVector(S(0)), 0.0)  # kept at its start
+
+
+def test_a_fallback_that_never_succeeds_reports_only_what_it_tried(monkeypatch):
+    from scenecode_graph import solver as solver_module
+    graph, values = undetermined_graph()
+    run, seen = _indeterminate_while(lambda g: True)
+    monkeypatch.setattr(solver_module, "_run", run)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig("isam2", max_iterations=3))
+    # s0's factors once dropped, the same name again ends the fallback: every fault listed
+    # was followed by a solve
+    assert seen == [2, 4, 2] and len(result.faults) == 3
+    assert result.faults[-1] == "optimisation failed; initial estimate returned"
+    assert set(result.values.keys()) == {S(0), S(1)}  # the whole start, s0 included
+    np.testing.assert_allclose(result.values.atVector(S(1)), 1.0)
+
+
+def test_a_start_that_is_not_finite_is_refused_by_name():
+    from scenecode_graph.errors import DataError
+    graph, values = undetermined_graph()
+    values.update(S(1), np.array([0.0, np.nan, 0.0]))
+    for method in ("lm", "isam2"):
+        with pytest.raises(DataError, match="starting value of s1 is not finite"):
+            solve(graph, values, SolverConfig(method))
+
+
+def test_divergence_after_a_good_iteration_returns_that_iteration():
+    # Gauss-Newton's first step halves the residual; the second, on a Jacobian that is far too
+    # small there, overshoots by hundreds: the estimate of iteration 1 comes back
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    values.insert(S(0), np.array([0.0]))
+
+    def overshoots(this, v, Hs):
+        x = v.atVector(S(0))[0]
+        if Hs is not None:
+            Hs[0] = np.array([[2.0 if x < 0.25 else 1e-3]])
+        return np.array([x - 1.0])
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], overshoots))
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig("isam2", max_iterations=5,
+                                                   isam2_dogleg=False))
+    assert result.faults == ["diverged at iteration 2"]
+    assert result.errors == pytest.approx([0.5, 0.125])
+    assert result.values.atVector(S(0))[0] == pytest.approx(0.5)
