@@ -8,11 +8,11 @@ first and after every iteration. Faults are handled here, in one place, never as
   variable, ``fallback_prior_sigma``); if that fails too, the factors touching the named variable
   are dropped and the rest solved again, up to ``MAX_DROPS`` variables; each step is reported
   in ``SolveResult.faults``, with a warning. A dropped variable keeps its starting value in the
-  result. That is iSAM2's path. GTSAM's Levenberg-Marquardt never raises it: its damping (diag(H), at least 1e-6)
-  keeps every damped system solvable, so an undetermined direction simply gets no step and
-  keeps its starting value. To report that too, LM's solution is checked once at the end
-  (``check_determinacy``: one more linearisation and elimination) and a fault and a warning
-  name the variable;
+  result. That is iSAM2's path. GTSAM's Levenberg-Marquardt never raises it: its damping
+  (diag(H), at least 1e-6) keeps every damped system solvable, so an undetermined direction
+  simply gets no step and keeps its starting value. To report that too, LM's solution is
+  checked once at the end (``check_determinacy``: one more linearisation and elimination) and
+  a fault and a warning name the variable;
 * divergence (error not finite, above ``divergence_factor`` x the initial error, a pose whose
   rotation is no longer orthonormal, or a factor refusing the optimiser's trial point as not
   finite) returns the last good estimate with a warning;
