@@ -23,7 +23,7 @@ def depth_std_map(prox_jacobian: np.ndarray, prox: np.ndarray, covariance: np.nd
                   ) -> np.ndarray:
     """HxW depth standard deviation (m) from a depth code covariance (Cd x Cd)."""
     var = np.einsum("hwi,ij,hwj->hw", prox_jacobian, covariance, prox_jacobian)
-    p = np.clip(prox, MIN_PROXIMITY, None)
+    p = np.clip(prox, MIN_PROXIMITY, 1.0)  # as LinearDecoding.depth clips it
     return np.abs(depth_derivative(p)) * np.sqrt(np.clip(var, 0, None))
 
 
@@ -53,7 +53,8 @@ def update_uncertainty(kmap: KeyframeMap, graph: gtsam.NonlinearFactorGraph,
             return ok | {i: False for i in indices}
     for i in indices:
         kf = kmap[i]
-        kf.semantic_entropy = entropy_from_logits(kmap.logits(i, level))
+        if kf.level(level).num_classes:  # a depth-only decoding has no labels
+            kf.semantic_entropy = entropy_from_logits(kmap.logits(i, level))
         if not values.exists(kf.depth_key):
             ok[i] = False
             continue

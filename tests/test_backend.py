@@ -449,3 +449,29 @@ def test_divergence_after_a_good_iteration_returns_that_iteration():
     assert result.faults == ["diverged at iteration 2"]
     assert result.errors == pytest.approx([0.5, 0.125])
     assert result.values.atVector(S(0))[0] == pytest.approx(0.5)
+
+
+def test_elementwise_fusion_by_hand():
+    """Three views from one camera pose (every pixel lands on itself): multiplication is the
+    renormalised product and averaging the mean of the views that see a pixel; where the
+    third view has a surface in front, it is left out."""
+    from scenecode_graph.geometry import PinholeCamera
+    from scenecode_graph.linear_decoding import LinearDecoding
+    cam = PinholeCamera.from_fov(4, 3, 60.0)
+    rng = np.random.default_rng(9)
+    logits = [rng.normal(size=(3, 4, 3)) for _ in range(3)]
+    depths = [np.full((3, 4), 2.0), np.full((3, 4), 2.0), np.full((3, 4), 2.0)]
+    depths[2][:, :2] = 1.0  # the left half of view 2 is occluded from the reference
+    views = [FusionView([LinearDecoding(cam, np.zeros((3, 4)), np.full((3, 4), 0.5),
+                                        np.zeros((3, 4, 1)), logit)], depth, gtsam.Pose3())
+             for logit, depth in zip(logits, depths)]
+    p = [softmax(logit) for logit in logits]
+    fused = fuse_all(views, FusionConfig(), ["single", "multiplication", "average"])
+    product = np.where(depths[2][..., None] == 2.0, p[0] * p[1] * p[2], p[0] * p[1])
+    np.testing.assert_allclose(fused["multiplication"],
+                               product / product.sum(-1, keepdims=True), atol=1e-12)
+    mean = np.where(depths[2][..., None] == 2.0, (p[0] + p[1] + p[2]) / 3, (p[0] + p[1]) / 2)
+    np.testing.assert_allclose(fused["average"], mean, atol=1e-12)
+    np.testing.assert_allclose(fused["single"], p[0], atol=1e-12)
+    for m in ("multiplication", "average"):
+        np.testing.assert_allclose(fused[m].sum(-1), 1.0, atol=1e-12)

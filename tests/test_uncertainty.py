@@ -62,6 +62,30 @@ def test_update_uncertainty_reads_the_marginal_covariance_of_the_graph(oracle_ma
     np.testing.assert_allclose(kf.semantic_entropy, -(p * np.log(p)).sum(-1), atol=1e-9)
 
 
+def test_depth_only_keyframes_get_a_depth_std_map_and_no_entropy():
+    frames = list(SyntheticSequence(seed=6, num_frames=1, width=32, height=24))
+    rng = np.random.default_rng(2)
+    kmap = KeyframeMap()
+    kmap.add(frames[0], oracle_decoding(frames[0], rng, rng.normal(size=4)), frames[0].pose,
+             index=0)  # no semantic output
+    kf = kmap[0]
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(CodePriorFactor(kf.depth_key, kf.depth_code_size, 0.2))
+    assert update_uncertainty(kmap, graph, [0]) == {0: True}
+    assert kf.depth_std.shape == (24, 32) and np.all(np.isfinite(kf.depth_std))
+    assert kf.semantic_entropy is None
+
+
+def test_depth_std_where_proximity_leaves_the_decodable_range():
+    jac = np.ones((1, 3, 2))
+    prox = np.array([[1e-9, 0.5, 1.5]])  # beyond the far limit, inside, nearer than the camera
+    std = depth_std_map(jac, prox, np.eye(2))
+    # clipped as LinearDecoding.depth clips proximity: the std of the nearest decodable depth
+    np.testing.assert_allclose(std[0, 2], depth_std_map(jac[:, :1], np.ones((1, 1)),
+                                                        np.eye(2))[0, 0])
+    assert np.all(np.isfinite(std)) and std[0, 0] > std[0, 1] > std[0, 2] > 0
+
+
 def test_keyframes_held_fixed_are_not_re_estimated_by_a_window_update(oracle_map):
     kmap = oracle_map
     pairs = overlapping_pairs(kmap)
