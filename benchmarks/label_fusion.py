@@ -116,6 +116,10 @@ def main(argv=None):
                    help="also save every reference's confusion matrices to "
                         "results/<name>_per_image.npz, to compare two runs on the same "
                         "references later (python -m benchmarks.compare_label_fusion)")
+    p.add_argument("--motion-only", action="store_true",
+                   help="only the motion statistics of the references' sequences (Table 1, and "
+                        "from each reference to its later views), from the trajectories alone: "
+                        "nothing is rendered or fused")
     p.add_argument("--jobs", type=int, default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -159,6 +163,16 @@ def main(argv=None):
                        REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config,
                        methods)
              for s in range(n_seq)]
+    if args.motion_only:
+        poses = [SyntheticSequence(seed=t.seed, num_frames=FRAMES_PER_SEQUENCE,
+                                   baseline=BASELINES[t.scene % len(BASELINES)]).poses
+                 for t in tasks]
+        result = {"references": args.references, "first_seed": args.first_seed,
+                  "motion_statistics": _motion_statistics(poses),
+                  "reference_motion": reference_motion(poses, [t.references for t in tasks])}
+        print(result)
+        print(f"wrote {write_result(args.result_name, result)}")
+        return result
     done, t0 = 0, time.time()
     with scene_results(tasks, model, args.model, args.jobs) as results:
         for s, poses, records in results:
@@ -188,6 +202,7 @@ def main(argv=None):
                                 **{f"miou_{r}": 100 * regions[r][n][m].scores()["miou"]
                                    for r in regions if n > 1}}
     motion = _motion_statistics(poses_all)
+    to_reference = reference_motion(poses_all, [t.references for t in tasks])
     bootstrap = paired_differences(per_image, scene_of_image)
     config_record = {"level": config.level, "prior_sigma": config.prior_sigma,
                      "semantic_sigma": config.semantic.sigma,
@@ -195,7 +210,8 @@ def main(argv=None):
                      "iterations": config.solver.max_iterations,
                      "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing}
     result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
-              "motion_statistics": motion, "seconds": time.time() - t0,
+              "motion_statistics": motion, "reference_motion": to_reference,
+              "seconds": time.time() - t0,
               "config": config_record, "methods": list(methods)}
     if args.per_image:  # first, so that the JSON never names a file that is not there
         result["per_image"] = f"{args.result_name}_per_image.npz"
@@ -329,6 +345,20 @@ def _motion_statistics(poses_by_sequence):
         pairs += [(len(poses) + i, len(poses) + i + 1) for i in range(len(seq) - 1)]
         poses += seq
     return motion_statistics(poses, pairs)
+
+
+def reference_motion(poses_by_sequence, references_by_sequence):
+    """{k: Table-1 statistics of the motion from each reference to its k-th later view}: the
+    baselines that fusion with k + 1 views adds (the Table-1 statistics above are of every
+    consecutive pair of the sequences, as the paper's)."""
+    out = {}
+    for k in (1, 2, 3):
+        poses, pairs = [], []
+        for seq, refs in zip(poses_by_sequence, references_by_sequence):
+            pairs += [(len(poses) + 5 * r, len(poses) + 5 * r + k) for r in range(refs)]
+            poses += list(seq)
+        out[str(k)] = motion_statistics(poses, pairs)
+    return out
 
 
 def paired_differences(per_image, scene_of_image):

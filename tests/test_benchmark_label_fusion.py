@@ -168,3 +168,26 @@ def test_compare_refuses_missing_or_foreign_files(tmp_path, capsys):
     np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
     with pytest.raises(DataError, match="foreign.npz: not a label-fusion per-image file"):
         load_per_image(tmp_path / "foreign.npz")
+
+
+def test_motion_only_reports_the_baselines_fusion_uses(tmp_path, monkeypatch,
+                                                       untrained_model_path):
+    from scenecode_graph.data.synthetic import SyntheticSequence
+    from scenecode_graph.geometry import relative_pose
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    result = label_fusion.main(["--references", "3", "--first-seed", "500000", "--motion-only",
+                                "--figures", "0", "--model", str(untrained_model_path),
+                                "--result-name", "motion"])
+    assert json.loads((tmp_path / "motion.json").read_text())["references"] == 3
+    # by hand: scene 0 (small baseline) gives references 0 and 5, scene 1 (default) reference 0
+    seqs = [SyntheticSequence(seed=500000 + s, num_frames=10, baseline=b).poses
+            for s, b in ((0, "small"), (1, "default"))]
+    for k in (1, 2, 3):
+        moves = [np.linalg.norm(relative_pose(seq[r], seq[r + k]).translation())
+                 for seq, refs in zip(seqs, ((0, 5), (0,))) for r in refs]
+        stats = result["reference_motion"][str(k)]["translation_m"]
+        assert stats["max"] == pytest.approx(max(moves)) and stats["min"] == pytest.approx(
+            min(moves))
+    consecutive = [np.linalg.norm(relative_pose(seq[i], seq[i + 1]).translation())
+                   for seq in seqs for i in range(9)]
+    assert result["motion_statistics"]["translation_m"]["max"] == pytest.approx(max(consecutive))
