@@ -2,7 +2,9 @@
 
 ``RerunLogger(target)`` with target
   * ``'save:FILE.rrd'``: record to a file. The stream goes to a hidden temp file beside it that
-    replaces FILE.rrd on ``close()``, so an interrupted run never leaves half an .rrd there;
+    replaces FILE.rrd on ``close()``, so an interrupted run never leaves half an .rrd there: a
+    recording that is never closed (an exception, Ctrl-C) is kept at exit as
+    FILE.partial.rrd, with a warning, and FILE.rrd stays as it was;
   * ``'spawn'``: start a viewer and stream to it;
   * ``'connect'`` or ``'connect:URL'``: stream to a running viewer (default
     ``rerun+http://127.0.0.1:9876/proxy``); a warning at the start says when no viewer answers;
@@ -117,6 +119,23 @@ def parse_target(target: str) -> Tuple[str, Optional[str]]:
                     f"connect or connect:URL")
 
 
+def check_target(target: str) -> None:
+    """``parse_target``, and for save: a folder that exists or can be made, and no folder in
+    the way of the file: a DataError before the caller starts any work or removes anything."""
+    kind, where = parse_target(target)
+    if kind != "save":
+        return
+    final = Path(where)
+    if final.is_dir():
+        raise DataError(f"rerun target {target!r}: {final} is a folder, not a file")
+    folder = final.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise DataError(f"rerun target {target!r}: cannot write into {final.parent} "
+                        f"({folder} is {'not a folder' if not folder.is_dir() else 'read-only'})")
+
+
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 
@@ -154,7 +173,11 @@ class RerunLogger:
         rec = rr.RecordingStream(app_id, recording_id=recording_id)
         if kind == "save":
             final = Path(where)
-            fd, self._tmp = make_temp_beside(final)
+            try:
+                fd, self._tmp = make_temp_beside(final)
+            except OSError as exc:
+                raise DataError(f"rerun target {target!r}: cannot write beside {final} "
+                                f"({exc})") from None
             os.close(fd)
             self._final = final
             rec.save(self._tmp)
@@ -171,7 +194,7 @@ class RerunLogger:
             [rr.AnnotationInfo(id=i, label=name, color=tuple(int(c) for c in CLASS_COLOURS[i]))
              for i, name in enumerate(CLASS_NAMES)]), static=True)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        atexit.register(self.close)
+        atexit.register(self._close_unfinished)
 
     @property
     def enabled(self) -> bool:
@@ -366,7 +389,7 @@ class RerunLogger:
         if self.rec is None:
             return None
         rec, self.rec = self.rec, None
-        atexit.unregister(self.close)
+        atexit.unregister(self._close_unfinished)
         try:
             rec.flush()
         except RuntimeError as err:  # spawn / connect: no viewer reachable
@@ -381,8 +404,20 @@ class RerunLogger:
             return self._final
         return None
 
+    def _close_unfinished(self) -> None:
+        """At exit without ``close()``: a save target's recording is incomplete, so it goes to
+        FILE.partial.rrd (kept for a look at what happened) and FILE.rrd is left alone."""
+        if self._final is not None and self.rec is not None:
+            self._final = self._final.with_name(self._final.stem + ".partial.rrd")
+            warnings.warn(f"rerun recording not finished (the run did not end normally): kept "
+                          f"as {self._final}")
+        self.close()
+
     def __enter__(self) -> "RerunLogger":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._close_unfinished()

@@ -106,7 +106,8 @@ def open_frames(args, model):
 # KEYFRAME_DIR and the temp files of both, nothing else
 TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", "metrics.json",
                                              "run.rrd")
-RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING)
+PARTIAL_RECORDING = "run.partial.rrd"  # what an interrupted run leaves (rerun_log)
+RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING, PARTIAL_RECORDING)
 KEYFRAME_DIR = "keyframes"
 
 
@@ -169,7 +170,7 @@ def slam_config(args):
 def run(args) -> dict:
     from networks import load_model
     from .outputs import output_folder_lock
-    from .rerun_log import parse_target
+    from .rerun_log import check_target
 
     model = load_model(args.model)
     source, indices = open_frames(args, model)
@@ -180,7 +181,7 @@ def run(args) -> dict:
     config = slam_config(args)
     target = rerun_target(args)
     if target is not None:
-        parse_target(target)  # a malformed target is refused before the old run is cleared
+        check_target(target)  # a bad target is refused before the old run is cleared
     # one run at a time per folder: a second would interleave its files with this one's
     with output_folder_lock(Path(args.out), "run_sequence") as out:
         return run_into(out, args, model, decoder, config, source, indices, target)
@@ -268,6 +269,9 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
     finally:
         if progress is not None:
             progress.close()
+    if len(frames_by_index) < 2:
+        raise DataError(f"only {len(frames_by_index)} of the {len(indices)} frames could be "
+                        f"read ({skipped} skipped, see the warnings): a run needs at least 2")
     seconds = time.perf_counter() - t0  # uncertainty maps were updated with each window
     if slam.incremental is not None and not args.final_refinement and len(slam.kmap):
         # iSAM2 moves keyframes beyond each update's links: every map from its final marginals

@@ -27,7 +27,7 @@ from networks.data import TensorData
 from networks.plot import plot_history
 from networks.training import Trainer
 
-from .errors import run_cli
+from .errors import int_at_least, run_cli
 
 log = logging.getLogger("scenecode_graph.train")
 
@@ -38,9 +38,11 @@ def parse_args(argv=None):
     p.add_argument("--data", choices=("synthetic", "folder", "toy"), default="synthetic")
     p.add_argument("--path", help="dataset root for --data folder")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--num-frames", type=int, default=3000, help="synthetic/toy training frames")
-    p.add_argument("--val-frames", type=int, default=100, help="synthetic/toy validation frames")
-    p.add_argument("--sequence-length", type=int, default=20,
+    p.add_argument("--num-frames", type=int_at_least(1), default=3000,
+                   help="synthetic/toy training frames")
+    p.add_argument("--val-frames", type=int_at_least(0), default=100,
+                   help="synthetic/toy validation frames")
+    p.add_argument("--sequence-length", type=int_at_least(1), default=20,
                    help="synthetic frames per generated sequence (more sequences = more rooms)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held out of --data folder")
     d, t = NetworkConfig(), TrainConfig()
@@ -49,8 +51,9 @@ def parse_args(argv=None):
     p.add_argument("--height", type=int, default=d.height)
     p.add_argument("--code-size", type=int, default=d.code_size)
     p.add_argument("--decoder-width", type=int, default=d.decoder_width)
-    p.add_argument("--epochs", type=int, default=t.epochs)
-    p.add_argument("--batch-size", type=int, default=t.batch_size, help="per process")
+    p.add_argument("--epochs", type=int_at_least(1), default=t.epochs)
+    p.add_argument("--batch-size", type=int_at_least(1), default=t.batch_size,
+                   help="per process")
     p.add_argument("--lr", type=float, default=t.lr)
     p.add_argument("--weight-decay", type=float, default=t.weight_decay)
     p.add_argument("--kl-start-epoch", type=float, default=t.kl_start_epoch)
@@ -60,7 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--zero-code-weight", type=float, default=t.zero_code_weight,
                    help="also train the zero-code prediction with this weight (0: the paper)")
     p.add_argument("--no-flip", action="store_true")
-    p.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every, help="steps")
+    p.add_argument("--checkpoint-every", type=int_at_least(1), default=t.checkpoint_every,
+                   help="steps")
     p.add_argument("--seed", type=int, default=t.seed)
     p.add_argument("--keep-epochs", action="store_true",
                    help="also keep each epoch's end as --out/epochN.pt (a full checkpoint: "
@@ -145,11 +149,7 @@ def load_data(args, width, height):
         # validation on held-out scenes (seeds >= HOLD_OUT_SEED), never seen in training
         return (frames(args.num_frames, training_room_seeds(args)),
                 frames(args.val_frames, validation_room_seeds(args)))
-    from .data.folder_format import FolderDataset
-    from .errors import DataError
-    if not args.path:
-        raise DataError("--data folder needs --path DIR")
-    ds = FolderDataset(args.path)
+    ds = open_folder_dataset(args)
     seqs = ds.sequences
     if len(seqs) >= 2:
         nval = max(1, round(args.val_fraction * len(seqs)))
@@ -159,6 +159,15 @@ def load_data(args, width, height):
     allf = list(ds.sequence(seqs[0]))
     nval = max(1, round(args.val_fraction * len(allf))) if args.val_fraction > 0 else 0
     return allf[:len(allf) - nval], allf[len(allf) - nval:]
+
+
+def open_folder_dataset(args):
+    """The --data folder dataset at --path (its index checked; DataError naming the file)."""
+    from .data.folder_format import FolderDataset
+    from .errors import DataError
+    if not args.path:
+        raise DataError("--data folder needs --path DIR")
+    return FolderDataset(args.path)
 
 
 def kept_epoch_files(out: Path):
@@ -205,8 +214,11 @@ def run(args) -> Trainer:
                             flip=not args.no_flip, jitter=args.jitter, seed=args.seed,
                             checkpoint_every=args.checkpoint_every,
                             zero_code_weight=args.zero_code_weight)
+    # the input is checked before anything is written or an old run removed
     if args.data == "synthetic":
-        check_training_rooms(args)  # before anything is written
+        check_training_rooms(args)
+    elif args.data == "folder":
+        open_folder_dataset(args)
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
         from networks.training import TrainingError
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "

@@ -101,6 +101,33 @@ def test_disabled_and_bad_targets(tmp_path):
         RerunLogger("save:")
 
 
+def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_path):
+    from scenecode_graph.rerun_log import check_target
+    (tmp_path / "afile").write_text("x")
+    for target, named in ((f"save:{tmp_path / 'afile' / 'run.rrd'}", "not a folder"),
+                          (f"save:{tmp_path}", "is a folder, not a file")):
+        with pytest.raises(DataError, match=named):
+            check_target(target)
+    check_target(f"save:{tmp_path / 'new' / 'deeper' / 'run.rrd'}")  # folders it can make
+    assert not (tmp_path / "new").exists()  # a check writes nothing
+
+
+def test_an_unfinished_recording_is_kept_apart_and_the_last_one_stays(tmp_path):
+    final = tmp_path / "run.rrd"
+    final.write_bytes(b"the last complete recording")
+    with pytest.warns(UserWarning, match="kept as .*run.partial.rrd"):
+        with pytest.raises(RuntimeError, match="interrupted"):
+            with RerunLogger(f"save:{final}") as log:
+                _tiny_scene(log)
+                raise RuntimeError("interrupted")
+    assert final.read_bytes() == b"the last complete recording"
+    assert "/maps/kf_0/entropy" in read_rrd_entities(tmp_path / "run.partial.rrd")
+    assert not list(tmp_path.glob(".run.rrd.*.tmp"))
+    with RerunLogger(f"save:{final}") as log:  # a run that ends normally replaces it
+        _tiny_scene(log)
+    assert final.read_bytes() != b"the last complete recording"
+
+
 def test_an_unreachable_viewer_warns_instead_of_failing_the_run():
     with pytest.warns(UserWarning, match="no viewer answers at rerun\\+http://127.0.0.1:1/"):
         logger = RerunLogger("connect:rerun+http://127.0.0.1:1/proxy")

@@ -125,6 +125,16 @@ def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_pa
     assert len([line for line in traj if not line.startswith("#")]) == 5
 
 
+def test_a_sequence_whose_frames_cannot_be_read_is_an_error(tmp_path, untrained_model_path,
+                                                           capsys):
+    seq, _ = _write_folder(tmp_path / "data")
+    for png in sorted((seq / "rgb").glob("*.png"))[1:]:
+        png.write_bytes(b"not a png")  # all but the first frame unreadable
+    rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
+    assert rc == 2 and sum("skipped" in m for m in messages) == 5
+    assert "only 1 of the 6 frames could be read (5 skipped" in capsys.readouterr().err
+
+
 def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
                                                                    untrained_model_path):
     import cv2
@@ -230,6 +240,11 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "bogus", "--quiet"])
     assert rc == 2 and all(p.exists() for p in stale)
+    # ... and so is one that cannot be written (a file where its folder should be)
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", f"save:{mine}/run.rrd", "--quiet"])
+    assert rc == 2 and all(p.exists() for p in stale)
+    assert "not a folder" in capsys.readouterr().err
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "off", "--quiet",
                             "--no-final-refinement"])

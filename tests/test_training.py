@@ -151,8 +151,19 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert "already holds a training run" in capsys.readouterr().err
     assert (tmp_path / "held" / "checkpoint.pt").read_bytes() == b"an earlier run"
     (tmp_path / "held" / "model.pt").write_bytes(b"the earlier run's model")
+    # --overwrite with bad data removes nothing: the input is checked first
+    assert main(["--data", "folder", "--path", str(tmp_path / "nope"), "--out",
+                 str(tmp_path / "held"), "--overwrite"]) == 2
+    assert "dataset.json" in capsys.readouterr().err
+    assert (tmp_path / "held" / "model.pt").read_bytes() == b"the earlier run's model"
+    assert (tmp_path / "held" / "checkpoint.pt").read_bytes() == b"an earlier run"
     assert main(TINY + ["--out", str(tmp_path / "held"), "--overwrite", "--epochs", "1"]) == 0
     assert (tmp_path / "held" / "model.pt").read_bytes() != b"the earlier run's model"
+    for bad in (["--sequence-length", "0"], ["--num-frames", "0"], ["--epochs", "0"],
+                ["--batch-size", "0"], ["--checkpoint-every", "0"]):
+        with pytest.raises(SystemExit):  # argparse: a usage error, not a ZeroDivisionError
+            main(["--out", str(tmp_path / "s")] + bad)
+        assert bad[0] in capsys.readouterr().err
     # synthetic training rooms never reach the held-out range (validation, benchmarks)
     assert main(["--out", str(tmp_path / "s"), "--seed", "10", "--num-frames", "40"]) == 2
     err = capsys.readouterr().err
