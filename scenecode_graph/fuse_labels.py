@@ -67,6 +67,9 @@ def _main(argv=None) -> int:
     args = p.parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
+    repeated = sorted({i for i in args.frames if args.frames.count(i) > 1})
+    if repeated:  # a view fused with itself counts its own evidence twice
+        p.error(f"--frames: index {repeated[0]} is given more than once")
     try:  # before any work: a bad value is refused with the option's name
         config = FusionConfig(prior_sigma=args.prior_sigma,
                               label_prior_sigma=args.label_prior_sigma

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from .data.folder_format import FolderWriter
 from .data.frame import Frame
 from .data.synthetic import BASELINES, HOLD_OUT_SEED, SyntheticSequence
-from .errors import DataError, int_at_least
+from .errors import DataError, SceneCodeError, int_at_least
 
 _positive = int_at_least(1)
 
@@ -36,8 +36,12 @@ def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 
                  overwrite: bool = False, progress: bool = True) -> list:
     """Render and write ``scenes`` sequences of ``frames`` frames; returns the sequence names."""
     out = Path(out)
-    writer = FolderWriter(out)
     first = seed + HOLD_OUT_SEED if hold_out and seed < HOLD_OUT_SEED else seed
+    if not hold_out and first + scenes > HOLD_OUT_SEED:  # training data from the test rooms
+        raise DataError(f"--seed {seed} with --scenes {scenes} reaches the held-out rooms "
+                        f"(seeds from {HOLD_OUT_SEED:,}, kept for validation and benchmarks): "
+                        f"pass --hold-out to write those on purpose, or a smaller --seed")
+    writer = FolderWriter(out)
     names = [f"scene_{s:07d}" for s in range(first, first + scenes)]
     kept = [] if overwrite else [n for n in names if (out / n).is_dir()]
     for name in kept:  # all checked before anything is written
@@ -88,7 +92,7 @@ def main(argv: Optional[list] = None) -> int:
     try:
         names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,
                              args.seed, args.baseline, args.hold_out, args.overwrite)
-    except DataError as e:
+    except SceneCodeError as e:
         print(f"make_dataset: error: {e}", file=sys.stderr)
         return 2
     print(f"{len(names)} sequences in {args.out}")

@@ -84,17 +84,18 @@ def _main(argv=None) -> int:
     from networks import load_model
     from .data.image_io import read_rgb
     from .geometry import PinholeCamera
-    from .outputs import write_depth_png, write_label_pngs, atomic_write_json
+    from .outputs import output_folder_lock
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image_a")
     p.add_argument("image_b")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    p.add_argument("--hfov", type=_field_of_view, default=60.0,
-                   help="horizontal field of view, degrees")
-    p.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
-                   help="intrinsics of the input images (instead of --hfov)")
+    camera = p.add_mutually_exclusive_group()
+    camera.add_argument("--hfov", type=_field_of_view, default=60.0,
+                        help="horizontal field of view, degrees (default 60)")
+    camera.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                        help="intrinsics of the input images (instead of --hfov)")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
     p.add_argument("--out", default="outputs/two_view")
     args = p.parse_args(argv)
@@ -113,9 +114,16 @@ def _main(argv=None) -> int:
                       .resized(model.config.width, model.config.height))
     config = MappingConfig()
     config.solver.method = args.solver
-    result = two_view_sfm(model, frames[0], frames[1], config)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # the folder is checked (and held) before the work: a bad --out costs no optimisation
+    with output_folder_lock(args.out, "two_view") as out:
+        result = two_view_sfm(model, frames[0], frames[1], config)
+        write_two_view_outputs(out, result)
+    return 0
+
+
+def write_two_view_outputs(out: Path, result) -> None:
+    """Depth and label PNGs of both views, then ``two_view.json`` (written last)."""
+    from .outputs import atomic_write_json, write_depth_png, write_label_pngs
     T = result.T_ba
     summary = {"T_ba_rotation_deg":
                    float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
@@ -134,7 +142,6 @@ def _main(argv=None) -> int:
     for r in result.reports:
         print(f"  stage {r.stage:9s} error {r.errors[0]:.4g} -> {r.errors[-1]:.4g} "
               f"({len(r.errors) - 1} iterations)")
-    return 0
 
 
 if __name__ == "__main__":

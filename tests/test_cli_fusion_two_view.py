@@ -123,3 +123,23 @@ def test_two_view_refuses_images_of_different_sizes(tmp_path, untrained_model_pa
     assert rc == 2
     err = capsys.readouterr().err
     assert f"{b}: is 100x80, {a} is 128x96" in err and "same camera" in err
+
+
+def test_two_view_refuses_an_out_that_is_a_file_before_any_work(tmp_path, untrained_model_path,
+                                                                 capsys, monkeypatch):
+    a = tmp_path / "a.png"
+    cv2.imwrite(str(a), np.zeros((96, 128, 3), np.uint8))
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setattr(two_view, "two_view_sfm", lambda *args: pytest.fail("work was done"))
+    rc = two_view.main([str(a), str(a), "--model", str(untrained_model_path), "--out",
+                        str(tmp_path / "afile")])
+    assert rc == 2 and "afile: cannot write into this folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one camera model or the other, not both
+        two_view.main([str(a), str(a), "--hfov", "50", "--intrinsics", "1", "1", "1", "1"])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_fuse_labels_refuses_a_repeated_frame(capsys):
+    with pytest.raises(SystemExit):
+        fuse_labels.main(["--frames", "0", "2", "0"])
+    assert "--frames: index 0 is given more than once" in capsys.readouterr().err

@@ -250,3 +250,12 @@ def test_open_source_every_kind(tmp_path):
         open_source("kitti", tmp_path)
     with pytest.raises(DataError, match="7scenes: .*unexpected keyword.*max_dt"):
         open_source("7scenes", tmp_path / "7s", max_dt=0.1)
+
+
+def test_scenenet_timestamp_that_is_not_a_number_is_named(tmp_path):
+    write_scenenet(tmp_path / "traj", n=1)
+    side = json.loads((tmp_path / "traj" / "scenenet.json").read_text())
+    side["frames"][0]["shutter_open"]["timestamp"] = "x"
+    (tmp_path / "traj" / "scenenet.json").write_text(json.dumps(side))
+    with pytest.raises(DataError, match=r"scenenet.json: .*timestamp must be a number, got 'x'"):
+        SceneNetSource(tmp_path / "traj")

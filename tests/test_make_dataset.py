@@ -54,3 +54,22 @@ def test_a_kept_sequence_of_another_length_or_size_is_refused(tmp_path, capsys):
     # a refusal comes before anything is written: scene 1 is not added
     assert main(args[:1] + ["2"] + args[2:] + ["--frames", "4"]) == 2
     assert FolderDataset(out).sequences == ["scene_0000000"]
+
+
+def test_bad_outputs_and_held_out_rooms_are_refused_before_rendering(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    assert main(["--scenes", "1", "--frames", "2", "--out", str(tmp_path / "afile")]) == 2
+    assert "afile: cannot create the dataset folder" in capsys.readouterr().err
+    # the last training room is 999,999: one more would be a held-out (test) room
+    assert main(["--scenes", "2", "--frames", "2", "--out", str(tmp_path / "ds"), "--seed",
+                 "999999"]) == 2
+    assert "reaches the held-out rooms" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+    # a dataset.json that is not an index: refused before a sequence is rendered into place
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "dataset.json").write_text(
+        '{"format": "scenecode-folder", "version": 1}')
+    assert main(["--scenes", "1", "--frames", "2", "--out", str(tmp_path / "bad"),
+                 "--width", "32", "--height", "24"]) == 2
+    assert "'sequences' must be a list" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "bad").iterdir()) == ["dataset.json"]

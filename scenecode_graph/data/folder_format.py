@@ -232,7 +232,11 @@ class FolderWriter:
 
     def __init__(self, root, depth_factor: float = DEPTH_FACTOR):
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # e.g. a file of that name, or no permission
+            raise DataError(f"cannot create the dataset folder ({exc.strerror or exc})",
+                            self.root) from None
         self.depth_factor = float(depth_factor)
 
     @contextmanager
@@ -244,15 +248,24 @@ class FolderWriter:
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
+    def _index(self) -> dict:
+        """The root's dataset.json (a new one if there is none), checked before any frame is
+        written: a sequence is never put in place where it cannot be registered."""
+        path = self.root / "dataset.json"
+        if not path.is_file():
+            return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "sequences": []}
+        meta = _read_json(path)
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+            raise DataError(f"not a {FORMAT_NAME} dataset", path)
+        seqs = meta.get("sequences")
+        if not isinstance(seqs, list) or not all(isinstance(q, str) for q in seqs):
+            raise DataError("'sequences' must be a list of folder names", path)
+        return meta
+
     def _register(self, name: str):
         path = self.root / "dataset.json"
         with self._locked():
-            if path.is_file():
-                meta = _read_json(path)
-                if meta.get("format") != FORMAT_NAME:
-                    raise DataError(f"not a {FORMAT_NAME} dataset", path)
-            else:
-                meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "sequences": []}
+            meta = self._index()
             if name not in meta["sequences"]:
                 meta["sequences"].append(name)
             image_io.write_text_atomic(path, json.dumps(meta, indent=2) + "\n")
@@ -265,6 +278,7 @@ class FolderWriter:
         final = self.root / name
         if final.exists() and not overwrite:
             raise DataError("sequence already exists (pass overwrite=True to replace it)", final)
+        self._index()
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=str(self.root)))
         try:
             self._write_frames(tmp, name, frames, camera)

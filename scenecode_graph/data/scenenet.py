@@ -84,7 +84,11 @@ def _view(entry: dict, path, where):
                             f"with them)", path)
         cams.append(_vec3(v["camera"], path, f"{where} camera"))
         looks.append(_vec3(v["lookat"], path, f"{where} lookat"))
-        stamps.append(float(v.get("timestamp", entry.get("timestamp", np.nan))))
+        stamp = v.get("timestamp", entry.get("timestamp", np.nan))
+        try:
+            stamps.append(float(stamp))
+        except (TypeError, ValueError):
+            raise DataError(f"{where}: timestamp must be a number, got {stamp!r}", path) from None
     cam, look = np.mean(cams, 0), np.mean(looks, 0)
     if np.linalg.norm(look - cam) < 1e-9:
         raise DataError(f"{where}: camera and lookat coincide", path)
