@@ -6,7 +6,7 @@ config differs in a field that changes the architecture (see ``checkpoint.py``).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 
 from scenecode_graph.classes import NUM_CLASSES
 from scenecode_graph.errors import ModelError
@@ -16,11 +16,26 @@ from scenecode_graph.outputs import atomic_write_json
 BACKBONES = ("resnet50", "resnet34", "resnet18", "resnet_tiny")
 
 
+_KIND = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
 def _from_dict(cls, data: dict, source: str):
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
+    if not isinstance(data, dict):
+        raise ModelError(f"{source}: a {cls.__name__} must be a JSON object, got "
+                         f"{type(data).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
     if unknown:
         raise ModelError(f"{source}: unknown {cls.__name__} field(s) {unknown}")
+    for name, value in data.items():  # each value of its default's type (an int for a float)
+        default = known[name].default
+        if default is MISSING or default is None:
+            continue
+        want = (int, float) if isinstance(default, float) else type(default)
+        if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, want):
+            raise ModelError(f"{source}: {cls.__name__}.{name} must be "
+                             f"{_KIND.get(type(default), type(default).__name__)}, got "
+                             f"{value!r}")
     try:
         return cls(**data)
     except TypeError as e:

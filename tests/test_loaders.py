@@ -259,3 +259,12 @@ def test_scenenet_timestamp_that_is_not_a_number_is_named(tmp_path):
     (tmp_path / "traj" / "scenenet.json").write_text(json.dumps(side))
     with pytest.raises(DataError, match=r"scenenet.json: .*timestamp must be a number, got 'x'"):
         SceneNetSource(tmp_path / "traj")
+
+
+def test_nyuv2_names_that_are_not_strings_are_named(tmp_path):
+    write_nyu(tmp_path / "nyu.mat", n=1)
+    with h5py.File(tmp_path / "nyu.mat", "r+") as f:
+        del f["names"]
+        f.create_dataset("names", data=np.arange(5.0)[None])  # numbers, not cell references
+    with pytest.raises(DataError, match=r"nyu.mat: 'names' must be a cell array of strings"):
+        NYUv2Source(tmp_path / "nyu.mat")

@@ -128,6 +128,13 @@ def test_config_json_round_trip_and_bad_values(tmp_path):
     (tmp_path / "broken.json").write_text('{"width": 64,\n "height": }')
     with pytest.raises(ModelError, match=r"broken.json:2: invalid JSON"):
         NetworkConfig.load(tmp_path / "broken.json")
+    for text, named in (('{"width": "a"}', r"NetworkConfig.width must be an integer, got 'a'"),
+                        ('{"width": true}', "NetworkConfig.width must be an integer, got True"),
+                        ('{"proximity_a": "2"}', "proximity_a must be a number"),
+                        ('"width"', "expected a JSON object, got str")):
+        (tmp_path / "typed.json").write_text(text)
+        with pytest.raises(ModelError, match=named):
+            NetworkConfig.load(tmp_path / "typed.json")
 
 
 def test_checkpoint_round_trip_mismatch_corrupt_and_truncated(model, tmp_path):

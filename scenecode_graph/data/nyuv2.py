@@ -65,11 +65,17 @@ def read_label_map(spec, path_hint="label_map") -> np.ndarray:
 
 
 def _read_names(f, path) -> list:
+    refs = np.asarray(f["names"]).reshape(-1)
+    if refs.dtype.kind != "O":  # a MATLAB v7.3 cell array holds object references
+        raise DataError(f"'names' must be a cell array of strings (object references), got "
+                        f"{refs.dtype} values", path)
     names = []
-    refs = f["names"]
-    for ref in np.asarray(refs).reshape(-1):
-        chars = np.asarray(f[ref]).reshape(-1)
-        names.append("".join(chr(int(c)) for c in chars))
+    try:
+        for ref in refs:
+            chars = np.asarray(f[ref]).reshape(-1)
+            names.append("".join(chr(int(c)) for c in chars))
+    except (TypeError, ValueError, KeyError, OSError) as exc:
+        raise DataError(f"'names' holds an entry that is not a string ({exc})", path) from None
     return names
 
 
