@@ -20,9 +20,10 @@ from scenecode_graph.outputs import atomic_open
 from .config import NetworkConfig
 
 FORMAT = "scenecode-graph/1"
-# fields that change the weights' shapes or the meaning of the outputs
+# fields that change the weights' shapes or the meaning of the outputs (uncertainty_eps: the
+# floor of b, which the factors and losses read)
 ARCH_FIELDS = ("backbone", "code_size", "num_classes", "decoder_width", "recognition_width",
-               "width", "height", "proximity_a")
+               "width", "height", "proximity_a", "uncertainty_eps")
 
 
 def save_checkpoint(path, model, train_state: Optional[dict] = None) -> None:

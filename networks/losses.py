@@ -1,9 +1,11 @@
-"""Training losses of section 3.1, each per image averaged over valid pixels.
+"""Training losses of section 3.1, each a mean over the batch's valid pixels (pooled: every
+valid pixel weighs alike, so an image with more valid pixels weighs more; eq. 3 writes a sum
+over pixels, eq. 4 a mean: both are means here, which only rescales the depth term).
 
 * eq. 3: L1 on proximity with per-pixel uncertainty b: |p~ - p| / b + log b
 * eq. 4: cross-entropy of the softmax logits against one-hot labels, unknown pixels masked
-* KL(q(c | x) || N(0, I)) of each code, divided by the pixel count so that recon + KL is the
-  negative ELBO per pixel (recon terms are per-pixel means)
+* KL(q(c | x) || N(0, I)) of each code, divided by the pixel count H x W so that recon + KL is
+  the negative ELBO per pixel where every pixel is valid (recon terms are per-valid-pixel means)
 * Kendall et al. 2018 task weighting: exp(-s) CE + s with a learnt s for the semantic task
   (the usual implementation; their derivation for a classification task has s / 2);
   depth's task uncertainty is b itself (eq. 3 is that form, per pixel).

@@ -74,6 +74,27 @@ def test_precompute_shapes_cameras_and_intensity_at_every_level(model):
                                p0.reshape(H // 2, 2, W // 2, 2).mean((1, 3)), atol=1e-12)
 
 
+def test_precompute_and_evaluate_use_eval_mode_and_restore_the_callers(model):
+    """Batch-norm in train mode would normalise by the batch's own statistics: precompute and
+    evaluate switch to eval mode and hand the model back in the mode they found it in."""
+    from networks.metrics import evaluate
+    frames = toy_frames(2, W, H, seed=3)
+    ref = precompute(model, frames, levels=1)
+    ref_scores = evaluate(model, frames)
+    model.train()
+    try:
+        got = precompute(model, frames, levels=1)
+        assert model.training  # the caller's mode, restored
+        scores = evaluate(model, frames)
+        assert model.training
+    finally:
+        model.eval()
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a[0].prox0, b[0].prox0)
+        np.testing.assert_array_equal(a[0].logits_jacobian, b[0].logits_jacobian)
+    assert scores == ref_scores
+
+
 def test_precompute_resizes_other_sizes_or_refuses(model):
     big = toy_frames(1, 2 * W, 2 * H, seed=3)[0]
     dec = precompute(model, [big], levels=2)[0]
@@ -199,6 +220,19 @@ def test_losses_match_the_paper_formulas():
         np.log(1 + np.exp(-2.0)), rel=1e-6)
     assert kl_standard_normal(torch.zeros(2, 4), torch.zeros(2, 4)).item() == 0.0
     assert kl_standard_normal(torch.ones(1, 4), torch.zeros(1, 4)).item() == pytest.approx(2.0)
+    # two images with 1 and 3 valid pixels: the mean is pooled over the batch's valid pixels
+    # (each pixel weighs alike), not a mean of per-image means
+    pred, target = torch.zeros(2, 1, 3), torch.tensor([[[1.0, 0, 0]], [[0.0, 0, 0]]])
+    valid = torch.tensor([[[True, False, False]], [[True, True, True]]])
+    b = torch.ones(2, 1, 3)
+    assert proximity_l1_uncertainty(pred, target, b, valid).item() == pytest.approx(0.25)
+
+
+def test_kl_weight_schedule():
+    from networks.config import TrainConfig
+    cfg = TrainConfig()  # the paper's: 0 until epoch 2, then linear to 1 over 2 epochs
+    assert [cfg.kl_beta(e) for e in (0.0, 1.99, 2.0, 3.0, 4.0, 4.5)] == [0, 0, 0, 0.5, 1, 1]
+    assert TrainConfig(kl_ramp_epochs=0, kl_weight=0.3).kl_beta(2.0) == 0.3
 
 
 def test_load_model_default_missing_gives_model_error(monkeypatch, tmp_path):
