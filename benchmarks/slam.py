@@ -134,8 +134,8 @@ def summarise(per_seq):
                                         for w, v in sorted(by_window.items())}
     refined = [s["refined"] for s in per_seq if "refined" in s]
     if refined:
-        out["refined"] = {k: float(np.mean([r[k] for r in refined if r[k] is not None]))
-                          for k in REFINED_KEYS}
+        values = {k: [r[k] for r in refined if r[k] is not None] for k in REFINED_KEYS}
+        out["refined"] = {k: float(np.mean(v)) if v else None for k, v in values.items()}
     return out
 
 
@@ -157,6 +157,11 @@ def plot(results, path: Path):
     save_figure(fig, path)
 
 
+# what runs must share to be merged, with the value of runs recorded before the key existed
+MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
+              "photometric_occlusion": None, "model": "shipped"}
+
+
 def merge(names, result_name="slam"):
     """One results/<result_name>.json from runs of single modes, or of one mode on different
     seeds (their sequences are joined); each run's command is kept."""
@@ -164,16 +169,24 @@ def merge(names, result_name="slam"):
     from .common import RESULTS_DIR
     parts = [json.loads((RESULTS_DIR / f"{n}.json").read_text()) for n in names]
     out = {"modes": {}, "runs": {n: p["command"] for n, p in zip(names, parts)}}
-    for p in parts:
+    runs_of_mode = {}
+    for name, p in zip(names, parts):
         for mode, res in p["modes"].items():
             for seq in res["sequences"]:  # derived figures, for runs that predate them
                 add_percentages(seq)
             out["modes"].setdefault(mode, {"sequences": []})["sequences"].extend(res["sequences"])
-        for k in ("frames", "baseline", "resolution"):
-            if out.setdefault(k, p[k]) != p[k]:
-                raise SystemExit(f"--merge: the runs differ in {k} ({out[k]} and {p[k]})")
+            runs_of_mode.setdefault(mode, []).append(name)
+        # what the run measured with: runs from before a key was recorded had its default
+        for k, default in MERGE_KEYS.items():
+            value = p.get(k, default)
+            if out.setdefault(k, value) != value:
+                raise SystemExit(f"--merge: the runs differ in {k} ({out[k]} and {value})")
     for mode, res in out["modes"].items():
         seeds = [s["seed"] for s in res["sequences"] if "seed" in s]
+        if len(seeds) < len(res["sequences"]) and len(runs_of_mode[mode]) > 1:
+            raise SystemExit(f"--merge: {mode} joins runs {runs_of_mode[mode]} whose sequences "
+                             f"do not all record their seed, so a sequence counted twice could "
+                             f"not be told apart")
         if len(set(seeds)) < len(seeds):
             raise SystemExit(f"--merge: {mode} has a sequence twice (seeds {sorted(seeds)})")
         if len({"refined" in s for s in res["sequences"]}) > 1:
@@ -239,7 +252,8 @@ def main(argv=None):
         results[mode] = {"sequences": per_seq, "summary": summarise(per_seq)}
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
-           "photometric_occlusion": args.photometric_occlusion, "backend": args.backend}
+           "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
+           "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]
     out["summary"] = results[args.modes[0]]["summary"]

@@ -4,7 +4,8 @@ Section 5: "we first jointly optimise the geometry and poses, then optimise the 
 and lastly jointly optimise both geometry and semantics". The stages here:
 
 * ``geometry``  photometric + geometric factors between overlapping pairs, zero-code priors on the
-  depth codes, a gauge prior on the first (oldest free) pose;
+  depth codes, a gauge prior on the first (oldest) pose of each group of linked keyframes
+  that holds no fixed keyframe;
 * ``semantics`` semantic factors with the data association fixed by the current depths and poses
   (FixedAssociationSemanticFactor), zero-code priors on the semantic codes: only semantic codes
   move;
@@ -125,10 +126,34 @@ def build_graph(kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]], stage: str,
                   config.fixed_sigma)
             graph.held.append(i)
     if geometry:
-        anchor = gauge if gauge is not None else min(set(involved) - fixed, default=None)
-        if anchor is not None and not (fixed & set(involved)):
-            add_pose_anchor(graph, kmap, anchor, config.gauge_sigma, "gauge")
+        # one gauge per group of linked keyframes that holds no fixed keyframe: ``gauge`` in
+        # its own group, the oldest keyframe in the others (a window whose links split into
+        # two groups would otherwise leave one of them free to move as a whole)
+        groups = [{k for p in g for k in p} for g in linked_groups(pairs)]
+        if gauge is not None and not any(gauge in g for g in groups):
+            groups.append({gauge})
+        for group in groups:
+            if not group & fixed:
+                anchor = gauge if gauge in group else min(group)
+                add_pose_anchor(graph, kmap, anchor, config.gauge_sigma, "gauge")
     return graph
+
+
+def linked_groups(pairs: Sequence[Tuple[int, int]]) -> List[list]:
+    """``pairs`` split into the groups whose keyframes are connected by links, oldest first."""
+    parent: dict = {}
+
+    def root(k):
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    for a, b in pairs:
+        parent[root(a)] = root(b)
+    groups: dict = {}
+    for p in pairs:
+        groups.setdefault(root(p[0]), []).append(p)
+    return sorted(groups.values(), key=lambda g: min(k for p in g for k in p))
 
 
 def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]],

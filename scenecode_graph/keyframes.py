@@ -1,7 +1,8 @@
 """The keyframe map: per keyframe its image, the network outputs precomputed once, and its keys.
 
-Each keyframe ``i`` owns three GTSAM variables (scenecode_graph.keys): ``X(i)`` its pose
-T_world_cam (Pose3), ``D(i)`` its depth code and ``S(i)`` its semantic code (vectors). The
+Each keyframe ``i`` owns up to three GTSAM variables (scenecode_graph.keys): ``X(i)`` its pose
+T_world_cam (Pose3), ``D(i)`` its depth code and ``S(i)`` its semantic code (vectors; ``S(i)``
+only where the decoding has a semantic code). The
 current estimate of all of them lives in one ``gtsam.Values`` (``KeyframeMap.values``), which
 the optimiser updates; everything a keyframe shows (depth, labels, entropy) is decoded from it.
 """

@@ -1,6 +1,6 @@
 """Linear decoders with a known true code, built from ground truth: estimators tested on truth.
 
-``oracle_decoding(frame, true_depth_code, true_semantic_code, rng)`` gives a LinearDecoding whose
+``oracle_decoding(frame, rng, true_depth_code, true_semantic_code)`` gives LinearDecodings whose
 decoders reproduce the frame's true proximity and (smoothed one-hot) semantic logits exactly at
 the given true codes, and deviate from them at the zero code along smooth random Jacobians.
 An optimiser that works recovers the true codes (and poses) from zero; the trained network is

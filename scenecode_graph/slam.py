@@ -43,7 +43,7 @@ from factors import ResidualConfig
 from .data.frame import Frame
 from .errors import check_config
 from .geometry import correspondences, relative_pose
-from .graph_builder import GraphConfig, overlapping_pairs
+from .graph_builder import GraphConfig, linked_groups, overlapping_pairs
 from .keyframes import Keyframe, KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
 from .solver import SolverConfig
@@ -294,7 +294,7 @@ class SemanticSlam:
         return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
                              gauge=min(k for p in group for k in p),
                              callback=self.stage_callback)
-                for group in _linked_groups(pairs)]
+                for group in linked_groups(pairs)]
 
     def _pairs(self, positions) -> list:
         """Overlapping (predecessor, keyframe) links, both directions, of the keyframes at
@@ -327,29 +327,15 @@ class SemanticSlam:
             if len(indices) > 1:
                 warnings.warn(f"keyframe {new} overlaps no keyframe of the window; not linked")
             return [], len(window)
+        if len(indices) > 1 and not any(new in p for p in pairs):
+            warnings.warn(f"keyframe {new} overlaps none of its {cfg.link_neighbours} "
+                          f"predecessors; not linked (the rest of the window is optimised)")
         linked = {k for p in pairs for k in p}
         fixed = sorted(linked - set(window))
         gauge = None if fixed else min(linked)
         reports = optimise_map(self.kmap, pairs, cfg.mapping, fixed=fixed, gauge=gauge,
                                callback=self.stage_callback)
         return reports, len(window)
-
-
-def _linked_groups(pairs) -> List[list]:
-    """``pairs`` split into the groups whose keyframes are connected by links, oldest first."""
-    parent: dict = {}
-
-    def root(k):
-        while parent.setdefault(k, k) != k:
-            k = parent[k]
-        return k
-
-    for a, b in pairs:
-        parent[root(a)] = root(b)
-    groups: dict = {}
-    for p in pairs:
-        groups.setdefault(root(p[0]), []).append(p)
-    return sorted(groups.values(), key=lambda g: min(k for p in g for k in p))
 
 
 def _orthonormal(T: gtsam.Pose3) -> gtsam.Pose3:

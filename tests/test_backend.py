@@ -475,3 +475,25 @@ def test_elementwise_fusion_by_hand():
     np.testing.assert_allclose(fused["single"], p[0], atol=1e-12)
     for m in ("multiplication", "average"):
         np.testing.assert_allclose(fused[m].sum(-1), 1.0, atol=1e-12)
+
+
+def test_each_group_of_linked_keyframes_without_a_fixed_one_gets_a_gauge(frames):
+    rng = np.random.default_rng(8)
+    kmap = KeyframeMap()
+    for i, f in enumerate(frames):
+        kmap.add(f, oracle_decoding(f, rng, rng.normal(size=4), rng.normal(size=3)), f.pose,
+                 index=i)
+    pairs = [(0, 1), (1, 0), (2, 3), (3, 2)]  # two groups that no link joins
+
+    def gauges(**options):
+        g = build_graph(kmap, pairs, "geometry", GraphConfig(level=2), **options)
+        return sorted(gtsam.Symbol(g.at(i).keys()[0]).index()
+                      for i, kind in enumerate(g.kinds) if kind == "gauge")
+    assert gauges() == [0, 2]  # the oldest of each group
+    assert gauges(gauge=3) == [0, 3]  # the given gauge in its group
+    assert gauges(fixed=[0]) == [2]  # a group held by a fixed keyframe needs none
+    assert gauges(fixed=[0, 3]) == []
+    linked = [(0, 1), (1, 0), (1, 2), (2, 1)]  # one group: one gauge, as before
+    assert sorted(gtsam.Symbol(g.at(i).keys()[0]).index()
+                  for g in [build_graph(kmap, linked, "geometry", GraphConfig(level=2))]
+                  for i, kind in enumerate(g.kinds) if kind == "gauge") == [0]

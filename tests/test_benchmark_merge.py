@@ -32,6 +32,7 @@ def test_merge_joins_one_mode_run_on_two_seed_ranges(results_dir):
     assert [s["seed"] for s in out["modes"]["mono"]["sequences"]] == [500110, 500120]
     assert out["summary"]["ate_percent_of_length"] == pytest.approx(6.0)  # 4 % and 8 %
     assert set(out["runs"]) == {"a", "b"}
+    assert (out["backend"], out["model"]) == ("window", "shipped")  # recorded in the merge
     assert (results_dir / "joined_mapping.png").exists()
 
 
@@ -48,6 +49,10 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     (lambda b: b.update(frames=50), "differ in frames"),
     (lambda b: b["modes"]["mono"]["sequences"][0].update(seed=500110), "a sequence twice"),
     (lambda b: b["modes"]["mono"]["sequences"][0].update(refined={}), "mixes runs"),
+    (lambda b: b.update(backend="isam2"), "differ in backend"),  # a: before the key, window
+    (lambda b: b.update(photometric_occlusion=0.1), "differ in photometric_occlusion"),
+    (lambda b: b.update(model="runs/x/model.pt"), "differ in model"),
+    (lambda b: b["modes"]["mono"]["sequences"][0].pop("seed"), "do not all record their seed"),
 ])
 def test_merge_refuses_parts_that_do_not_belong_together(results_dir, change, message):
     a, b = _part(500110, 0.4), _part(500120, 0.8)

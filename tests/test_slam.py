@@ -137,12 +137,12 @@ def test_refine_optimises_every_keyframe_together(frames):
 
 
 def test_linked_groups_split_links_that_fall_apart():
-    from scenecode_graph.slam import _linked_groups
+    from scenecode_graph.graph_builder import linked_groups
     pairs = [(3, 4), (4, 3), (0, 1), (1, 0), (1, 2), (2, 1)]
-    assert _linked_groups(pairs) == [[(0, 1), (1, 0), (1, 2), (2, 1)], [(3, 4), (4, 3)]]
-    assert _linked_groups([]) == []
+    assert linked_groups(pairs) == [[(0, 1), (1, 0), (1, 2), (2, 1)], [(3, 4), (4, 3)]]
+    assert linked_groups([]) == []
     # two groups of two, then a link that joins them
-    assert _linked_groups([(0, 1), (2, 3), (1, 2)]) == [[(0, 1), (2, 3), (1, 2)]]
+    assert linked_groups([(0, 1), (2, 3), (1, 2)]) == [[(0, 1), (2, 3), (1, 2)]]
 
 
 def test_refine_with_a_single_keyframe_does_nothing(frames):
