@@ -253,3 +253,24 @@ def test_median_scaling_removes_a_global_scale_only():
     scaled = median_scaled(0.5 * noisy, gt, gt > 0)
     assert M.depth_metrics(scaled, gt, gt > 0)["abs_rel"] == pytest.approx(
         M.depth_metrics(median_scaled(noisy, gt, gt > 0), gt, gt > 0)["abs_rel"])
+
+
+def test_umeyama_never_returns_a_reflection():
+    """A mirrored point set: the best orthogonal matrix is a reflection; Umeyama's sign
+    correction gives the best rotation instead (det +1), and its cost is the least of all
+    rotations tried."""
+    rng = np.random.default_rng(11)
+    src = rng.normal(size=(30, 3)) * [3.0, 2.0, 0.3]  # near-planar: the flip costs little
+    dst = src * [1.0, 1.0, -1.0] + [0.5, -1.0, 2.0]   # mirrored in z, shifted
+    for with_scale in (False, True):
+        R, t, s = M.umeyama(src, dst, with_scale)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        assert np.allclose(R @ R.T, np.eye(3))
+        cost = np.sum((s * src @ R.T + t - dst) ** 2)
+        for _ in range(200):  # no other rotation (with its best t, s) does better
+            Q = gtsam.Rot3.Expmap(rng.normal(scale=0.3, size=3)).matrix() @ R
+            y = src @ Q.T
+            s2 = (np.sum((y - y.mean(0)) * (dst - dst.mean(0))) / np.sum((y - y.mean(0)) ** 2)
+                  if with_scale else 1.0)
+            t2 = dst.mean(0) - s2 * y.mean(0)
+            assert cost <= np.sum((s2 * y + t2 - dst) ** 2) + 1e-9
