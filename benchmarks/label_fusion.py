@@ -52,7 +52,7 @@ REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
 # (B, A) pairs whose mIoU difference B - A the paired bootstrap reports
 COMPARED = (("code", "multiplication"), ("code", "average"), ("code", "single"),
-            ("multiplication", "single"), ("code_all_pairs", "code"),
+            ("multiplication", "single"), ("code", "code_no_prior"), ("code_all_pairs", "code"),
             ("code_all_pairs", "multiplication"))
 
 
@@ -287,10 +287,9 @@ def score_scene(task: SceneTask, model):
         gt = group[0].labels
         fused_by_n, record = {}, {}
         for n in range(1, 5):
-            # as the paper's Table 2: without the prior only at 2 views; all pairs are the
-            # reference pairs below 3 views
-            methods = [m for m in scene_methods if (m != "code_no_prior" or n == 2)
-                       and (m != "code_all_pairs" or n >= 3)]
+            # all pairs are the reference pairs below 3 views (without the prior: at every
+            # number of views, as the issue asks; the paper's Table 2 shows it at 2 only)
+            methods = [m for m in scene_methods if m != "code_all_pairs" or n >= 3]
             fused = fuse_all(views[:n], config, methods)
             if n >= 2 and bounds:  # the truth does not depend on n: fitted once
                 fused.update(code_bounds(views, fused["multiplication"], gt, config,

@@ -27,7 +27,9 @@ def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
     assert one == two
     assert one["references"] == 3  # the second scene gives one reference, not two
     assert set(one["paired_bootstrap"]["2"]) == {"code - multiplication", "code - average",
-                                                 "code - single", "multiplication - single"}
+                                                 "code - single", "multiplication - single",
+                                                 "code - code_no_prior"}
+    assert all("code_no_prior" in one[n] for n in ("2", "3", "4"))  # at every number of views
     # all pairs differ from the reference pairs only from 3 views on
     assert "code_all_pairs" not in one["2"] and "code_all_pairs" in one["3"]
     assert {"code_all_pairs - code", "code_all_pairs - multiplication"} <= set(
