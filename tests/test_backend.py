@@ -83,6 +83,10 @@ def test_isam2_and_lm_reach_the_same_optimum(frames):
     assert isam.errors[-1] == pytest.approx(lm.errors[-1], rel=0.05)
     d = lm.values.atPose3(X(1)).localCoordinates(isam.values.atPose3(X(1)))
     assert np.abs(d[:3]).max() < np.deg2rad(0.2) and np.abs(d[3:]).max() < 3e-3
+    for i in (0, 1):  # and the depths their codes decode to: within 1 cm at every pixel
+        depth_lm = kmap[i].level(2).depth(lm.values.atVector(D(i)))
+        depth_isam = kmap[i].level(2).depth(isam.values.atVector(D(i)))
+        assert np.abs(depth_lm - depth_isam).max() < 0.01
 
 
 def test_isam2_and_lm_agree_exactly_on_the_smooth_semantic_stage(frames):
