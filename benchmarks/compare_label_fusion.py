@@ -32,7 +32,8 @@ SUFFIX = "_per_image.npz"
 
 
 def resolve(name: str) -> Path:
-    """A path as given if it names a file, else results/<name>_per_image.npz."""
+    """A name ending in .npz as the path it is (relative to the working folder), any other
+    name as results/<name>_per_image.npz."""
     path = Path(name)
     return path if path.suffix == ".npz" else Path(common.RESULTS_DIR) / f"{name}{SUFFIX}"
 

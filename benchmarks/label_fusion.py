@@ -98,7 +98,9 @@ def main(argv=None):
     p.add_argument("--first-seed", type=int, default=held_out_seed(SCENE_OFFSET),
                    help="seed of the first scene (default: held-out scenes; seeds below "
                         "1000000 are the training range, e.g. 500000 for tuning)")
-    p.add_argument("--result-name", default="label_fusion", help="results/<name>.json")
+    p.add_argument("--result-name", default=None,
+                   help="results/<name>.json (default label_fusion; label_fusion_motion with "
+                        "--motion-only)")
     p.add_argument("--bounds", action="store_true",
                    help="also the reference code fitted to the multiplication result (2-4 "
                         "views) and to the ground truth (2 views): what a code could reach "
@@ -126,6 +128,12 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.jobs < 1 or args.references < 1:
         p.error("--jobs and --references must be at least 1")
+    if args.motion_only:
+        if args.per_image or args.bounds:
+            p.error("--motion-only renders and scores nothing: drop --per-image and --bounds")
+        return motion_only(args.references, args.first_seed,
+                           args.result_name or "label_fusion_motion")
+    args.result_name = args.result_name or "label_fusion"
     methods = parse_methods(args.methods)
     if methods is None:
         p.error(f"--methods {args.methods!r}: choose from {', '.join(METHODS)}")
@@ -163,16 +171,6 @@ def main(argv=None):
                        REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config,
                        methods)
              for s in range(n_seq)]
-    if args.motion_only:
-        poses = [SyntheticSequence(seed=t.seed, num_frames=FRAMES_PER_SEQUENCE,
-                                   baseline=BASELINES[t.scene % len(BASELINES)]).poses
-                 for t in tasks]
-        result = {"references": args.references, "first_seed": args.first_seed,
-                  "motion_statistics": _motion_statistics(poses),
-                  "reference_motion": reference_motion(poses, [t.references for t in tasks])}
-        print(result)
-        print(f"wrote {write_result(args.result_name, result)}")
-        return result
     done, t0 = 0, time.time()
     with scene_results(tasks, model, args.model, args.jobs) as results:
         for s, poses, records in results:
@@ -225,6 +223,22 @@ def main(argv=None):
     print(markdown_table(table))
     print(bootstrap_table(bootstrap))
     print(f"wrote {path}")
+    return result
+
+
+def motion_only(references: int, first_seed: int, result_name: str) -> dict:
+    """The motion statistics of the benchmark's sequences (Table 1, and from each reference to
+    its later views) from their trajectories alone: nothing is rendered or fused."""
+    n_seq = -(-references // REFS_PER_SEQUENCE)
+    poses = [SyntheticSequence(seed=first_seed + s, num_frames=FRAMES_PER_SEQUENCE,
+                               baseline=BASELINES[s % len(BASELINES)]).poses
+             for s in range(n_seq)]
+    refs = [min(REFS_PER_SEQUENCE, references - REFS_PER_SEQUENCE * s) for s in range(n_seq)]
+    result = {"references": references, "first_seed": first_seed,
+              "motion_statistics": _motion_statistics(poses),
+              "reference_motion": reference_motion(poses, refs)}
+    print(result)
+    print(f"wrote {write_result(result_name, result)}")
     return result
 
 

@@ -143,7 +143,7 @@ def paired_bootstrap_contrast(stacks, weights, groups=None, resamples: int = 200
     first = stacks[0]
     if (first.ndim != 3 or first.shape[1:] != (N_IDS, N_IDS) or len(first) == 0
             or any(s.shape != first.shape for s in stacks)):
-        raise DataError(f"paired_bootstrap_miou needs equal stacks of {N_IDS}x{N_IDS} "
+        raise DataError(f"the paired bootstrap needs equal stacks of {N_IDS}x{N_IDS} "
                         f"confusion matrices, got {[s.shape for s in stacks]} "
                         f"(two equal stacks for a difference)")
     groups = np.arange(len(first)) if groups is None else np.asarray(groups)
@@ -157,7 +157,7 @@ def paired_bootstrap_contrast(stacks, weights, groups=None, resamples: int = 200
         np.add.at(acc, inverse, cms.reshape(len(cms), -1))
     empty = ids[np.min([acc.sum(1) for acc in per_group], axis=0) == 0]
     if len(empty):
-        raise DataError(f"paired_bootstrap_miou: group(s) {empty[:3].tolist()} have no labelled "
+        raise DataError(f"paired bootstrap: group(s) {empty[:3].tolist()} have no labelled "
                         f"pixel; leave them out")
     resamples = int(resamples)
     draws = np.random.default_rng(seed).integers(0, len(ids), (resamples, len(ids)))

@@ -328,8 +328,9 @@ class SemanticSlam:
                 warnings.warn(f"keyframe {new} overlaps no keyframe of the window; not linked")
             return [], len(window)
         if len(indices) > 1 and not any(new in p for p in pairs):
-            warnings.warn(f"keyframe {new} overlaps none of its {cfg.link_neighbours} "
-                          f"predecessors; not linked (the rest of the window is optimised)")
+            warnings.warn(f"keyframe {new} overlaps none of the predecessors it is linked to "
+                          f"(up to {cfg.link_neighbours}); not linked (the rest of the window is "
+                          f"optimised)")
         linked = {k for p in pairs for k in p}
         fixed = sorted(linked - set(window))
         gauge = None if fixed else min(linked)

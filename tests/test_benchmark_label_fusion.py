@@ -98,6 +98,7 @@ def test_a_subset_of_methods_gives_the_same_rows(tmp_path, monkeypatch, untraine
     (["--methods", "code,product"], "--methods 'code,product'"),
     (["--methods", "code"], "--figures needs the methods"),
     (["--methods", "code", "--figures", "0", "--bounds"], "add multiplication to --methods"),
+    (["--motion-only", "--per-image"], "--motion-only renders and scores nothing"),
 ])
 def test_bad_methods_are_refused(capsys, extra, named):
     with pytest.raises(SystemExit):
@@ -172,15 +173,14 @@ def test_compare_refuses_missing_or_foreign_files(tmp_path, capsys):
         load_per_image(tmp_path / "foreign.npz")
 
 
-def test_motion_only_reports_the_baselines_fusion_uses(tmp_path, monkeypatch,
-                                                       untrained_model_path):
+def test_motion_only_reports_the_baselines_fusion_uses(tmp_path, monkeypatch):
     from scenecode_graph.data.synthetic import SyntheticSequence
     from scenecode_graph.geometry import relative_pose
     monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
-    result = label_fusion.main(["--references", "3", "--first-seed", "500000", "--motion-only",
-                                "--figures", "0", "--model", str(untrained_model_path),
-                                "--result-name", "motion"])
-    assert json.loads((tmp_path / "motion.json").read_text())["references"] == 3
+    result = label_fusion.main(["--references", "3", "--first-seed", "500000", "--motion-only"])
+    # its own file, never the Table-2 results' label_fusion.json
+    assert json.loads((tmp_path / "label_fusion_motion.json").read_text())["references"] == 3
+    assert not (tmp_path / "label_fusion.json").exists()
     # by hand: scene 0 (small baseline) gives references 0 and 5, scene 1 (default) reference 0
     seqs = [SyntheticSequence(seed=500000 + s, num_frames=10, baseline=b).poses
             for s, b in ((0, "small"), (1, "default"))]

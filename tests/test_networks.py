@@ -156,6 +156,9 @@ def test_config_json_round_trip_and_bad_values(tmp_path):
         (tmp_path / "typed.json").write_text(text)
         with pytest.raises(ModelError, match=named):
             NetworkConfig.load(tmp_path / "typed.json")
+    # a checkpoint's own config entry does not pass through the JSON reader
+    with pytest.raises(ModelError, match="ckpt: a NetworkConfig must be a JSON object, got str"):
+        NetworkConfig.from_dict("width", "ckpt")
 
 
 def test_checkpoint_round_trip_mismatch_corrupt_and_truncated(model, tmp_path):
