@@ -1,6 +1,7 @@
 """Compare two label-fusion runs on the same references, image by image.
 
     python -m benchmarks.compare_label_fusion A B [--result-name NAME] [--resamples 2000]
+    python -m benchmarks.compare_label_fusion --pool A B [C ...] --result-name NAME
 
 A and B are runs of ``python -m benchmarks.label_fusion --per-image`` (a result name, e.g.
 ``label_fusion_2000``, for results/<name>_per_image.npz, or the path of such a file) on the
@@ -11,6 +12,13 @@ resample draws the same scenes for both runs. For each number of views it report
 for every method both runs scored, and the contrasts the Table-2 target compares as a
 difference of differences: (B's code - B's multiplication) - (A's code - A's multiplication).
 Writes results/<name>.json (default compare_<A>_<B>) and prints the table.
+
+With ``--pool``, the runs are instead one model and setting on disjoint references (e.g. two
+sets of 2000, or one set scored in parts): they are joined into one set, and the run's own
+comparisons (code - multiplication, ...; ``label_fusion.COMPARED``) are bootstrapped over all
+of its scenes. Each run cycles the baselines (small, default, large) from its own first scene,
+so parts give exactly what one longer run would where each part starts a multiple of three
+scenes after the first; otherwise they are simply a larger set drawn the same way.
 """
 from __future__ import annotations
 
@@ -24,6 +32,7 @@ from scenecode_graph.metrics import mean_iou, paired_bootstrap_contrast
 
 from . import common
 from .common import write_result
+from .label_fusion import bootstrap_table, paired_differences
 from .per_image import load_per_image
 
 # (x, y): how much more B's x gains over its y than A's x over its y
@@ -90,6 +99,36 @@ def compare(path_a, path_b, resamples: int = 2000) -> dict:
             "resamples": resamples, "views": views}
 
 
+def pool(paths, resamples: int = 2000) -> dict:
+    """One run's figures from per-image files of the same model and setting on disjoint
+    references (see the module's docstring), as a dict."""
+    loaded = [load_per_image(path) for path in paths]
+    first_meta = loaded[0][0]
+    for path, (meta, _, _) in zip(paths, loaded):
+        for key in ("model", "config"):
+            if meta.get(key) != first_meta.get(key):
+                raise DataError(f"{key} is {meta.get(key)!r}, in {paths[0]} "
+                                f"{first_meta.get(key)!r}: pool runs of one model and setting",
+                                path)
+    seen = {}
+    for path, (_, seeds, _) in zip(paths, loaded):
+        for seed in np.unique(seeds):
+            if seed in seen and seen[seed] != path:
+                raise DataError(f"scene seed {seed} is in {seen[seed]} and {path}: pooled runs "
+                                f"must hold disjoint references")
+            seen[seed] = path
+    keys = set.intersection(*(set(stacks) for _, _, stacks in loaded))
+    seeds = np.concatenate([s for _, s, _ in loaded])
+    per_image = {n: {m: np.concatenate([stacks[n, m] for _, _, stacks in loaded])
+                     for (k, m) in sorted(keys) if k == n} for n in range(1, 5)}
+    table = {str(n): {m: 100 * mean_iou(cms.sum(0)) for m, cms in rows.items()}
+             for n, rows in per_image.items()}
+    return {"runs": [str(p) for p in paths], "model": first_meta.get("model"),
+            "config": first_meta.get("config"), "references": int(len(seeds)),
+            "scenes": int(len(np.unique(seeds))), "miou": table,
+            "paired_bootstrap": paired_differences(per_image, seeds, resamples)}
+
+
 def markdown_table(result) -> str:
     lines = ["| views | compared | A | B | B - A (points) | 95 % interval | resamples with B "
              "ahead |", "|---|---|---|---|---|---|---|"]
@@ -116,15 +155,32 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.compare_label_fusion",
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("a", help="run A: a result name or a *_per_image.npz file")
-    p.add_argument("b", help="run B, on the same references")
+    p.add_argument("runs", nargs="+", metavar="RUN",
+                   help="A and B (result names or *_per_image.npz files), on the same "
+                        "references; with --pool, two or more runs on disjoint references")
+    p.add_argument("--pool", action="store_true",
+                   help="join runs of one model and setting on disjoint references into one "
+                        "set and bootstrap its own comparisons")
     p.add_argument("--result-name", default=None,
-                   help="results/<name>.json (default compare_<A>_<B>)")
+                   help="results/<name>.json (default compare_<A>_<B>; needed with --pool)")
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     args = p.parse_args(argv)
     if args.resamples < 1:
         p.error("--resamples must be at least 1")
-    path_a, path_b = resolve(args.a), resolve(args.b)
+    if args.pool:
+        if len(args.runs) < 2 or not args.result_name:
+            p.error("--pool joins two or more runs into results/<--result-name>.json")
+        try:
+            result = pool([resolve(r) for r in args.runs], args.resamples)
+        except DataError as exc:
+            p.error(str(exc))
+        path = write_result(args.result_name, result)
+        print(bootstrap_table(result["paired_bootstrap"]))
+        print(f"wrote {path}")
+        return result
+    if len(args.runs) != 2:
+        p.error("compare two runs, A and B (or pool several with --pool)")
+    path_a, path_b = (resolve(r) for r in args.runs)
     try:
         result = compare(path_a, path_b, args.resamples)
     except DataError as exc:

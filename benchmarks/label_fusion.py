@@ -374,14 +374,15 @@ def reference_motion(poses_by_sequence, references_by_sequence):
     return out
 
 
-def paired_differences(per_image, scene_of_image):
+def paired_differences(per_image, scene_of_image, resamples: int = 2000):
     """{views: {"B - A": paired bootstrap of mIoU B - A in percent}} for COMPARED."""
     out = {}
     for n in range(2, 5):
         rows = {}
         for b, a in COMPARED:
-            if per_image[n].get(a) and per_image[n].get(b):  # both run (--methods)
-                r = paired_bootstrap_miou(per_image[n][a], per_image[n][b], scene_of_image)
+            if len(per_image[n].get(a, ())) and len(per_image[n].get(b, ())):  # both run
+                r = paired_bootstrap_miou(per_image[n][a], per_image[n][b], scene_of_image,
+                                          resamples)
                 rows[f"{b} - {a}"] = {"miou_difference": 100 * r["difference"],
                                       "ci95": [100 * r["low"], 100 * r["high"]],
                                       "fraction_positive": r["fraction_positive"]}

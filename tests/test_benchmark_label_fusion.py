@@ -193,3 +193,32 @@ def test_motion_only_reports_the_baselines_fusion_uses(tmp_path, monkeypatch):
     consecutive = [np.linalg.norm(relative_pose(seq[i], seq[i + 1]).translation())
                    for seq in seqs for i in range(9)]
     assert result["motion_statistics"]["translation_m"]["max"] == pytest.approx(max(consecutive))
+
+
+def test_pooled_parts_give_the_whole_runs_comparisons(tmp_path, monkeypatch,
+                                                       untrained_model_path):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+
+    def run(name, refs, seed, *extra):
+        label_fusion.main(["--references", str(refs), "--first-seed", str(seed), "--figures",
+                           "0", "--methods", "single,multiplication,code", "--per-image",
+                           "--model", str(untrained_model_path), "--result-name", name, *extra])
+        return json.loads((tmp_path / f"{name}.json").read_text())
+    # scenes 500000-500003 with the baselines small, default, large, small; the second part
+    # starts its own baseline cycle at small, so it is the whole run's fourth scene
+    whole = run("whole", 8, 500000)
+    run("part1", 6, 500000)
+    run("part2", 2, 500003)
+    pooled = compare_label_fusion.main(["--pool", "part1", "part2", "--result-name", "pooled"])
+    assert pooled["references"] == 8 and pooled["scenes"] == 4
+    for n in ("2", "3", "4"):
+        for m in ("single", "multiplication", "code"):
+            assert pooled["miou"][n][m] == pytest.approx(whole[n][m]["miou"], abs=1e-9)
+        assert pooled["paired_bootstrap"][n] == whole["paired_bootstrap"][n]
+    with pytest.raises(DataError, match="scene seed 500000 is in"):  # the same scene twice
+        compare_label_fusion.pool([tmp_path / "whole_per_image.npz",
+                                   tmp_path / "part1_per_image.npz"])
+    run("tight", 2, 500004, "--prior-sigma", "0.5")
+    with pytest.raises(DataError, match="config is .*: pool runs of one model and setting"):
+        compare_label_fusion.pool([tmp_path / "part1_per_image.npz",
+                                   tmp_path / "tight_per_image.npz"])
