@@ -189,15 +189,24 @@ def run(args) -> dict:
 
 def run_into(out: Path, args, model, decoder, config, source, indices, target) -> dict:
     """The run proper, once the inputs are checked and ``out`` (created) is this run's alone."""
-    from .evaluation import evaluate_run
-    from .rerun_log import RerunLogger, graph_elements
-    from .slam import SemanticSlam
-    from .uncertainty import update_uncertainty
+    from .rerun_log import RerunLogger
 
     cleared = clear_previous_run(out)  # only now: bad input above must not cost the old run
     if cleared:
         print(f"replacing the previous run in {out} ({cleared} files)")
-    logger = RerunLogger(target)
+    # the recording is closed complete when the run ends; on an exception (an error, Ctrl-C)
+    # it is kept at once as run.partial.rrd
+    with RerunLogger(target) as logger:
+        return _run_logged(out, args, model, decoder, config, source, indices, logger)
+
+
+def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
+    """run_into's work, logging to ``logger``."""
+    from .evaluation import evaluate_run
+    from .rerun_log import graph_elements
+    from .slam import SemanticSlam
+    from .uncertainty import update_uncertainty
+
     frames_by_index = {}
 
     def on_stage(stage, it, values, err, graph):

@@ -133,6 +133,10 @@ def test_a_sequence_whose_frames_cannot_be_read_is_an_error(tmp_path, untrained_
     rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
     assert rc == 2 and sum("skipped" in m for m in messages) == 5
     assert "only 1 of the 6 frames could be read (5 skipped" in capsys.readouterr().err
+    # what it recorded before the error is kept apart, at once (not at interpreter exit)
+    assert any("kept as" in m and "run.partial.rrd" in m for m in messages)
+    assert (tmp_path / "out" / "run.partial.rrd").is_file()
+    assert not (tmp_path / "out" / "run.rrd").exists()
 
 
 def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
