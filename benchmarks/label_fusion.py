@@ -50,6 +50,7 @@ SCENE_OFFSET = 600_000  # held-out scenes 600000.. (training validates on the fi
 BOUNDS = ("code_fit_truth", "code_fit_multiplication")
 REFS_PER_SEQUENCE = 2
 FRAMES_PER_SEQUENCE = 10  # references at 0 and 5, each with its next 3 frames
+REFERENCE_STRIDE = 5  # frames from one reference of a sequence to the next
 # (B, A) pairs whose mIoU difference B - A the paired bootstrap reports
 COMPARED = (("code", "multiplication"), ("code", "average"), ("code", "single"),
             ("multiplication", "single"), ("code", "code_no_prior"), ("code_all_pairs", "code"),
@@ -296,7 +297,7 @@ def score_scene(task: SceneTask, model):
                                     baseline=BASELINES[s % len(BASELINES)]))
     records = []
     for r in range(refs):
-        group = frames[5 * r: 5 * r + 4]
+        group = frames[REFERENCE_STRIDE * r: REFERENCE_STRIDE * r + 4]
         views = views_from_frames(model, group)
         gt = group[0].labels
         fused_by_n, record = {}, {}
@@ -368,7 +369,8 @@ def reference_motion(poses_by_sequence, references_by_sequence):
     for k in (1, 2, 3):
         poses, pairs = [], []
         for seq, refs in zip(poses_by_sequence, references_by_sequence):
-            pairs += [(len(poses) + 5 * r, len(poses) + 5 * r + k) for r in range(refs)]
+            first = [len(poses) + REFERENCE_STRIDE * r for r in range(refs)]
+            pairs += [(i, i + k) for i in first]
             poses += list(seq)
         out[str(k)] = motion_statistics(poses, pairs)
     return out

@@ -178,6 +178,12 @@ def write_metrics_json(path: PathLike, metrics: Mapping[str, Optional[float]]) -
     return atomic_write_json(path, metrics_record(**dict(metrics)))
 
 
+def partial_recording_path(final: Path) -> Path:
+    """Where an unfinished rerun recording meant for ``final`` is kept: FILE.partial.rrd
+    (``rerun_log.RerunLogger``; ``run_sequence`` clears it with the rest of an earlier run)."""
+    return final.with_name(final.stem + ".partial.rrd")
+
+
 @contextmanager
 def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
     """Hold ``out/.<command>.lock`` (an exclusive flock; ``out`` is created) while a command

@@ -50,7 +50,7 @@ from .classes import CLASS_COLOURS, CLASS_NAMES
 from .errors import DataError
 from .geometry import PinholeCamera
 from .keys import describe
-from .outputs import MAX_ENTROPY, colour_map, make_temp_beside
+from .outputs import MAX_ENTROPY, colour_map, make_temp_beside, partial_recording_path
 
 FRAME = "frame"
 ITERATION = "optimiser_iteration"
@@ -408,7 +408,7 @@ class RerunLogger:
         """At exit without ``close()``: a save target's recording is incomplete, so it goes to
         FILE.partial.rrd (kept for a look at what happened) and FILE.rrd is left alone."""
         if self._final is not None and self.rec is not None:
-            self._final = self._final.with_name(self._final.stem + ".partial.rrd")
+            self._final = partial_recording_path(self._final)
             warnings.warn(f"rerun recording not finished (the run did not end normally): kept "
                           f"as {self._final}")
         self.close()

@@ -27,6 +27,7 @@ from typing import List
 
 
 from .errors import DataError, int_at_least, run_cli
+from .outputs import partial_recording_path
 
 _positive = int_at_least(1)
 
@@ -106,8 +107,9 @@ def open_frames(args, model):
 # KEYFRAME_DIR and the temp files of both, nothing else
 TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", "metrics.json",
                                              "run.rrd")
-PARTIAL_RECORDING = "run.partial.rrd"  # what an interrupted run leaves (rerun_log)
-RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING, PARTIAL_RECORDING)
+# and what an interrupted run leaves of its recording
+RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING,
+             partial_recording_path(Path(RECORDING)).name)
 KEYFRAME_DIR = "keyframes"
 
 

@@ -239,23 +239,33 @@ def test_lm_reports_an_undetermined_variable_that_its_damping_kept_in_place():
     assert solve(graph, values, SolverConfig("lm", check_determinacy=False)).faults == []
 
 
+def scalar_problem(x0, residual):
+    """(graph, values) of one factor on a scalar code S(0) from ``x0``: ``residual(x)`` gives
+    (r, dr/dx as the factor reports it, which may be wrong on purpose)."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    values.insert(S(0), np.array([x0]))
+
+    def error(this, v, Hs):
+        r, slope = residual(v.atVector(S(0))[0])
+        if Hs is not None:
+            Hs[0] = np.array([[slope]])
+        return np.array([r])
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], error))
+    return graph, values
+
+
 @pytest.mark.parametrize("method", ["lm", "isam2"])
 def test_a_trial_point_the_factors_refuse_is_divergence_not_a_crash(method):
     # a DenseFactor raises FactorError at a non-finite point; here a factor refuses the
     # optimiser's first trial point: the solver returns the last good estimate with a warning
     from scenecode_graph.errors import FactorError
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    values.insert(S(0), np.zeros(1))
 
-    def refuses_far_points(this, v, Hs):
-        x = v.atVector(S(0))[0]
+    def refuses_far_points(x):
         if abs(x) > 10:
             raise FactorError("test factor: the cost is not finite")
-        if Hs is not None:
-            Hs[0] = np.array([[1.0]])
-        return np.array([x - 100.0])  # its minimum, x = 100, lies where it refuses
-    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], refuses_far_points))
+        return x - 100.0, 1.0  # its minimum, x = 100, lies where it refuses
+    graph, values = scalar_problem(0.0, refuses_far_points)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = solve(graph, values, SolverConfig(method, max_iterations=3,
@@ -268,17 +278,9 @@ def test_a_trial_point_the_factors_refuse_is_divergence_not_a_crash(method):
 
 
 def test_divergence_returns_last_good_estimate():
-    # a factor whose error explodes away from the start: the solver must not return NaN/inf
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    values.insert(S(0), np.array([1.0]))
-
-    def explode(this, v, Hs):
-        x = v.atVector(S(0))[0]
-        if Hs is not None:
-            Hs[0] = np.array([[1.0]])  # wrong Jacobian: the step overshoots wildly
-        return np.array([np.exp(min(50 * abs(x - 1), 700)) - 1 + 0.5])
-    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], explode))
+    # a factor whose error explodes away from the start: the solver must not return NaN/inf;
+    # its wrong slope makes the step overshoot wildly
+    graph, values = scalar_problem(1.0, lambda x: (np.exp(min(50 * abs(x - 1), 700)) - 0.5, 1.0))
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
         result = solve(graph, values, SolverConfig("isam2", max_iterations=5, isam2_dogleg=False))
@@ -436,16 +438,7 @@ def test_a_start_that_is_not_finite_is_refused_by_name():
 def test_divergence_after_a_good_iteration_returns_that_iteration():
     # Gauss-Newton's first step halves the residual; the second, on a Jacobian that is far too
     # small there, overshoots by hundreds: the estimate of iteration 1 comes back
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    values.insert(S(0), np.array([0.0]))
-
-    def overshoots(this, v, Hs):
-        x = v.atVector(S(0))[0]
-        if Hs is not None:
-            Hs[0] = np.array([[2.0 if x < 0.25 else 1e-3]])
-        return np.array([x - 1.0])
-    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [S(0)], overshoots))
+    graph, values = scalar_problem(0.0, lambda x: (x - 1.0, 2.0 if x < 0.25 else 1e-3))
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
         result = solve(graph, values, SolverConfig("isam2", max_iterations=5,
