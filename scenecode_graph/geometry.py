@@ -139,13 +139,18 @@ def image_pyramid(image: np.ndarray, levels: int) -> List[np.ndarray]:
 
 
 def resize_image(image: np.ndarray, width: int, height: int, nearest: bool = False) -> np.ndarray:
-    """Resize with OpenCV (area for shrinking, linear otherwise; nearest for labels)."""
+    """Resize with OpenCV (area for shrinking, linear otherwise; nearest for depth and labels).
+
+    Nearest is OpenCV's INTER_NEAREST_EXACT: it samples the source pixel under each output
+    pixel's centre, the half-pixel convention of the colour resize and of
+    ``PinholeCamera.resized``. (INTER_NEAREST takes floor(x * scale), which shifts depth and
+    labels against the image by up to one source pixel.)"""
     import cv2
     h, w = image.shape[:2]
     if (w, h) == (width, height):
         return image
     if nearest:
-        interp = cv2.INTER_NEAREST
+        interp = cv2.INTER_NEAREST_EXACT
     else:
         interp = cv2.INTER_AREA if width < w else cv2.INTER_LINEAR
     return cv2.resize(image, (width, height), interpolation=interp)

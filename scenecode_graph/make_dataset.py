@@ -36,6 +36,8 @@ def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 
                  overwrite: bool = False, progress: bool = True) -> list:
     """Render and write ``scenes`` sequences of ``frames`` frames; returns the sequence names."""
     out = Path(out)
+    if seed < 0:  # seed + 1,000,000 would land in the training rooms
+        raise DataError(f"--seed must be >= 0, got {seed}")
     first = seed + HOLD_OUT_SEED if hold_out and seed < HOLD_OUT_SEED else seed
     if not hold_out and first + scenes > HOLD_OUT_SEED:  # training data from the test rooms
         raise DataError(f"--seed {seed} with --scenes {scenes} reaches the held-out rooms "
@@ -46,6 +48,8 @@ def make_dataset(out, scenes: int, frames: int, width: int = 256, height: int = 
     kept = [] if overwrite else [n for n in names if (out / n).is_dir()]
     for name in kept:  # all checked before anything is written
         _check_kept(out / name, frames, width, height)
+    for name in kept:  # a run stopped between a folder's rename and its listing left it out
+        writer.register(name)
     with tqdm(total=scenes * frames, unit="frame", disable=not progress,
               desc=f"writing {out}") as bar:
         for s, name in zip(range(first, first + scenes), names):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from scenecode_graph.data.folder_format import FolderDataset, FolderSource, FolderWriter
+from scenecode_graph.data.frame import Frame
 from scenecode_graph.data.nyuv2 import NYUv2Source
 from scenecode_graph.data.scenenet import SceneNetSource
 from scenecode_graph.data.seven_scenes import SevenScenesSource
@@ -127,6 +128,21 @@ def test_label_id_outside_class_map(folder_seq):
         FolderSource(folder_seq)[0]
 
 
+def test_in_memory_frames_with_infinite_depth_or_fractional_labels(tmp_path):
+    """Frames built in code (a ListSource, a user's loader) pass the checks the files do:
+    0, not inf, marks invalid depth, and labels are integer ids, not 2.7."""
+    rgb = np.zeros(SMALL.shape + (3,), np.float32)
+    depth = np.full(SMALL.shape, 1.5, np.float32)
+    depth[1, 1] = np.inf
+    with pytest.raises(DataError, match=r"mine: depth contains infinite values \(use 0"):
+        Frame(rgb, SMALL, depth=depth, source="mine").validate()
+    labels = np.full(SMALL.shape, 2.7)
+    with pytest.raises(DataError, match="mine: labels must be integer class ids, got float64"):
+        Frame(rgb, SMALL, labels=labels, source="mine").validate()
+    Frame(rgb, SMALL, depth=np.where(np.isinf(depth), 0, depth),
+          labels=labels.astype(np.uint8), source="mine").validate()  # the fixed frame passes
+
+
 def test_nyuv2_raw_label_outside_names(tmp_path):
     labels = np.ones((1, 480, 640), np.uint16)
     labels[0, 200, 300] = 9  # only 5 names
@@ -208,3 +224,11 @@ def test_dataset_lists_missing_sequence(folder_seq):
     meta_path.write_text(json.dumps(meta))
     with raises_at(meta_path, what="sequence 'gone' is listed but its folder is missing"):
         FolderDataset(folder_seq.parent)
+
+
+def test_an_exr_that_opencv_cannot_decode_says_how_to_convert_it(tmp_path):
+    path = tmp_path / "depth.exr"
+    path.write_bytes(b"v/1\x01 not decodable here")
+    from scenecode_graph.data.image_io import read_depth
+    with raises_at(path, what="cannot decode OpenEXR with this OpenCV"):
+        read_depth(path)

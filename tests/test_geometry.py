@@ -36,6 +36,24 @@ def test_resize_and_pyramid_keep_rays_consistent():
     assert [p.shape for p in image_pyramid(ramp, 3)] == [(96, 128), (48, 64), (24, 32)]
 
 
+def test_frame_resize_keeps_depth_and_labels_under_the_pixel_centres():
+    """Shrinking by 3: each output pixel takes the source pixel under its centre (source
+    column 3 u + 1), where the resized camera's rays pass, not floor(3 u) one pixel aside."""
+    from scenecode_graph.data.frame import Frame
+    cam = PinholeCamera(30.0, 30.0, 5.5, 2.5, 12, 6)
+    u, v = cam.pixel_grid()
+    frame = Frame(rgb=np.zeros((6, 12, 3), np.float32), camera=cam,
+                  depth=(1.0 + u + 10 * v).astype(np.float32), labels=(u + 1).astype(np.uint8))
+    small = frame.resized(4, 2)
+    u1, v1 = small.camera.pixel_grid()
+    src_u, src_v = 3 * u1 + 1, 3 * v1 + 1  # the source pixel centre under each new centre
+    np.testing.assert_array_equal(small.labels, src_u + 1)
+    np.testing.assert_array_equal(small.depth, 1.0 + src_u + 10 * src_v)
+    # and the resized camera sees that source pixel's ray there
+    rays, rays1 = cam.rays(), small.camera.rays()
+    np.testing.assert_allclose(rays1, rays[src_v.astype(int), src_u.astype(int)], atol=1e-12)
+
+
 def test_crop_shifts_principal_point():
     cam = PinholeCamera(500.0, 500.0, 320.0, 240.0, 640, 480)
     c = cam.cropped(40, 45, 560, 425)

@@ -79,12 +79,36 @@ def test_tum_association_is_one_to_one_within_max_dt():
     assert associate(a, b, 0.1) == {0: 0, 1: 1, 2: 2}
 
 
+def test_tum_association_matches_the_greedy_matching_of_all_pairs():
+    """The candidate-pair search gives what the greedy nearest-first matching over the full
+    len(a) x len(b) table gives, on jittered 30 Hz and 25 Hz stamps with gaps."""
+    rng = np.random.default_rng(5)
+    a = np.sort(np.arange(300) / 30.0 + rng.normal(0, 0.004, 300))
+    b = np.delete(np.arange(250) / 25.0 + rng.normal(0, 0.004, 250), np.arange(0, 250, 7))
+    rng.shuffle(b)
+    for max_dt in (0.005, 0.02, 0.05):
+        diff = np.abs(a[:, None] - b[None, :])
+        ia, ib = np.nonzero(diff <= max_dt)
+        want, used_a, used_b = {}, set(), set()
+        for k in np.argsort(diff[ia, ib], kind="stable"):
+            i, j = int(ia[k]), int(ib[k])
+            if i not in used_a and j not in used_b:
+                used_a.add(i), used_b.add(j)
+                want[i] = j
+        assert associate(a, b, max_dt) == want and len(want) > 50
+
+
 def test_tum_default_intrinsics_follow_folder_name(tmp_path):
-    seq = tmp_path / "rgbd_dataset_freiburg3_long_office_household"
+    # the sequence folder's own name decides, not a parent's ('fr1_runs' holds an fr3 sequence)
+    seq = tmp_path / "fr1_runs" / "rgbd_dataset_freiburg3_long_office_household"
     write_tum(seq, n=1, cam=PinholeCamera(535.4, 539.2, 320.1, 247.6, 640, 480))
     src = TUMSource(seq)
     assert (src.camera.fx, src.camera.cx) == (535.4, 320.1)
     assert src[0].depth.shape == (480, 640)
+    with pytest.raises(DataError, match="max_dt must be a positive number of seconds, got 0"):
+        TUMSource(seq, max_dt=0)
+    with pytest.raises(DataError, match="depth_factor must be a positive"):
+        TUMSource(seq, depth_factor=-5000)
 
 
 def write_7scenes(root, n=3, ext="color.png", seed=0):
@@ -155,7 +179,8 @@ def test_nyuv2_crop_transpose_and_13_classes(tmp_path):
     assert len(src) == 2
     fr = src[1]
     assert fr.rgb.shape == (425, 560, 3) and fr.camera.shape == (425, 560)
-    assert fr.camera.cx == pytest.approx(325.58 - 41) and fr.camera.cy == pytest.approx(253.74 - 45)
+    # the toolbox's 1-based principal point (325.58, 253.74), made 0-based, then cropped
+    assert fr.camera.cx == pytest.approx(324.58 - 41) and fr.camera.cy == pytest.approx(252.74 - 45)
     np.testing.assert_allclose(fr.rgb * 255, imgs[1, 45:470, 41:601], atol=1e-3)
     np.testing.assert_array_equal(fr.depth, depths[1, 45:470, 41:601])
     # wall, floor, book, lamp, stool -> wall 12, floor 5, books 2, objects 7, furniture 6

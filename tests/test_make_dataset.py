@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -73,3 +74,27 @@ def test_bad_outputs_and_held_out_rooms_are_refused_before_rendering(tmp_path, c
                  "--width", "32", "--height", "24"]) == 2
     assert "'sequences' must be a list" in capsys.readouterr().err
     assert sorted(p.name for p in (tmp_path / "bad").iterdir()) == ["dataset.json"]
+
+
+def test_a_resume_registers_a_sequence_a_stopped_run_left_unlisted(tmp_path, capsys):
+    """A stop between a sequence folder's rename and its listing leaves it on disk but not in
+    dataset.json: the resume keeps the folder and lists it, instead of training without it."""
+    out = tmp_path / "ds"
+    args = ["--scenes", "2", "--frames", "2", "--out", str(out), "--width", "32",
+            "--height", "24"]
+    assert main(args) == 0
+    index = json.loads((out / "dataset.json").read_text())
+    index["sequences"] = ["scene_0000000"]  # what the stop left
+    (out / "dataset.json").write_text(json.dumps(index))
+    assert FolderDataset(out).sequences == ["scene_0000000"]
+    assert main(args) == 0
+    assert "kept 2 sequence(s)" in capsys.readouterr().out
+    assert FolderDataset(out).sequences == ["scene_0000000", "scene_0000001"]
+
+
+def test_a_negative_seed_is_refused(tmp_path, capsys):
+    """seed -2 with --hold-out would be room 999,998, a training room, written as held-out."""
+    assert main(["--scenes", "2", "--frames", "2", "--out", str(tmp_path / "ds"), "--seed",
+                 "-2", "--hold-out"]) == 2
+    assert "--seed must be >= 0, got -2" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()

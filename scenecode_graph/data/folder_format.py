@@ -262,7 +262,13 @@ class FolderWriter:
             raise DataError("'sequences' must be a list of folder names", path)
         return meta
 
-    def _register(self, name: str):
+    def register(self, name: str):
+        """List sequence ``name`` (a folder already in place) in dataset.json, once. A sequence
+        whose writer was stopped between putting the folder in place and this call is
+        registered by calling it again (make_dataset's resume does)."""
+        if not (self.root / name / "camera.json").is_file():
+            raise DataError("cannot register a sequence without its folder and camera.json",
+                            self.root / name)
         path = self.root / "dataset.json"
         with self._locked():
             meta = self._index()
@@ -292,7 +298,7 @@ class FolderWriter:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        self._register(name)
+        self.register(name)
         return final
 
     def _write_frames(self, out: Path, seq: str, frames: Iterable[Frame], camera):

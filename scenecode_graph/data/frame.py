@@ -51,12 +51,18 @@ class Frame:
                                 f"x{self.depth.shape[0]} but the image is {w}x{h}", self.source)
             if np.isnan(self.depth).any():
                 raise DataError("depth contains NaN", self.source)
+            if np.isinf(self.depth).any():  # 0 marks invalid depth, as in every file format
+                raise DataError("depth contains infinite values (use 0 for invalid depth)",
+                                self.source)
             if (self.depth < 0).any():
                 raise DataError(f"depth contains negative values (min {self.depth.min():.3g})",
                                 self.source)
         if self.labels is not None:
             if self.labels.shape != (h, w):
                 raise DataError(f"labels have shape {self.labels.shape}, image is {h}x{w}",
+                                self.source)
+            if not np.issubdtype(self.labels.dtype, np.integer):
+                raise DataError(f"labels must be integer class ids, got {self.labels.dtype}",
                                 self.source)
             if self.labels.size and (self.labels.min() < 0 or self.labels.max() > NUM_CLASSES):
                 raise DataError(f"label ids outside 0..{NUM_CLASSES} "

@@ -7,8 +7,11 @@ Depth files come in two kinds:
   * 16-bit integer PNGs (uint16; other integer types are refused): ``metres = value /
     depth_factor``; values listed in ``invalid`` (0 by default, 65535 for Kinect-style files)
     become 0 = invalid;
-  * float files (``.npy``, or float32 TIFF / EXR read by OpenCV): already metres; NaN, infinite or
-    negative values are refused, as they are not a documented "invalid" marker.
+  * float files (``.npy``, or float32 TIFF read by OpenCV): already metres; NaN, infinite or
+    negative values are refused, as they are not a documented "invalid" marker. OpenEXR files
+    decode only where OpenCV was built with it and the environment sets
+    ``OPENCV_IO_ENABLE_OPENEXR=1`` (opencv-python-headless 5.1 has no EXR codec): convert them
+    to ``.npy`` or float TIFF.
 Writers encode in memory and replace the target atomically (temp file in the same folder, then
 ``os.replace``), so a reader never sees half a file.
 """
@@ -38,6 +41,10 @@ def _read_raw(path: PathLike, flags) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     img = _cv2().imdecode(data, flags) if data.size else None
     if img is None:
+        if path.suffix.lower() == ".exr":
+            raise DataError("cannot decode OpenEXR with this OpenCV (no EXR codec, or "
+                            "OPENCV_IO_ENABLE_OPENEXR unset): convert it to .npy or float TIFF",
+                            path)
         raise DataError("cannot decode image (corrupt or not an image file)", path)
     return img
 

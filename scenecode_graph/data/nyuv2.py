@@ -11,7 +11,10 @@ Frames are cropped to the 560x425 valid region the paper uses (the border of the
 images is blank). The paper gives the size, not the offset: we take ``x0 = 41, y0 = 45``, the
 corner of the usual Eigen crop ``[45:471, 41:601]`` trimmed to 425 rows; pass ``crop`` to change
 it (or ``crop=None`` for the full frame). The camera is NYUv2's standard colour intrinsics
-(fx 518.86, fy 519.47, cx 325.58, cy 253.74 at 640x480), cropped consistently. NYUv2's labelled
+(fx 518.86, fy 519.47, cx 325.58, cy 253.74 at 640x480, from the toolbox's camera_params.m),
+cropped consistently. The toolbox's principal point is in MATLAB's 1-based pixel coordinates
+(rgb_plane2rgb_world.m back-projects ``meshgrid(1:640, 1:480) - cx_rgb``); this project puts
+pixel centres at 0, 1, ..., so the camera here has cx 324.58, cy 252.74. NYUv2's labelled
 frames are single images: there are no poses.
 """
 from __future__ import annotations
@@ -28,7 +31,8 @@ from . import image_io
 from .frame import Frame, FrameSource
 from .nyuv2_classes import raw_names_to_13
 
-FULL_CAMERA = PinholeCamera(518.86, 519.47, 325.58, 253.74, 640, 480)
+# the toolbox's (1-based) cx, cy minus one: pixel centres at 0, 1, ... (module docstring)
+FULL_CAMERA = PinholeCamera(518.86, 519.47, 325.58 - 1, 253.74 - 1, 640, 480)
 VALID_CROP = (41, 45, 560, 425)  # x0, y0, width, height
 
 

@@ -6,9 +6,10 @@ A sequence folder (e.g. ``chess/seq-01``) holds, per frame ``XXXXXX`` (six digit
   * ``frame-XXXXXX.pose.txt``   4x4 camera-to-world matrix (T_world_cam), four lines of four
     numbers; a rotation that is not orthonormal is refused.
 Depth and pose files are optional for the whole sequence (present for all frames or none).
-Default intrinsics are the 7-Scenes ones (fx = fy = 585, cx = 320, cy = 240 at 640x480); pass a
-``PinholeCamera`` to override. 7-Scenes depth is not registered to colour (the two Kinect
-cameras differ); the dataset's own recommendation is to use these intrinsics for both.
+Default intrinsics are fx = fy = 585, cx = 320, cy = 240 at 640x480: the dataset's cameras are
+not calibrated, and its page gives these as the defaults KinectFusion used for the depth camera.
+7-Scenes depth is not registered to colour (the two Kinect cameras differ), so using them for
+the colour image as well is an approximation; pass a ``PinholeCamera`` to override.
 """
 from __future__ import annotations
 

@@ -35,7 +35,9 @@ ROS_DEFAULT = (525.0, 525.0, 319.5, 239.5)
 
 
 def default_camera(seq_dir) -> PinholeCamera:
-    name = str(seq_dir).lower()
+    """The Freiburg camera named in the sequence folder's own name (not in the folders above
+    it: an fr3 sequence inside ``fr1_runs/`` is fr3), else ROS's default."""
+    name = Path(seq_dir).resolve().name.lower()
     for key, k in FREIBURG_INTRINSICS.items():
         if key in name or key.replace("freiburg", "fr") + "_" in name:
             return PinholeCamera(*k, 640, 480)
@@ -72,11 +74,19 @@ def read_groundtruth(path: Path):
 
 def associate(a: np.ndarray, b: np.ndarray, max_dt: float) -> dict:
     """Greedy one-to-one matching of stamps ``a`` to ``b`` within ``max_dt``: {i_a: i_b}."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if len(a) == 0 or len(b) == 0:
         return {}
-    diff = np.abs(a[:, None] - b[None, :])
-    ia, ib = np.nonzero(diff <= max_dt)
-    order = np.argsort(diff[ia, ib], kind="stable")
+    # the candidate pairs only (a few per stamp), not an len(a) x len(b) matrix
+    order_b = np.argsort(b, kind="stable")
+    sb = b[order_b]
+    lo, hi = np.searchsorted(sb, a - max_dt, "left"), np.searchsorted(sb, a + max_dt, "right")
+    ia = np.repeat(np.arange(len(a)), hi - lo)
+    ib = order_b[np.concatenate([np.arange(s, e) for s, e in zip(lo, hi)] or [[]]).astype(int)]
+    dt = np.abs(a[ia] - b[ib])
+    keep = dt <= max_dt
+    ia, ib, dt = ia[keep], ib[keep], dt[keep]
+    order = np.lexsort((ib, ia, dt))  # nearest first; ties in (a, b) order, as before
     used_a, used_b, out = set(), set(), {}
     for k in order:
         i, j = int(ia[k]), int(ib[k])
@@ -94,6 +104,11 @@ class TUMSource(FrameSource):
         self.name = str(self.dir)
         if not self.dir.is_dir():
             raise DataError("TUM sequence folder not found", self.dir)
+        for label, value in (("max_dt", max_dt), ("depth_factor", depth_factor)):
+            if not (np.isfinite(value) and value > 0):
+                raise DataError(f"{label} must be a positive number of "
+                                f"{'seconds' if label == 'max_dt' else 'units per metre'}, "
+                                f"got {value}", self.dir)
         self.camera = camera or default_camera(self.dir)
         self.depth_factor = depth_factor
         rgb = read_file_list(self.dir / "rgb.txt")
