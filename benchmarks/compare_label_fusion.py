@@ -7,7 +7,7 @@ A and B are runs of ``python -m benchmarks.label_fusion --per-image`` (a result 
 ``label_fusion_2000``, for results/<name>_per_image.npz, or the path of such a file) on the
 same references: two models, or two settings. Two runs scored on separate sets of references
 differ by the sets as well as by what changed (two sets of 2000 drawn alike have disagreed by
-0.3-0.55 mIoU points in code fusion minus multiplication), so this pairs them: every bootstrap
+0.34-0.56 mIoU points in code fusion minus multiplication), so this pairs them: every bootstrap
 resample draws the same scenes for both runs. For each number of views it reports B - A in mIoU
 for every method both runs scored, and the contrasts the Table-2 target compares as a
 difference of differences: (B's code - B's multiplication) - (A's code - A's multiplication).
@@ -111,12 +111,12 @@ def pool(paths, resamples: int = 2000) -> dict:
                                 f"{first_meta.get(key)!r}: pool runs of one model and setting",
                                 path)
     seen = {}
-    for path, (_, seeds, _) in zip(paths, loaded):
-        for seed in np.unique(seeds):
-            if seed in seen and seen[seed] != path:
-                raise DataError(f"scene seed {seed} is in {seen[seed]} and {path}: pooled runs "
-                                f"must hold disjoint references")
-            seen[seed] = path
+    for k, (path, (_, seeds, _)) in enumerate(zip(paths, loaded)):
+        for seed in np.unique(seeds):  # the same file named twice is caught here too
+            if seed in seen:
+                raise DataError(f"scene seed {seed} is in {paths[seen[seed]]} and {path}: "
+                                f"pooled runs must hold disjoint references")
+            seen[seed] = k
     keys = set.intersection(*(set(stacks) for _, _, stacks in loaded))
     seeds = np.concatenate([s for _, s, _ in loaded])
     per_image = {n: {m: np.concatenate([stacks[n, m] for _, _, stacks in loaded])

@@ -120,7 +120,14 @@ def add_percentages(m):
 
 
 def summarise(per_seq):
-    out = {}
+    """Means over the sequences; ``sequences`` says how many, and ``failed_seeds`` lists those
+    without an ATE (fewer than 2 tracked poses), which the means leave out: a failed sequence
+    must not pass for a better average unseen."""
+    out = {"sequences": len(per_seq),
+           "failed_seeds": [s.get("seed") for s in per_seq if s.get("ate_rmse_m") is None]}
+    if out["failed_seeds"]:
+        print(f"warning: {len(out['failed_seeds'])} of {len(per_seq)} sequences have no ATE "
+              f"(seeds {out['failed_seeds']}); the means leave them out", flush=True)
     for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps",
                      "depth_abs_rel_zero_code_median_scaled",
                      "depth_abs_rel_optimised_median_scaled"):

@@ -1,7 +1,8 @@
 """Atomic file writing, in one place for the whole project.
 
 Data goes to a hidden temp file in the target's folder, is flushed to disk, and only then
-replaces the target with ``os.replace``: an exception or a kill mid-write leaves the previous
+replaces the target with ``os.replace`` (the folder is synced after it, so the new name survives
+a power cut too, where the file system allows): an exception or a kill mid-write leaves the previous
 file (or none) in place, never half a file; the temp file is removed on an exception (a killed
 process can leave a hidden ``.NAME.*.tmp`` beside it). Written files get the mode an ordinary
 ``open()`` would give them.
@@ -39,6 +40,30 @@ def make_temp_beside(path: Path) -> Tuple[int, str]:
     return fd, tmp
 
 
+def _sync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(str(folder), os.O_RDONLY)
+    except OSError:  # a platform or file system without folder handles: rename only
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def replace_durably(tmp: PathLike, path: PathLike, synced: bool = False) -> Path:
+    """Move a complete temp file onto ``path``: its data synced first (unless ``synced``),
+    then ``os.replace``, then the folder synced."""
+    if not synced:
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _sync_folder(Path(path).parent)
+    return Path(path)
+
+
 # -- atomic writing ------------------------------------------------------------------------
 @contextmanager
 def atomic_open(path: PathLike, mode: str = "w") -> Iterator:
@@ -51,7 +76,7 @@ def atomic_open(path: PathLike, mode: str = "w") -> Iterator:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, Path(path))
+        replace_durably(tmp, path, synced=True)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

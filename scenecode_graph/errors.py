@@ -54,13 +54,35 @@ def int_at_least(minimum: int):
     return parse
 
 
+INTERRUPTED = 130  # the shell's status for a command stopped by SIGINT
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM (timeout, a job scheduler) unwinds as Ctrl-C does
+
+
 def run_cli(body, argv=None) -> int:
     """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
-    status 2 (a clear message naming the file or value, not a traceback)."""
+    status 2 (a clear message naming the file or value, not a traceback). Ctrl-C and SIGTERM
+    unwind the body the same way (its ``finally`` blocks and context managers run, so atomic
+    writes stay whole and a recording is kept apart) and end with one line and status 130."""
+    import signal
     import sys
+    import threading
+    previous = None
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         status = body(argv)
     except SceneCodeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: stopped before the end; every file written so far is complete "
+              "(each is written atomically)", file=sys.stderr)
+        return INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return status if isinstance(status, int) else 0

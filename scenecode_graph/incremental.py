@@ -160,7 +160,10 @@ class IncrementalMap:
             new = self._recover(new, new_keys, k, exc, faults)
         self._append(new)
         local = self._local_graph(linked)
-        good = gtsam.Values(self.kmap.values)  # the last good estimate: the map's, to start
+        # the last iterate within the divergence limit (the map's, to start): iSAM2's own
+        # state, which its next update continues from, so not the lowest-error iterate (LM's
+        # solver keeps that); on the tests' maps the two differ by about 1e-4, relative
+        good = gtsam.Values(self.kmap.values)
         errors = [self._error(local, good)]
         for it in range(1, cfg.max_iterations + 1):
             current, e = self._iterate(local, first=it == 1)
@@ -179,6 +182,8 @@ class IncrementalMap:
                 if self._acceptable(e, errors[0], current) and e <= errors[-1]:
                     errors.append(e)
                     good = current
+                    if callback is not None:
+                        callback(stage, it, current, e, local)
                 else:
                     self.stale = True
                 break

@@ -10,7 +10,11 @@
     ``rerun+http://127.0.0.1:9876/proxy``); a warning at the start says when no viewer answers;
   * ``None``: every method does nothing (the API can always be called).
 
-Entities (world is right-handed, z up; cameras x right, y down, z forward)::
+Entities. ``world`` is the estimate's frame: SLAM puts its first keyframe at the identity, so
+world is that camera's frame, x right, y down, z forward (declared RDF, so the viewer's "up" is
+the first camera's up); the ground truth, which lives in the dataset's own world, is drawn
+through the estimate's first pose (``T_est(0) T_gt(0)^-1 T_gt(i)``), so the two strips start
+together and can be compared by eye (the benchmarks' ATE aligns them properly)::
 
   /                                   AnnotationContext: the 13 classes' names and colours (static)
   world/camera                        Transform3D T_world_cam of the current frame    [frame]
@@ -18,11 +22,18 @@ Entities (world is right-handed, z up; cameras x right, y down, z forward)::
   world/keyframes/kf_N                Transform3D of keyframe N (re-logged when optimised)
   world/keyframes/kf_N/image          Pinhole, with .../rgb Image, .../depth DepthImage (metres,
                                       back-projects in 3-D), .../labels SegmentationImage
-  maps/kf_N/entropy, maps/kf_N/depth_std   colour-mapped 2-D images
-  world/trajectory/{frames,keyframes,ground_truth}   LineStrips3D of camera centres
-  world/points/rgb, world/points/class     the fused point cloud by image colour / by class
+  maps/kf_N/entropy                   Image, float32 nats (the values show on hover)
+  maps/kf_N/depth_std                 DepthImage, float32 metres, colour-mapped
+  world/trajectory/frames             LineStrips3D of camera centres as tracked (white)
+  world/trajectory/optimised          ... following the map, re-drawn after each update (orange)
+  world/trajectory/keyframes          ... of the keyframes (yellow)
+  world/trajectory/ground_truth       ... of the ground truth where frames carry it (grey)
+  world/points/rgb, world/points/class     a point cloud by image colour / by class
+                                      (``log_point_cloud``; run_sequence does not call it: each
+                                      keyframe's DepthImage is drawn back-projected in 3-D)
   factor_graph                        GraphNodes + GraphEdges (see ``log_graph``)
-  factor_errors/NAME                  Scalars, one series per factor  [optimiser_iteration]
+  factor_errors/NAME                  Scalars, one series per NAME  [optimiser_iteration]
+                                      (run_sequence: STAGE/total, each stage's whole error)
   scalars/NAME                        Scalars (tracking quality, timings, ...)
 
 Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only
@@ -46,13 +57,15 @@ import gtsam
 import numpy as np
 import rerun as rr
 
+from .atomic import replace_durably
 from .classes import CLASS_COLOURS, CLASS_NAMES
 from .errors import DataError
 from .geometry import PinholeCamera
 from .keys import describe
-from .outputs import MAX_ENTROPY, colour_map, make_temp_beside, partial_recording_path
+from .outputs import make_temp_beside, partial_recording_path
 
 FRAME = "frame"
+IMAGE_PLANE_DISTANCE = 0.05  # metres
 ITERATION = "optimiser_iteration"
 _VAR_ROWS = {"x": 0, "d": 1, "s": 2}
 _VAR_COLOURS = {"x": (66, 133, 244), "d": (52, 168, 83), "s": (251, 188, 5)}
@@ -165,6 +178,8 @@ class RerunLogger:
         self._tmp: Optional[str] = None
         self._iteration = -1
         self._traj: Dict[str, List[np.ndarray]] = {"frames": [], "ground_truth": []}
+        self._gt_to_world: Optional[gtsam.Pose3] = None  # T_est(0) T_gt(0)^-1, at the first
+        # frame that has both
         self._kf_pos: Dict[int, np.ndarray] = {}
         self._factor_colour: Dict[str, Tuple[int, int, int]] = {}
         if target is None:
@@ -193,7 +208,7 @@ class RerunLogger:
         rec.log("/", rr.AnnotationContext(
             [rr.AnnotationInfo(id=i, label=name, color=tuple(int(c) for c in CLASS_COLOURS[i]))
              for i, name in enumerate(CLASS_NAMES)]), static=True)
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world", rr.ViewCoordinates.RDF, static=True)  # the first camera's axes
         atexit.register(self._close_unfinished)
 
     @property
@@ -211,8 +226,10 @@ class RerunLogger:
                                           mat3x3=pose.rotation().matrix()))
 
     def _log_pinhole(self, path: str, camera: PinholeCamera) -> None:
+        # the frustum drawn 5 cm deep: rerun's 1 m default hides keyframes ~10 cm apart
         self.rec.log(path, rr.Pinhole(image_from_camera=camera.K, width=int(camera.width),
-                                      height=int(camera.height)))
+                                      height=int(camera.height),
+                                      image_plane_distance=IMAGE_PLANE_DISTANCE))
 
     @staticmethod
     def _rgb8(rgb: np.ndarray) -> np.ndarray:
@@ -226,7 +243,8 @@ class RerunLogger:
             self.rec.log(f"world/trajectory/{name}",
                          rr.LineStrips3D([np.asarray(points)], colors=[colour], radii=[0.005]))
 
-    def log_trajectory(self, name: str, poses: List[gtsam.Pose3], colour=(255, 200, 0)) -> None:
+    def log_trajectory(self, name: str, poses: List[gtsam.Pose3],
+                       colour=(255, 120, 0)) -> None:
         """A whole trajectory at the current time, replacing the previous one of that name
         (e.g. the map-following trajectory, re-logged whenever mapping moves keyframes)."""
         if self.rec is None:
@@ -244,9 +262,14 @@ class RerunLogger:
             self._log_strip("frames", self._traj["frames"], (255, 255, 255))
         self._log_pinhole("world/camera/image", frame.camera)
         self.rec.log("world/camera/image/rgb", rr.Image(self._rgb8(frame.rgb)))
-        if getattr(frame, "pose", None) is not None:
-            self._traj["ground_truth"].append(np.asarray(frame.pose.translation(), float))
-            self._log_strip("ground_truth", self._traj["ground_truth"], (128, 128, 128))
+        gt = getattr(frame, "pose", None)
+        if gt is not None:
+            if self._gt_to_world is None and pose is not None:
+                self._gt_to_world = pose.compose(gt.inverse())
+            if self._gt_to_world is not None:
+                self._traj["ground_truth"].append(
+                    np.asarray(self._gt_to_world.compose(gt).translation(), float))
+                self._log_strip("ground_truth", self._traj["ground_truth"], (128, 128, 128))
 
     def log_keyframe(self, kf_id: int, rgb: np.ndarray, camera: PinholeCamera,
                      pose: gtsam.Pose3, depth: Optional[np.ndarray] = None,
@@ -266,15 +289,15 @@ class RerunLogger:
         if labels is not None:
             self.rec.log(f"{base}/image/labels",
                          rr.SegmentationImage(np.asarray(labels, np.uint8), opacity=0.5))
+        # the values themselves (readable on hover), not colour-mapped pictures like the PNGs
         if entropy is not None:
             self.rec.log(f"maps/kf_{int(kf_id)}/entropy",
-                         rr.Image(colour_map(entropy, 0.0, MAX_ENTROPY, "magma")))
+                         rr.Image(np.asarray(entropy, np.float32), color_model="L"))
         if depth_std is not None:
-            s = np.asarray(depth_std, np.float64)
-            fin = s[np.isfinite(s)]
-            vmax = float(np.percentile(fin, 99)) if fin.size else 1.0
+            s = np.asarray(depth_std, np.float32)
             self.rec.log(f"maps/kf_{int(kf_id)}/depth_std",
-                         rr.Image(colour_map(s, 0.0, vmax, "inferno")))
+                         rr.DepthImage(np.where(np.isfinite(s), s, 0).astype(np.float32),
+                                       meter=1.0, colormap="inferno"))
 
     def log_keyframe_pose(self, kf_id: int, pose: gtsam.Pose3) -> None:
         """Update a keyframe's pose (and the keyframe trajectory), e.g. after mapping."""
@@ -399,7 +422,7 @@ class RerunLogger:
                           f"({err}); everything else is unaffected")
         rec.disconnect()
         if self._tmp is not None:
-            os.replace(self._tmp, self._final)
+            replace_durably(self._tmp, self._final)
             self._tmp = None
             return self._final
         return None
@@ -419,5 +442,9 @@ class RerunLogger:
     def __exit__(self, exc_type, *exc) -> None:
         if exc_type is None:
             self.close()
-        else:
+            return
+        try:
             self._close_unfinished()
+        except Exception as err:  # the run's own exception is the one to see
+            warnings.warn(f"rerun target {self.target!r}: the unfinished recording could not "
+                          f"be kept ({err})")

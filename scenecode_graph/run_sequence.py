@@ -152,6 +152,25 @@ def clear_previous_run(out: Path) -> int:
     return removed
 
 
+def check_readable(source, indices, need: int = 2) -> None:
+    """Refuse a sequence of which fewer than ``need`` frames can be read, before anything is
+    removed: frames are read until ``need`` have been (usually the first two), so only a
+    sequence that fails is read through. The run itself still skips, with a warning, a frame
+    it cannot read."""
+    readable, first_error = 0, None
+    for i in indices:
+        try:
+            source[i]
+        except DataError as exc:
+            first_error = first_error or f"frame {i}: {exc}"
+            continue
+        readable += 1
+        if readable >= need:
+            return
+    raise DataError(f"only {readable} of the {len(indices)} frames could be read (the first "
+                    f"that could not: {first_error}): a run needs at least {need}")
+
+
 def rerun_target(args):
     """The rerun target: by default a recording beside the other outputs; ``off``: none."""
     if args.rerun is None:
@@ -176,6 +195,7 @@ def run(args) -> dict:
 
     model = load_model(args.model)
     source, indices = open_frames(args, model)
+    check_readable(source, indices)  # before the old run is cleared
     decoder = model
     if args.oracle:
         from .oracle import OracleDecoder

@@ -35,6 +35,11 @@ def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
     assert {"code_all_pairs - code", "code_all_pairs - multiplication"} <= set(
         one["paired_bootstrap"]["4"])
     assert one["config"]["pairing"] == "reference"  # the `code` rows are the paper's pairing
+    for n in ("2", "3", "4"):  # element-wise fusion leaves the pixels no other view sees alone
+        for m in ("multiplication", "average"):
+            assert one[n][m]["miou_outside"] == pytest.approx(one[n]["single"]["miou_outside"],
+                                                              abs=1e-9)
+        assert one[n]["single"]["miou_overlap"] != one[n]["single"]["miou_outside"]
     for name in ("one", "two"):  # the example figure, written by whichever process scored it
         assert (tmp_path / name / "label_fusion_figures" / "example_00.png").is_file()
 
@@ -218,6 +223,9 @@ def test_pooled_parts_give_the_whole_runs_comparisons(tmp_path, monkeypatch,
     with pytest.raises(DataError, match="scene seed 500000 is in"):  # the same scene twice
         compare_label_fusion.pool([tmp_path / "whole_per_image.npz",
                                    tmp_path / "part1_per_image.npz"])
+    with pytest.raises(DataError, match="scene seed 500003 is in .*part2.* and .*part2"):
+        compare_label_fusion.pool([tmp_path / "part2_per_image.npz",  # one file named twice
+                                   tmp_path / "part2_per_image.npz"])
     run("tight", 2, 500004, "--prior-sigma", "0.5")
     with pytest.raises(DataError, match="config is .*: pool runs of one model and setting"):
         compare_label_fusion.pool([tmp_path / "part1_per_image.npz",

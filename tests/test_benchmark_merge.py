@@ -36,6 +36,16 @@ def test_merge_joins_one_mode_run_on_two_seed_ranges(results_dir):
     assert (results_dir / "joined_mapping.png").exists()
 
 
+def test_a_failed_sequence_is_counted_not_hidden_in_the_means(capsys):
+    ok, failed = _part(1, 0.4)["modes"]["mono"]["sequences"][0], {"seed": 2, "mapping": []}
+    failed.update({k: None for k in slam.KEYS})
+    out = slam.summarise([ok, failed])
+    assert (out["sequences"], out["failed_seeds"]) == (2, [2])
+    assert out["ate_rmse_m"] == pytest.approx(0.4)  # the mean of the one that has an ATE
+    assert "1 of 2 sequences have no ATE (seeds [2])" in capsys.readouterr().out
+    assert slam.summarise([ok])["failed_seeds"] == []
+
+
 def test_merge_of_two_modes_keeps_both(results_dir):
     (results_dir / "m.json").write_text(json.dumps(_part(1, 0.4)))
     (results_dir / "r.json").write_text(json.dumps(_part(1, 0.2, mode="rgbd")))

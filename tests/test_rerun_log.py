@@ -48,7 +48,7 @@ def test_saved_rrd_contains_the_entities(tmp_path):
         "/world/keyframes/kf_0/image/depth": "DepthImage:buffer",
         "/world/keyframes/kf_0/image/labels": "SegmentationImage:buffer",
         "/maps/kf_0/entropy": "Image:buffer",
-        "/maps/kf_0/depth_std": "Image:buffer",
+        "/maps/kf_0/depth_std": "DepthImage:meter",
         "/world/points/rgb": "Points3D:colors",
         "/world/points/class": "Points3D:class_ids",
         "/world/trajectory/frames": "LineStrips3D:strips",
@@ -60,6 +60,11 @@ def test_saved_rrd_contains_the_entities(tmp_path):
         assert path in ents, f"{path} missing from the .rrd ({sorted(ents)})"
         assert column in ents[path], f"{path} lacks {column}: {sorted(ents[path])}"
     assert "GraphNodes:node_ids" in ents["/factor_graph"]
+    from rerun.chunk import RrdReader
+    for ch in RrdReader(str(target)).stream():  # the maps' values, float32, not RGB pictures
+        if ch.entity_path in ("/maps/kf_0/entropy", "/maps/kf_0/depth_std"):
+            column = [n for n in ch.to_record_batch().schema.names if n.endswith(":buffer")][0]
+            assert len(ch.to_record_batch().column(column).to_pylist()[0][0]) == 6 * 8 * 4
     errs = [p for p in ents if p.startswith("/factor_errors/")]
     assert len(errs) == 2 and all("optimiser_iteration" in ents[p] for p in errs)
     assert not list(tmp_path.glob("*.tmp"))
@@ -145,3 +150,30 @@ def test_viewer_reachable_finds_a_listening_port_and_not_a_closed_one():
         assert viewer_reachable(f"rerun+http://127.0.0.1:{port}/proxy")
     assert not viewer_reachable(f"rerun+http://127.0.0.1:{port}/proxy")  # closed now
     assert not viewer_reachable("rerun+http://127.0.0.1:notaport/proxy")
+
+
+def _last_strip(path, entity):
+    from rerun.chunk import RrdReader
+    rows = [ch.to_record_batch().column("LineStrips3D:strips").to_pylist()
+            for ch in RrdReader(str(path)).stream() if ch.entity_path == entity]
+    return np.asarray(rows[-1][-1][0])
+
+
+def test_ground_truth_is_drawn_in_the_estimates_frame(tmp_path):
+    """SLAM's world is its first camera's frame; the dataset's is another. The ground-truth
+    strip goes through the estimate's first pose, so a perfect estimate lies on it."""
+    cam = PinholeCamera.from_fov(8, 6, 60.0)
+    start = gtsam.Pose3(gtsam.Rot3.Ypr(0.7, -0.2, 0.4), np.array([4.0, 1.2, 1.3]))
+    gt = [start.compose(gtsam.Pose3(gtsam.Rot3.Rz(0.1 * i), np.array([0.1 * i, 0.02 * i, 0])))
+          for i in range(4)]
+    target = tmp_path / "run.rrd"
+    with RerunLogger(f"save:{target}") as log:
+        for i, pose in enumerate(gt):
+            estimate = start.between(pose)  # the first camera at the identity, as in SLAM
+            log.log_frame(i, Frame(rgb=np.zeros((6, 8, 3), np.float32), camera=cam, pose=pose,
+                                   index=i), estimate)
+    drawn = _last_strip(target, "/world/trajectory/ground_truth")
+    tracked = _last_strip(target, "/world/trajectory/frames")
+    np.testing.assert_allclose(drawn, tracked, atol=1e-6)
+    np.testing.assert_allclose(tracked[-1], start.between(gt[-1]).translation(), atol=1e-6)
+    assert np.linalg.norm(drawn[0]) < 1e-6  # not at the dataset's (4.0, 1.2, 1.3)

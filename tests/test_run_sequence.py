@@ -9,6 +9,7 @@ import pytest
 from scenecode_graph import run_sequence
 from scenecode_graph.data.folder_format import FolderWriter
 from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.errors import DataError
 from scenecode_graph.rerun_log import read_rrd_entities
 
 METRICS = {"ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
@@ -125,15 +126,37 @@ def test_unreadable_frame_is_skipped_with_a_warning(tmp_path, untrained_model_pa
     assert len([line for line in traj if not line.startswith("#")]) == 5
 
 
-def test_a_sequence_whose_frames_cannot_be_read_is_an_error(tmp_path, untrained_model_path,
-                                                           capsys):
+def test_a_sequence_whose_frames_cannot_be_read_is_refused_before_the_old_run_goes(
+        tmp_path, untrained_model_path, capsys):
     seq, _ = _write_folder(tmp_path / "data")
+    out = tmp_path / "out"
+    assert _run_folder(seq, out, untrained_model_path)[0] == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert {"metrics.json", "trajectory.txt", "run.rrd"} <= set(before)
     for png in sorted((seq / "rgb").glob("*.png"))[1:]:
         png.write_bytes(b"not a png")  # all but the first frame unreadable
+    rc, _ = _run_folder(seq, out, untrained_model_path)
+    err = capsys.readouterr().err
+    assert rc == 2 and "only 1 of the 6 frames could be read (the first that could not: " \
+        "frame 1: " in err and "000001.png" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_an_error_during_the_run_keeps_its_recording_apart(tmp_path, untrained_model_path,
+                                                           monkeypatch):
+    """What a run recorded before an error is kept as run.partial.rrd at once (not at
+    interpreter exit), and nothing passes for a complete recording."""
+    from scenecode_graph.slam import SemanticSlam
+    seq, _ = _write_folder(tmp_path / "data")
+    process = SemanticSlam.process
+
+    def failing(self, frame):
+        if frame.index == 3:
+            raise DataError("a fault in frame 3", "somewhere")
+        return process(self, frame)
+    monkeypatch.setattr(SemanticSlam, "process", failing)
     rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
-    assert rc == 2 and sum("skipped" in m for m in messages) == 5
-    assert "only 1 of the 6 frames could be read (5 skipped" in capsys.readouterr().err
-    # what it recorded before the error is kept apart, at once (not at interpreter exit)
+    assert rc == 2
     assert any("kept as" in m and "run.partial.rrd" in m for m in messages)
     assert (tmp_path / "out" / "run.partial.rrd").is_file()
     assert not (tmp_path / "out" / "run.rrd").exists()
@@ -293,3 +316,32 @@ def test_a_run_holds_its_folder_for_the_whole_run(tmp_path, untrained_model_path
     monkeypatch.setattr(run_sequence, "run_into", run_into_with_a_second_run)
     assert run_sequence.main(args) == 0
     assert inner == [2] and "another run_sequence run" in capsys.readouterr().err
+
+
+def test_sigterm_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrained_model_path):
+    """SIGTERM (timeout, a job scheduler) unwinds like Ctrl-C: status 130, one line instead of
+    a traceback, the trajectory written so far complete, the recording kept apart."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scenecode_graph.run_sequence", "--oracle", "--frames", "200",
+         "--model", str(untrained_model_path), "--out", str(out), "--quiet",
+         "--no-final-refinement"], stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    while not (out / "trajectory.txt").is_file() and time.time() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    assert "interrupted: stopped before the end" in err and "Traceback" not in err
+    rows = [line.split() for line in (out / "trajectory.txt").read_text().splitlines()
+            if not line.startswith("#")]
+    assert rows and all(len(r) == 8 for r in rows)  # whole lines only
+    assert (out / "run.partial.rrd").is_file() and not (out / "run.rrd").exists()
+    assert not (out / "metrics.json").exists()
