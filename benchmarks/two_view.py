@@ -17,7 +17,8 @@ import time
 import gtsam
 import numpy as np
 
-from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
+from scenecode_graph.errors import int_at_least
 from scenecode_graph.mapping import MappingConfig
 from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator, median_scaled
 from scenecode_graph.two_view import two_view_sfm
@@ -30,9 +31,9 @@ SCENE_OFFSET = 700_000  # held-out scenes 700000.. (not used by other benchmarks
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--pairs", type=int, default=40)
-    p.add_argument("--gap", type=int, default=2, help="frames between the two views")
-    p.add_argument("--baseline", default="small")
+    p.add_argument("--pairs", type=int_at_least(1), default=40)
+    p.add_argument("--gap", type=int_at_least(1), default=2, help="frames between the two views")
+    p.add_argument("--baseline", choices=sorted(BASELINES), default="small")
     p.add_argument("--model", default=None)
     args = p.parse_args(argv)
     from networks import load_model

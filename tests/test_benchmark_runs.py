@@ -1,0 +1,51 @@
+"""The two-view and SLAM benchmarks' own loops, run small: what they report is what their
+labels say (the motion a pair really has, every frame tracked, lengths from the poses)."""
+import json
+
+import gtsam
+import numpy as np
+import pytest
+
+import benchmarks.common
+from benchmarks import slam, two_view
+from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+
+
+def test_two_view_reports_the_pairs_true_motion(tmp_path, monkeypatch, untrained_model_path,
+                                                capsys):
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    two_view.main(["--pairs", "2", "--gap", "2", "--model", str(untrained_model_path)])
+    out = json.loads((tmp_path / "two_view.json").read_text())
+    motion, turn = [], []
+    for i in range(2):
+        seq = SyntheticSequence(seed=held_out_seed(two_view.SCENE_OFFSET + i), num_frames=3,
+                                width=128, height=96, baseline="small")
+        T = seq[2].pose.between(seq[0].pose)
+        motion.append(np.linalg.norm(T.translation()))
+        turn.append(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation()))))
+    assert out["true_translation_m"]["mean"] == pytest.approx(np.mean(motion))
+    assert out["true_rotation_deg"]["median"] == pytest.approx(np.median(turn))
+    assert (out["pairs"], out["gap"], out["resolution"]) == (2, 2, "128x96")
+    for key in ("depth_abs_rel", "depth_abs_rel_median_scaled", "miou"):
+        assert set(out[key]) == {"zero_code", "optimised"}
+        assert all(np.isfinite(v) for v in out[key].values())
+    with pytest.raises(SystemExit):
+        two_view.main(["--pairs", "0"])
+    assert "--pairs" in capsys.readouterr().err
+
+
+def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
+    from networks import load_model
+    model = load_model()  # the shipped model: an untrained one loses track at once
+    seed = held_out_seed(slam.SCENE_OFFSET)
+    m = slam.run_sequence(model, seed, 8, "small", rgbd=True)
+    poses = [f.pose for f in SyntheticSequence(seed=seed, num_frames=8, width=128, height=96,
+                                               baseline="small")]
+    length = sum(np.linalg.norm(a.between(b).translation()) for a, b in zip(poses, poses[1:]))
+    assert m["trajectory_length_m"] == pytest.approx(length)
+    assert (m["seed"], m["tracked_frames"]) == (seed, 8) and m["keyframes"] >= 1
+    assert m["ate_percent_of_length"] == pytest.approx(100 * m["ate_rmse_m"] / length)
+    assert m["ate_rmse_sim3_m"] <= m["ate_rmse_m"] + 1e-12  # Sim3 has one freedom more
+    summary = slam.summarise([m])
+    assert (summary["sequences"], summary["failed_seeds"]) == (1, [])
+    assert summary["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])
