@@ -313,7 +313,12 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     refine_seconds = None
     if args.final_refinement:
         t1 = time.perf_counter()
-        for stages in slam.refine():
+        # logged after the last frame (its groups at N, N + 1, ...), so the recording keeps
+        # the online map at the last frame and shows the refined one after it
+        after = max(frames_by_index) + 1
+        logger.set_frame(after)
+        for g, stages in enumerate(slam.refine()):
+            logger.set_frame(after + g)
             on_map_update(slam, stages, [])
         refine_seconds = time.perf_counter() - t1
     metrics = evaluate_run(slam.kmap, slam.trajectory, frames_by_index, seconds,

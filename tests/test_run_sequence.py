@@ -87,7 +87,14 @@ def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
         return json.loads((out / "metrics.json").read_text()), keyframes
 
     plain, kf_plain = run("plain", "--no-final-refinement")
-    refined, kf_refined = run("refined")  # the default
+    rrd = tmp_path / "refined.rrd"
+    refined, kf_refined = run("refined", "--rerun", f"save:{rrd}")  # the default
+    # the recording keeps the online map up to the last frame (13), the refined one after it
+    from rerun.chunk import RrdReader
+    frames = sorted({t for ch in RrdReader(str(rrd)).stream()
+                     if ch.entity_path == "/world/trajectory/optimised"
+                     for t in ch.to_record_batch().column("frame").to_pylist()})
+    assert frames[-1] == 14 and frames[-2] <= 13
     assert set(refined) == METRICS
     assert plain["final_refinement_seconds"] is None and refined["final_refinement_seconds"] > 0
     assert len(kf_refined) == len(kf_plain) >= 2
