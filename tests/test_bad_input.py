@@ -93,6 +93,7 @@ def test_8bit_depth_png_is_refused(folder_seq):
         FolderSource(folder_seq)[0]
 
 
+@pytest.mark.filterwarnings("ignore:.*mapped to the 13 classes by name")
 def test_nan_depth_in_nyuv2_mat(tmp_path):
     write_nyu(tmp_path / "nyu.mat", n=1, depth_fill=np.nan)
     with raises_at(f"{tmp_path / 'nyu.mat'} (frame 0)", what="depth contains NaN"):
@@ -143,6 +144,7 @@ def test_in_memory_frames_with_infinite_depth_or_fractional_labels(tmp_path):
           labels=labels.astype(np.uint8), source="mine").validate()  # the fixed frame passes
 
 
+@pytest.mark.filterwarnings("ignore:.*mapped to the 13 classes by name")
 def test_nyuv2_raw_label_outside_names(tmp_path):
     labels = np.ones((1, 480, 640), np.uint16)
     labels[0, 200, 300] = 9  # only 5 names

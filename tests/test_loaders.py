@@ -175,7 +175,8 @@ def write_nyu(path, n=2, names=("wall", "floor", "book", "lamp", "stool"), seed=
 
 def test_nyuv2_crop_transpose_and_13_classes(tmp_path):
     imgs, depths, labels = write_nyu(tmp_path / "nyu.mat")
-    src = NYUv2Source(tmp_path / "nyu.mat")
+    with pytest.warns(UserWarning, match="mapped to the 13 classes by name .* label_map"):
+        src = NYUv2Source(tmp_path / "nyu.mat")
     assert len(src) == 2
     fr = src[1]
     assert fr.rgb.shape == (425, 560, 3) and fr.camera.shape == (425, 560)
@@ -244,6 +245,7 @@ def test_scenenet_pose_depth_and_labels(tmp_path):
     assert fr.timestamp == pytest.approx(1.25)
 
 
+@pytest.mark.filterwarnings("ignore:.*mapped to the 13 classes by name")
 def test_open_source_every_kind(tmp_path):
     write_tum(tmp_path / "tum", n=2)
     write_7scenes(tmp_path / "7s", n=1)

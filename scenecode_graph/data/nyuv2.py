@@ -19,6 +19,7 @@ frames are single images: there are no poses.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Optional, Sequence, Tuple, Union
 
@@ -113,6 +114,10 @@ class NYUv2Source(FrameSource):
                 self.table = read_label_map(label_map)
             elif "names" in f:
                 self.table = raw_names_to_13(_read_names(f, self.path))
+                warnings.warn(f"{self.path}: raw labels mapped to the 13 classes by name (a best "
+                              "guess at Gupta et al.'s table, see nyuv2_classes); for figures "
+                              "comparable with published ones pass the official table as "
+                              "label_map", stacklevel=2)
             else:
                 raise DataError("labels present but no 'names' to map them; pass label_map",
                                 self.path)
