@@ -181,6 +181,10 @@ class RerunLogger:
         self._gt_to_world: Optional[gtsam.Pose3] = None  # T_est(0) T_gt(0)^-1, at the first
         # frame that has both
         self._kf_pos: Dict[int, np.ndarray] = {}
+        # what does not change is logged once, not with every frame or map update (the size
+        # of the recording): the camera's Pinhole until it changes, each keyframe's image
+        self._pinholes: Dict[str, PinholeCamera] = {}
+        self._kf_images: set = set()
         self._factor_colour: Dict[str, Tuple[int, int, int]] = {}
         if target is None:
             return
@@ -226,6 +230,9 @@ class RerunLogger:
                                           mat3x3=pose.rotation().matrix()))
 
     def _log_pinhole(self, path: str, camera: PinholeCamera) -> None:
+        if self._pinholes.get(path) == camera:
+            return
+        self._pinholes[path] = camera
         # the frustum drawn 5 cm deep: rerun's 1 m default hides keyframes ~10 cm apart
         self.rec.log(path, rr.Pinhole(image_from_camera=camera.K, width=int(camera.width),
                                       height=int(camera.height),
@@ -275,13 +282,16 @@ class RerunLogger:
                      pose: gtsam.Pose3, depth: Optional[np.ndarray] = None,
                      labels: Optional[np.ndarray] = None, entropy: Optional[np.ndarray] = None,
                      depth_std: Optional[np.ndarray] = None) -> None:
-        """A keyframe's image, pose and maps (call again after optimisation to update them)."""
+        """A keyframe's image, pose and maps (call again after optimisation to update its pose
+        and maps; its image is logged the first time only)."""
         if self.rec is None:
             return
         base = f"world/keyframes/kf_{int(kf_id)}"
         self.log_keyframe_pose(kf_id, pose)
         self._log_pinhole(f"{base}/image", camera)
-        self.rec.log(f"{base}/image/rgb", rr.Image(self._rgb8(rgb)))
+        if int(kf_id) not in self._kf_images:  # a keyframe's image never changes
+            self._kf_images.add(int(kf_id))
+            self.rec.log(f"{base}/image/rgb", rr.Image(self._rgb8(rgb)))
         if depth is not None:
             d = np.asarray(depth, np.float32)
             d = np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)

@@ -152,6 +152,24 @@ def test_viewer_reachable_finds_a_listening_port_and_not_a_closed_one():
     assert not viewer_reachable("rerun+http://127.0.0.1:notaport/proxy")
 
 
+def test_what_does_not_change_is_logged_once(tmp_path):
+    """Three frames with one camera: one Pinhole; a keyframe logged twice: its image once,
+    its depth (which optimisation moves) twice."""
+    from rerun.chunk import RrdReader
+    target = tmp_path / "run.rrd"
+    with RerunLogger(f"save:{target}") as log:
+        _tiny_scene(log)
+        cam = PinholeCamera.from_fov(8, 6, 60.0)
+        log.log_keyframe(0, np.zeros((6, 8, 3), np.float32), cam, gtsam.Pose3(),
+                         depth=np.full((6, 8), 2.5))
+    rows = {}
+    for ch in RrdReader(str(target)).stream():
+        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.to_record_batch().num_rows
+    assert rows["/world/camera/image"] == 1 and rows["/world/camera/image/rgb"] == 3
+    assert rows["/world/keyframes/kf_0/image/rgb"] == 1
+    assert rows["/world/keyframes/kf_0/image/depth"] == 2
+
+
 def _last_strip(path, entity):
     from rerun.chunk import RrdReader
     rows = [ch.to_record_batch().column("LineStrips3D:strips").to_pylist()
