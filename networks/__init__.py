@@ -25,8 +25,10 @@ def load_model(path=None) -> SceneCodeNet:
     path = DEFAULT_MODEL if path is None else Path(path)
     if path.is_dir():  # a training run's folder: its final model
         if not (path / "model.pt").is_file():
-            raise ModelError(f"{path}: a folder without model.pt (is its training still running? "
-                             f"{path / 'checkpoint.pt'} holds the latest weights)")
+            hint = (f" (is its training still running? {path / 'checkpoint.pt'} holds the "
+                    "latest weights)" if (path / "checkpoint.pt").is_file() else
+                    " or checkpoint.pt: not a training run's folder")
+            raise ModelError(f"{path}: a folder without model.pt{hint}")
         path = path / "model.pt"
     if not path.is_file():
         hint = (" (the shipped default model has not been trained yet: run "

@@ -108,10 +108,19 @@ class Trainer:
                                   ("data", tr.get("data"), self.data_fingerprint)):
             same = (found == here if name == "processes"
                     else found is not None and TensorData.same_fingerprint(found, here))
+            if found is not None and not same and name == "processes":
+                raise TrainingError(f"{path}: checkpoint was trained with processes {found}, "
+                                    f"this run has {here}; resume with the same number of "
+                                    "processes")
             if found is not None and not same:
-                raise TrainingError(f"{path}: checkpoint was trained with {name} {found}, this "
-                                    f"run has {here}; resume with the same data and the same "
-                                    f"number of processes")
+                n_then, n_now = found.get("images"), here.get("images")
+                what = (f"{n_then} training images, this run has {n_now}" if n_then != n_now
+                        else f"other training images ({n_now} of them, as many as the "
+                             "checkpoint's, but not the same)")
+                raise TrainingError(f"{path}: checkpoint was trained on {what}; resume with the "
+                                    "same data options as the run had (--data, --path, "
+                                    "--num-frames, --sequence-length, --seed, --width/--height;"
+                                    " its train.log records its command)")
         if tr["epoch"] > self.cfg.epochs:
             raise TrainingError(f"{path}: the run has trained {tr['epoch']} epochs, more than "
                                 f"--epochs {self.cfg.epochs}; pass --epochs {tr['epoch']} or more "

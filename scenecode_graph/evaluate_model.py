@@ -111,19 +111,16 @@ def parse_args(argv: Sequence[str] = None):
 
 
 def _synthetic_options(args) -> dict:
-    given = {k: getattr(args, k) for k in SYNTHETIC_DEFAULTS if getattr(args, k) is not None}
+    from .data.sources import cli_synthetic_options
+    options = cli_synthetic_options(args.dataset, args.path,
+                                    {k: getattr(args, k) for k in SYNTHETIC_DEFAULTS},
+                                    SYNTHETIC_DEFAULTS)
     if args.dataset != "synthetic":
-        if given:
-            names = ", ".join("--" + k.replace("_", "-") for k in given)
-            raise DataError(f"{names}: for --dataset synthetic only, not {args.dataset}")
         return {}
-    if args.path is not None:
-        raise DataError("--path is not used with --dataset synthetic", args.path)
     if args.max_frames:
         raise DataError("--max-frames is for other sources; synthetic frames are set by "
                         "--scenes and --sequence-length")
     from .data.synthetic import BASELINES
-    options = {**SYNTHETIC_DEFAULTS, **given}
     if options["baseline"] not in BASELINES:
         raise DataError(f"unknown --baseline {options['baseline']!r}; known: "
                         f"{', '.join(sorted(BASELINES))}")
@@ -133,9 +130,14 @@ def _synthetic_options(args) -> dict:
 def _check_out(out) -> None:
     if out is None:
         return
-    out = Path(out)
-    if out.is_dir() or not out.parent.is_dir():
-        raise DataError("--out must be a file in an existing folder", out)
+    out = Path(out)  # its folder is made when the results are written, like other --out's
+    if out.is_dir():
+        raise DataError("--out must be a file, not a folder", out)
+    folder = out.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise DataError(f"--out: cannot make a folder for it ({folder} is a file)", out)
 
 
 def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:

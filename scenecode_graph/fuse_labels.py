@@ -10,7 +10,7 @@ label-space prior, ``code_label_prior``, and code fusion linking every pair of f
 ``code_all_pairs``, which with two frames is code fusion), the reference view's labels and
 entropy as PNGs, and ``fusion.json`` with the entropy before and after and, where the frames
 have ground-truth labels, pixel accuracy, class accuracy and mIoU per method. One run at a time
-per --out (``.fuse_labels.lock``).
+per --out (``.scenecode_graph.lock``, shared with the other commands).
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 
 def _main(argv=None) -> int:
     from networks import load_model
-    from .data.sources import open_sequence
+    from .data.sources import cli_synthetic_options, open_sequence
     from .outputs import output_folder_lock
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
@@ -76,6 +76,7 @@ def _main(argv=None) -> int:
                               ).with_semantic_huber(args.semantic_huber)
     except (ConfigError, FactorError) as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
+    cli_synthetic_options(args.dataset, args.path, {}, {})  # --path needs --dataset
     model = load_model(args.model)
     options = {}
     if args.dataset == "synthetic":  # a held-out room, as run_sequence's default

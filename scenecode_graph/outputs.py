@@ -184,21 +184,38 @@ def partial_recording_path(final: Path) -> Path:
     return final.with_name(final.stem + ".partial.rrd")
 
 
+def check_out_folder(out: PathLike) -> Path:
+    """``--out`` as a folder: one that exists, or can be made (a DataError when it, or a
+    folder above it, is a file), checked before a command does any work."""
+    out = Path(out)
+    folder = out
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        what = "is a file" if folder == out else f"cannot be made: {folder} is a file"
+        raise DataError(f"--out {what}, not a folder for the outputs", out)
+    return out
+
+
+LOCK_NAME = ".scenecode_graph.lock"  # one per output folder, whichever command holds it
+
+
 @contextmanager
 def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
-    """Hold ``out/.<command>.lock`` (an exclusive flock; ``out`` is created) while a command
-    works into ``out``: a second run into the same folder is refused with a DataError that
-    names the folder and the running process, instead of the two interleaving their files.
+    """Hold ``out/.scenecode_graph.lock`` (an exclusive flock; ``out`` is created) while a
+    command works into ``out``: a second run into the same folder, of this command or of
+    another, is refused with a DataError that names the folder, the command and the process,
+    instead of the two interleaving their files.
     The kernel drops the lock when its holder dies, so a killed run never leaves the folder
     locked; the (empty) lock file stays, since removing it would let two runs lock two files.
     A folder that cannot be written is a DataError; one on a filesystem without flock (some
     network mounts) gets a warning and no lock."""
     import fcntl
     import warnings
-    out = Path(out)
+    out = check_out_folder(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        handle = open(out / f".{command}.lock", "a+")
+        handle = open(out / LOCK_NAME, "a+")
     except OSError as exc:
         raise DataError(f"cannot write into this folder ({exc.strerror or exc})", out) from None
     with handle:
@@ -209,14 +226,14 @@ def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
         except BlockingIOError:
             handle.seek(0)
             holder = handle.read().strip() or "another process"
-            raise DataError(f"another {command} run ({holder}) is writing into this folder; "
-                            f"wait for it or choose another --out", out) from None
+            raise DataError(f"another run ({holder}) is writing into this folder; wait for "
+                            f"it or choose another --out", out) from None
         except OSError as exc:
             warnings.warn(f"{out}: the folder cannot be locked ({exc.strerror or exc}); a "
                           f"second {command} run into it would not be refused")
         if locked:
             handle.truncate(0)
-            handle.write(f"pid {os.getpid()}")  # "a+": written at 0 of the emptied file
+            handle.write(f"{command}, pid {os.getpid()}")  # "a+": at 0 of the emptied file
             handle.flush()
         try:
             yield out

@@ -76,6 +76,12 @@ Node = Union[str, Tuple[str, str]]
 Factor = Tuple[str, str, Sequence[str]]  # (factor id, factor type, variable ids)
 
 
+def _entity_path(name) -> str:
+    """'geometry/total' -> entity parts 'geometry', 'total', each escaped ('f1 photometric'
+    stays one part)."""
+    return "/".join(rr.escape_entity_path_part(p) for p in str(name).split("/") if p)
+
+
 def _split_symbol(node_id: str) -> Tuple[str, int]:
     """'x3' -> ('x', 3); anything else -> ('?', -1)."""
     if len(node_id) > 1 and node_id[0].isalpha() and node_id[1:].isdigit():
@@ -404,17 +410,15 @@ class RerunLogger:
             return
         self._iteration = self._iteration + 1 if iteration is None else int(iteration)
         self.rec.set_time(ITERATION, sequence=self._iteration)
-        for name, err in errors.items():
-            self.rec.log(f"factor_errors/{rr.escape_entity_path_part(str(name))}",
-                         rr.Scalars(float(err)))
+        for name, err in errors.items():  # '/' in a name makes a hierarchy, as in log_scalar
+            self.rec.log(f"factor_errors/{_entity_path(name)}", rr.Scalars(float(err)))
         self.rec.disable_timeline(ITERATION)
 
     def log_scalar(self, name: str, value: float) -> None:
         """A scalar series at the current time; '/' in ``name`` makes a hierarchy."""
         if self.rec is None:
             return
-        path = "/".join(rr.escape_entity_path_part(p) for p in str(name).split("/") if p)
-        self.rec.log(f"scalars/{path}", rr.Scalars(float(value)))
+        self.rec.log(f"scalars/{_entity_path(name)}", rr.Scalars(float(value)))
 
     # -- end ---------------------------------------------------------------------------------
     def close(self) -> Optional[Path]:

@@ -11,9 +11,9 @@ into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 none). Every file is written atomically; the trajectory, keyframe list and PNGs are refreshed
 after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
 leaves complete files. A run first removes an earlier run's files from --out (its own names
-only); while it runs it holds ``.run_sequence.lock`` there, so that a second run into the same
-folder is refused. After the last frame all keyframes are refined together once
-(``--no-final-refinement`` skips that).
+only); while it runs it holds ``.scenecode_graph.lock`` there, so that a second run into the
+same folder, of any of the project's commands, is refused. After the last frame all keyframes
+are refined together once (``--no-final-refinement`` skips that).
 """
 from __future__ import annotations
 
@@ -35,16 +35,18 @@ DATASETS = ("synthetic", "folder", "tum", "7scenes", "scenenet")
 
 
 def parse_args(argv=None):
+    from .slam import SlamConfig  # its pyramid levels bound --mapping-level
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.run_sequence", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", choices=DATASETS, default="synthetic")
     p.add_argument("--path", default=None,
                    help="one sequence's folder (not for synthetic; a dataset root only if it "
                         "holds a single sequence)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="synthetic: index of the held-out scene (default 0)")
-    p.add_argument("--frames", type=int_at_least(2), default=60, help="synthetic: number of frames")
-    p.add_argument("--baseline", choices=("small", "default", "large"), default="small",
+    p.add_argument("--seed", type=int_at_least(0), default=None,
+                   help="synthetic: index i of the held-out room, seed 1,000,000 + i (default 0)")
+    p.add_argument("--frames", type=int_at_least(2), default=None,
+                   help="synthetic: number of frames (default 60)")
+    p.add_argument("--baseline", choices=("small", "default", "large"), default=None,
                    help="synthetic: camera motion between frames (default: small)")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     p.add_argument("--oracle", action="store_true",
@@ -60,7 +62,8 @@ def parse_args(argv=None):
     p.add_argument("--start", type=int_at_least(0), default=0, help="first frame")
     p.add_argument("--end", type=int, default=None, help="frame to stop before")
     p.add_argument("--stride", type=_positive, default=1, help="use every n-th frame")
-    p.add_argument("--mapping-level", type=int_at_least(0), default=1,
+    p.add_argument("--mapping-level", type=int, default=1,
+                   choices=range(SlamConfig.pyramid_levels),
                    help="pyramid level of the mapping factors (0 = the model's resolution)")
     p.add_argument("--window", type=_positive, default=4, help="keyframes in the sliding window")
     p.add_argument("--link-neighbours", type=_positive, default=2,
@@ -83,16 +86,24 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+SYNTHETIC_DEFAULTS = {"seed": 0, "frames": 60, "baseline": "small"}
+
+
 def open_frames(args, model):
-    from .data.sources import open_sequence
-    from .data.synthetic import held_out_seed
+    from .data.sources import cli_synthetic_options, open_sequence
+    from .data.synthetic import HOLD_OUT_SEED, held_out_seed
     W, H = model.config.width, model.config.height
+    synthetic = cli_synthetic_options(
+        args.dataset, args.path, {k: getattr(args, k) for k in SYNTHETIC_DEFAULTS},
+        SYNTHETIC_DEFAULTS)
     if args.dataset == "synthetic":
-        source = open_sequence("synthetic", None, seed=held_out_seed(args.seed),
-                             num_frames=args.frames, width=W, height=H, baseline=args.baseline)
+        if synthetic["seed"] >= HOLD_OUT_SEED:
+            raise DataError(f"--seed is the held-out room's index i (seed 1,000,000 + i), "
+                            f"0..{HOLD_OUT_SEED - 1}: got {synthetic['seed']}")
+        source = open_sequence("synthetic", None, seed=held_out_seed(synthetic["seed"]),
+                               num_frames=synthetic["frames"], width=W, height=H,
+                               baseline=synthetic["baseline"])
     else:
-        if args.path is None:
-            raise DataError(f"--dataset {args.dataset} needs --path")
         source = open_sequence(args.dataset, args.path)
     end = len(source) if args.end is None else min(args.end, len(source))
     indices = list(range(args.start, end, args.stride))
@@ -190,7 +201,7 @@ def slam_config(args):
 
 def run(args) -> dict:
     from networks import load_model
-    from .outputs import output_folder_lock
+    from .outputs import check_out_folder, output_folder_lock
     from .rerun_log import check_target
 
     model = load_model(args.model)
@@ -201,6 +212,7 @@ def run(args) -> dict:
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
     config = slam_config(args)
+    check_out_folder(args.out)  # before the rerun target, which lies inside it by default
     target = rerun_target(args)
     if target is not None:
         check_target(target)  # a bad target is refused before the old run is cleared

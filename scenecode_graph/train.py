@@ -39,9 +39,9 @@ def parse_args(argv=None):
     p.add_argument("--path", help="dataset root for --data folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--num-frames", type=int_at_least(1), default=3000,
-                   help="synthetic/toy training frames")
+                   help="synthetic/toy training frames (default 3000)")
     p.add_argument("--val-frames", type=int_at_least(0), default=100,
-                   help="synthetic/toy validation frames")
+                   help="synthetic/toy validation frames (default 100)")
     p.add_argument("--sequence-length", type=int_at_least(1), default=20,
                    help="synthetic frames per generated sequence (more sequences = more rooms)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held out of --data folder")
@@ -219,8 +219,16 @@ def run(args) -> Trainer:
         check_training_rooms(args)
     elif args.data == "folder":
         open_folder_dataset(args)
+    from networks.training import TrainingError
+    if out.exists() and not out.is_dir():
+        raise TrainingError(f"--out {out} is a file, not a folder for the run")
+    if args.resume and args.overwrite:
+        raise TrainingError("--resume continues the run in --out and --overwrite starts it "
+                            "afresh: pass one of them")
+    if args.resume and not (out / "checkpoint.pt").is_file():  # nothing made, nothing left
+        raise TrainingError(f"--resume: {out} holds no training run (no checkpoint.pt) to "
+                            "continue; leave out --resume to start one there")
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
-        from networks.training import TrainingError
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
                             "to continue it, --overwrite to start afresh, or another --out")
     if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays

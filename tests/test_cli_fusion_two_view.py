@@ -35,9 +35,13 @@ def test_fuse_labels_into_a_folder_in_use_is_refused(tmp_path, untrained_model_p
     with output_folder_lock(out, "fuse_labels"):
         rc = fuse_labels.main(["--frames", "0", "1", "--model", str(untrained_model_path),
                                "--out", str(out)])
-    assert rc == 2 and "another fuse_labels run (pid" in capsys.readouterr().err
+    assert rc == 2 and "another run (fuse_labels, pid" in capsys.readouterr().err
     assert (out / "fusion.json").read_text() == "the running run's"
-    assert sorted(p.name for p in out.iterdir()) == [".fuse_labels.lock", "fusion.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".scenecode_graph.lock", "fusion.json"]
+    with output_folder_lock(out, "run_sequence"):  # another command's run: refused as well
+        rc = fuse_labels.main(["--frames", "0", "1", "--model", str(untrained_model_path),
+                               "--out", str(out)])
+    assert rc == 2 and "another run (run_sequence, pid" in capsys.readouterr().err
 
 
 def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_model_path, capsys):
@@ -133,10 +137,15 @@ def test_two_view_refuses_an_out_that_is_a_file_before_any_work(tmp_path, untrai
     monkeypatch.setattr(two_view, "two_view_sfm", lambda *args: pytest.fail("work was done"))
     rc = two_view.main([str(a), str(a), "--model", str(untrained_model_path), "--out",
                         str(tmp_path / "afile")])
-    assert rc == 2 and "afile: cannot write into this folder" in capsys.readouterr().err
+    assert rc == 2 and "afile: --out is a file, not a folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # one camera model or the other, not both
         two_view.main([str(a), str(a), "--hfov", "50", "--intrinsics", "1", "1", "1", "1"])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_fuse_labels_refuses_a_path_without_its_dataset(tmp_path, capsys):
+    assert fuse_labels.main(["--path", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "--path is not used with --dataset synthetic" in capsys.readouterr().err
 
 
 def test_fuse_labels_refuses_a_repeated_frame(capsys):

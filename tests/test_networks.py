@@ -188,7 +188,12 @@ def test_checkpoint_round_trip_mismatch_corrupt_and_truncated(model, tmp_path):
     # a training run's folder: its model.pt, or a message pointing at the checkpoint
     run = tmp_path / "run"
     run.mkdir()
-    with pytest.raises(ModelError, match=r"run: a folder without model.pt .*checkpoint.pt"):
+    with pytest.raises(ModelError, match=r"run: a folder without model.pt or checkpoint.pt: "
+                                          r"not a training run's folder"):
+        load_model(run)
+    (run / "checkpoint.pt").write_bytes(b"a run in progress")
+    with pytest.raises(ModelError, match=r"run: a folder without model.pt \(is its training "
+                                          r"still running\? .*checkpoint.pt holds the latest"):
         load_model(run)
     save_checkpoint(run / "model.pt", model)
     assert load_model(run).config == model.config

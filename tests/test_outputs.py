@@ -133,11 +133,18 @@ def test_the_output_folder_lock_is_exclusive_and_released_on_error(tmp_path):
     out = tmp_path / "new" / "folder"
     with output_folder_lock(out, "cmd") as held:
         assert held == out and out.is_dir()  # created
-        with pytest.raises(DataError, match="another cmd run"):
+        with pytest.raises(DataError, match=r"another run \(cmd, pid \d+\)"):
             with output_folder_lock(out, "cmd"):
                 pass
-        with output_folder_lock(out, "other"):  # another command's lock is independent
-            pass
+        with pytest.raises(DataError, match=r"another run \(cmd, pid"):  # any command's
+            with output_folder_lock(out, "other"):
+                pass
+    (tmp_path / "afile").write_text("x")
+    for bad, what in ((tmp_path / "afile", "is a file"),
+                      (tmp_path / "afile" / "sub", "cannot be made: .*afile is a file")):
+        with pytest.raises(DataError, match=f"--out {what}, not a folder for the outputs"):
+            with output_folder_lock(bad, "cmd"):
+                pass
     with pytest.raises(RuntimeError):
         with output_folder_lock(out, "cmd"):
             raise RuntimeError("the run failed")
@@ -150,7 +157,7 @@ def test_the_output_folder_lock_names_an_unwritable_folder(tmp_path):
     from scenecode_graph.outputs import output_folder_lock
     a_file = tmp_path / "results.txt"
     a_file.write_text("a user's file")
-    with pytest.raises(DataError, match="results.txt: cannot write into this folder"):
+    with pytest.raises(DataError, match="results.txt: --out is a file, not a folder"):
         with output_folder_lock(a_file, "cmd"):
             pass
     assert a_file.read_text() == "a user's file"

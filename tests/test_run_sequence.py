@@ -40,7 +40,7 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
                  "world/keyframes/kf_0/image/labels", "maps/kf_0/entropy", "maps/kf_0/depth_std",
                  "factor_graph", "world/trajectory/frames", "world/trajectory/optimised"):
         assert path in entities, path
-    assert any(p.startswith("factor_errors/") for p in entities)
+    assert "factor_errors/geometry/total" in entities  # STAGE/total, as the README says
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
 
 
@@ -215,6 +215,26 @@ def test_unknown_format_and_missing_path_are_refused(tmp_path, untrained_model_p
     assert rc == 2 and "nowhere" in capsys.readouterr().err
 
 
+def test_options_of_another_source_are_refused_not_dropped(tmp_path, untrained_model_path,
+                                                           capsys):
+    """A --path without --dataset would run the built-in room; --frames with a folder would be
+    ignored: both are refused, naming the options, before any work."""
+    seq, _ = _write_folder(tmp_path / "data")
+    out = tmp_path / "out"
+    common = ["--model", str(untrained_model_path), "--out", str(out), "--quiet"]
+    assert run_sequence.main(["--path", str(seq), *common]) == 2
+    assert "--path is not used with --dataset synthetic (the default): pass --dataset " \
+        "folder|" in capsys.readouterr().err
+    assert run_sequence.main(["--dataset", "folder", "--path", str(seq), "--frames", "3",
+                              "--baseline", "large", *common]) == 2
+    assert "--frames, --baseline: for --dataset synthetic only, not folder" in \
+        capsys.readouterr().err
+    assert not out.exists()
+    (tmp_path / "notes.txt").write_text("a user's file")  # --out on a file: named as --out,
+    assert run_sequence.main(["--out", str(tmp_path / "notes.txt"), *common[:2]]) == 2
+    assert "notes.txt: --out is a file, not a folder" in capsys.readouterr().err  # not rerun
+
+
 def test_options_change_only_what_they_name_in_the_library_config():
     from scenecode_graph.slam import SlamConfig
     assert run_sequence.slam_config(run_sequence.parse_args([])) == SlamConfig()
@@ -253,11 +273,17 @@ def test_out_of_range_options_are_refused_by_name(option, value, message, capsys
     assert f"argument {option}: {message}" in capsys.readouterr().err
 
 
-def test_a_mapping_level_the_keyframes_lack_is_refused_before_any_work():
-    from scenecode_graph.errors import ConfigError
-    with pytest.raises(ConfigError, match=r"SlamConfig: mapping.graph.level must be one of the "
-                                          r"pyramid levels 0..3, got 7"):
-        run_sequence.slam_config(run_sequence.parse_args(["--mapping-level", "7"]))
+def test_a_mapping_level_the_keyframes_lack_is_refused_before_any_work(capsys):
+    with pytest.raises(SystemExit):  # by the option's name, not SlamConfig's field
+        run_sequence.parse_args(["--mapping-level", "7"])
+    assert "argument --mapping-level: invalid choice: 7 (choose from 0, 1, 2, 3)" in \
+        capsys.readouterr().err
+
+
+def test_a_seed_past_the_held_out_rooms_is_refused_by_name(untrained_model_path, capsys):
+    assert run_sequence.main(["--seed", "1000000", "--model", str(untrained_model_path)]) == 2
+    assert "--seed is the held-out room's index i (seed 1,000,000 + i), 0..999999: got " \
+        "1000000" in capsys.readouterr().err
 
 
 def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrained_model_path,
@@ -304,7 +330,7 @@ def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(
     with output_folder_lock(out, "run_sequence"):  # stands for a run still going
         assert run_sequence.main(args) == 2
         err = capsys.readouterr().err
-        assert f"another run_sequence run (pid {os.getpid()})" in err and str(out) in err
+        assert f"another run (run_sequence, pid {os.getpid()})" in err and str(out) in err
         assert (out / "metrics.json").read_text() == "the running run's"
     assert run_sequence.main(args) == 0  # the lock went with its holder
 
@@ -322,7 +348,7 @@ def test_a_run_holds_its_folder_for_the_whole_run(tmp_path, untrained_model_path
         return run_into(*a, **kw)
     monkeypatch.setattr(run_sequence, "run_into", run_into_with_a_second_run)
     assert run_sequence.main(args) == 0
-    assert inner == [2] and "another run_sequence run" in capsys.readouterr().err
+    assert inner == [2] and "another run (run_sequence" in capsys.readouterr().err
 
 
 def test_sigterm_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrained_model_path):

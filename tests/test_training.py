@@ -65,7 +65,8 @@ def test_resume_after_kill_mid_epoch_is_exact(tmp_path, capsys):
     other_data = [a if a != "24" else "28" for a in TINY]  # --num-frames 28
     assert main(other_data + ["--out", str(killed), "--resume"]) == 2
     err = capsys.readouterr().err
-    assert "checkpoint was trained with data {'images': 24" in err and "'images': 28" in err
+    assert "checkpoint was trained on 24 training images, this run has 28" in err
+    assert "--num-frames" in err and "train.log records its command" in err
     # a checkpoint written by two processes is not resumed by one
     data = read_checkpoint(killed / "checkpoint.pt")
     assert data["train"]["processes"] == 1
@@ -143,7 +144,13 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
                  str(tmp_path)]) == 2
     assert "dataset.json" in capsys.readouterr().err
     assert main(TINY + ["--out", str(tmp_path / "r"), "--resume"]) == 2
-    assert "checkpoint not found" in capsys.readouterr().err
+    assert "--resume: " in (err := capsys.readouterr().err) and "holds no training run" in err
+    assert not (tmp_path / "r").exists()  # nothing left behind (no folder, no train.log)
+    assert main(TINY + ["--out", str(tmp_path / "r"), "--resume", "--overwrite"]) == 2
+    assert "pass one of them" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert main(TINY + ["--out", str(tmp_path / "afile")]) == 2
+    assert "is a file, not a folder for the run" in capsys.readouterr().err
     # a run already in --out is not replaced by a forgotten --resume
     (tmp_path / "held").mkdir()
     (tmp_path / "held" / "checkpoint.pt").write_bytes(b"an earlier run")

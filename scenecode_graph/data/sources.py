@@ -88,6 +88,29 @@ LOADERS: Dict[str, Callable[..., FrameSource]] = {
 }
 
 
+def cli_synthetic_options(dataset: str, path, given: Dict[str, object],
+                          defaults: Dict[str, object]) -> Dict[str, object]:
+    """The command-line check shared by the CLIs that take ``--dataset`` and ``--path``:
+    ``--path`` belongs to the other kinds, and the synthetic-only options (``given``: those the
+    user passed, by option name without dashes) to synthetic, so that neither is dropped
+    without a word (a ``--path`` left without ``--dataset folder`` would otherwise run the
+    built-in room). Returns the synthetic options, ``defaults`` filled in ({} for other
+    kinds)."""
+    given = {k: v for k, v in given.items() if v is not None}
+    if dataset == "synthetic":
+        if path is not None:
+            raise DataError("--path is not used with --dataset synthetic (the default): pass "
+                            f"--dataset {'|'.join(k for k in LOADERS if k != 'synthetic')} "
+                            "with it", path)
+        return {**defaults, **given}
+    if path is None:
+        raise DataError(f"--dataset {dataset} needs --path")
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise DataError(f"{names}: for --dataset synthetic only, not {dataset}")
+    return {}
+
+
 def open_source(kind: str, path=None, **options) -> FrameSource:
     """The FrameSource of ``kind`` at ``path`` (see the module docstring for the options)."""
     if kind not in LOADERS:
