@@ -234,3 +234,12 @@ def test_an_exr_that_opencv_cannot_decode_says_how_to_convert_it(tmp_path):
     from scenecode_graph.data.image_io import read_depth
     with raises_at(path, what="cannot decode OpenEXR with this OpenCV"):
         read_depth(path)
+
+
+def test_a_depth_map_given_as_a_colour_image_is_questioned(tmp_path):
+    from scenecode_graph.data.image_io import read_rgb
+    path = tmp_path / "depth.png"
+    cv2.imwrite(str(path), np.full((6, 8), 5000, np.uint16))
+    with pytest.warns(UserWarning, match="depth.png: a 16-bit single-channel image, read as a "
+                                         "grey colour image: is it a depth map"):
+        assert read_rgb(path).shape == (6, 8, 3)

@@ -54,6 +54,10 @@ def read_rgb(path: PathLike) -> np.ndarray:
     cv2 = _cv2()
     img = _read_raw(path, cv2.IMREAD_UNCHANGED)
     if img.ndim == 2:
+        if img.dtype == np.uint16:  # what depth maps are; grey 16-bit cameras are rare
+            import warnings
+            warnings.warn(f"{path}: a 16-bit single-channel image, read as a grey colour "
+                          "image: is it a depth map?", stacklevel=2)
         img = np.repeat(img[..., None], 3, axis=2)
     elif img.shape[2] == 4:
         img = img[..., :3]
