@@ -18,7 +18,7 @@ The graph is a plain ``gtsam.NonlinearFactorGraph``: users may add their own fac
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import gtsam
 
@@ -76,6 +76,18 @@ class KeyframeGraph(gtsam.NonlinearFactorGraph):
     def add(self, factor, kind: Optional[str] = None):
         super().add(factor)
         self.kinds.append(kind or getattr(factor, "kind", type(factor).__name__))
+
+
+def errors_by_kind(graph: KeyframeGraph, values: gtsam.Values) -> Dict[str, float]:
+    """The graph's error split by factor type ({'photometric': ..., 'code_prior': ...}); the
+    parts sum to ``graph.error(values)``. Right after the solver's own error evaluation this
+    costs little: each dense factor caches its evaluation at the values it last saw."""
+    out: Dict[str, float] = {}
+    for i, kind in enumerate(graph.kinds):
+        f = graph.at(i)
+        if f is not None:  # removed factors leave a null slot
+            out[kind] = out.get(kind, 0.0) + float(f.error(values))
+    return out
 
 
 def overlap(kmap: KeyframeMap, a: int, b: int, level: int = 2) -> float:

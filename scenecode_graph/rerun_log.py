@@ -33,7 +33,8 @@ together and can be compared by eye (the benchmarks' ATE aligns them properly)::
                                       keyframe's DepthImage is drawn back-projected in 3-D)
   factor_graph                        GraphNodes + GraphEdges (see ``log_graph``)
   factor_errors/NAME                  Scalars, one series per NAME  [optimiser_iteration]
-                                      (run_sequence: STAGE/total, each stage's whole error)
+                                      (run_sequence: STAGE/total and STAGE/KIND, each
+                                      stage's error in all and by factor type)
   scalars/NAME                        Scalars (tracking quality, timings, ...)
 
 Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only

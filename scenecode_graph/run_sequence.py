@@ -237,6 +237,7 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
     """run_into's work, logging to ``logger``."""
     from .evaluation import evaluate_run
+    from .graph_builder import errors_by_kind
     from .rerun_log import graph_elements
     from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
@@ -244,7 +245,9 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     frames_by_index = {}
 
     def on_stage(stage, it, values, err, graph):
-        logger.log_factor_errors(None, {f"{stage}/total": err})
+        parts = errors_by_kind(graph, values) if logger.enabled else {}
+        logger.log_factor_errors(None, {f"{stage}/total": err,
+                                        **{f"{stage}/{k}": e for k, e in parts.items()}})
 
     def on_frame(slam, report):
         frame = frames_by_index[report.index]

@@ -9,7 +9,8 @@ import pytest
 
 from factors import ResidualConfig
 from scenecode_graph.data.synthetic import SyntheticSequence
-from scenecode_graph.graph_builder import GraphConfig, build_graph, overlapping_pairs
+from scenecode_graph.graph_builder import (GraphConfig, build_graph, errors_by_kind,
+                                          overlapping_pairs)
 from scenecode_graph.keyframes import KeyframeMap
 from scenecode_graph.keys import D, S, X
 from scenecode_graph.label_fusion import FusionConfig, FusionView, fit_code, fuse_all
@@ -66,6 +67,11 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
     assert list(reports[0].graph.kinds).count("photometric") == 2
     optimised = depth_metrics(kmap.depth(1), f1.depth)["abs_rel"]
     assert optimised < 0.5 * zero
+    # the error by factor type sums to the graph's (what run_sequence logs per iteration)
+    for r in reports:
+        parts = errors_by_kind(r.graph, kmap.values)
+        assert set(parts) == set(r.graph.kinds) and all(e >= 0 for e in parts.values())
+        assert sum(parts.values()) == pytest.approx(r.graph.error(kmap.values), rel=1e-12)
 
 
 def test_isam2_and_lm_reach_the_same_optimum(frames):

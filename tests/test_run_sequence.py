@@ -41,6 +41,8 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
                  "factor_graph", "world/trajectory/frames", "world/trajectory/optimised"):
         assert path in entities, path
     assert "factor_errors/geometry/total" in entities  # STAGE/total, as the README says
+    for kind in ("photometric", "geometric", "code_prior"):  # and STAGE/KIND
+        assert f"factor_errors/geometry/{kind}" in entities, sorted(entities)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
 
 
