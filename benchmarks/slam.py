@@ -120,10 +120,10 @@ def add_percentages(m):
 
 
 def summarise(per_seq):
-    """Means over the sequences; ``sequences`` says how many, and ``failed_seeds`` lists those
-    without an ATE (fewer than 2 tracked poses), which the means leave out: a failed sequence
-    must not pass for a better average unseen."""
-    out = {"sequences": len(per_seq),
+    """Means over the sequences; ``sequences_averaged`` says how many, and ``failed_seeds``
+    lists those without an ATE (fewer than 2 tracked poses), which the means leave out: a
+    failed sequence must not pass for a better average unseen."""
+    out = {"sequences_averaged": len(per_seq),
            "failed_seeds": [s.get("seed") for s in per_seq if s.get("ate_rmse_m") is None]}
     if out["failed_seeds"]:
         print(f"warning: {len(out['failed_seeds'])} of {len(per_seq)} sequences have no ATE "

@@ -32,6 +32,15 @@ def _read_umask() -> int:
 FILE_MODE = 0o666 & ~_read_umask()
 
 
+def nearest_existing(path: PathLike) -> Path:
+    """``path`` itself or the nearest folder above it that exists: what decides whether a
+    file or folder there can be made (it must be a folder, and writable)."""
+    path = Path(path)
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
 def make_temp_beside(path: Path) -> Tuple[int, str]:
     """A temp file (fd, name) in ``path``'s folder, hidden, with the usual file mode."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -54,23 +54,32 @@ def int_at_least(minimum: int):
     return parse
 
 
-INTERRUPTED = 130  # the shell's status for a command stopped by SIGINT
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (timeout, a job scheduler), raised where the process is, so that it unwinds as
+    Ctrl-C does."""
 
 
 def _terminate(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM (timeout, a job scheduler) unwinds as Ctrl-C does
+    raise Terminated
 
 
 def run_cli(body, argv=None) -> int:
     """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
-    status 2 (a clear message naming the file or value, not a traceback). Ctrl-C and SIGTERM
-    unwind the body the same way (its ``finally`` blocks and context managers run, so atomic
-    writes stay whole and a recording is kept apart) and end with one line and status 130."""
+    status 2 (a clear message naming the file or value, not a traceback).
+
+    Ctrl-C and SIGTERM unwind the body (its ``finally`` blocks and context managers run, so
+    atomic writes stay whole and a recording is kept apart), print one line instead of a
+    traceback, and then end the process by the same signal, as an uncaught interrupt would:
+    a shell loop or a job scheduler sees a command stopped by SIGINT / SIGTERM, not one that
+    exited. Under torchrun (WORLD_SIZE > 1) SIGTERM keeps its default: a rank blocked in a
+    collective could not unwind, and the launcher stops the ranks itself."""
+    import os
     import signal
     import sys
     import threading
     previous = None
     if threading.current_thread() is threading.main_thread() and \
+            int(os.environ.get("WORLD_SIZE", "1")) <= 1 and \
             signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
@@ -78,10 +87,14 @@ def run_cli(body, argv=None) -> int:
     except SceneCodeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        signum = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
         print("interrupted: stopped before the end; every file written so far is complete "
-              "(each is written atomically)", file=sys.stderr)
-        return INTERRUPTED
+              "(each is written atomically)", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)  # ends the process here, by that signal
+        raise  # (only where the signal is blocked)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

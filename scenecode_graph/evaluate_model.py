@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Dict, List, Sequence
 
+from .atomic import nearest_existing
 from .errors import DataError, int_at_least, run_cli
 
 # the model card's epoch-selection rooms: held out, and after the shipped training run's 10
@@ -133,9 +134,7 @@ def _check_out(out) -> None:
     out = Path(out)  # its folder is made when the results are written, like other --out's
     if out.is_dir():
         raise DataError("--out must be a file, not a folder", out)
-    folder = out.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    folder = nearest_existing(out.parent)
     if not folder.is_dir():
         raise DataError(f"--out: cannot make a folder for it ({folder} is a file)", out)
 

@@ -76,7 +76,7 @@ def _main(argv=None) -> int:
                               ).with_semantic_huber(args.semantic_huber)
     except (ConfigError, FactorError) as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
-    cli_synthetic_options(args.dataset, args.path, {}, {})  # --path needs --dataset
+    cli_synthetic_options(args.dataset, args.path, {}, {})  # a known kind; --path needs it
     model = load_model(args.model)
     options = {}
     if args.dataset == "synthetic":  # a held-out room, as run_sequence's default

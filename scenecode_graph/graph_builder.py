@@ -78,15 +78,19 @@ class KeyframeGraph(gtsam.NonlinearFactorGraph):
         self.kinds.append(kind or getattr(factor, "kind", type(factor).__name__))
 
 
-def errors_by_kind(graph: KeyframeGraph, values: gtsam.Values) -> Dict[str, float]:
+def errors_by_kind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> Dict[str, float]:
     """The graph's error split by factor type ({'photometric': ..., 'code_prior': ...}); the
     parts sum to ``graph.error(values)``. Right after the solver's own error evaluation this
     costs little: each dense factor caches its evaluation at the values it last saw."""
     out: Dict[str, float] = {}
-    for i, kind in enumerate(graph.kinds):
+    kinds = getattr(graph, "kinds", [])
+    for i in range(graph.size()):
         f = graph.at(i)
-        if f is not None:  # removed factors leave a null slot
-            out[kind] = out.get(kind, 0.0) + float(f.error(values))
+        if f is None:  # removed factors leave a null slot
+            continue
+        # a factor added past KeyframeGraph.add (push_back) has no recorded type
+        kind = kinds[i] if i < len(kinds) else type(f).__name__
+        out[kind] = out.get(kind, 0.0) + float(f.error(values))
     return out
 
 

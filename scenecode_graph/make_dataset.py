@@ -20,7 +20,7 @@ from tqdm import tqdm
 from .data.folder_format import FolderWriter
 from .data.frame import Frame
 from .data.synthetic import BASELINES, HOLD_OUT_SEED, SyntheticSequence
-from .errors import DataError, SceneCodeError, int_at_least
+from .errors import DataError, int_at_least, run_cli
 
 _positive = int_at_least(1)
 
@@ -93,14 +93,13 @@ def main(argv: Optional[list] = None) -> int:
                     help="rewrite sequences already in --out (else they are kept, so that an "
                          "interrupted run resumes; one of another length or size is refused)")
     args = ap.parse_args(argv)
-    try:
+
+    def body(_):
         names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,
                              args.seed, args.baseline, args.hold_out, args.overwrite)
-    except SceneCodeError as e:
-        print(f"make_dataset: error: {e}", file=sys.stderr)
-        return 2
-    print(f"{len(names)} sequences in {args.out}")
-    return 0
+        print(f"{len(names)} sequences in {args.out}")
+        return 0
+    return run_cli(body)  # errors as one line; Ctrl-C leaves whole sequences only
 
 
 if __name__ == "__main__":

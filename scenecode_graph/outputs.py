@@ -32,7 +32,7 @@ from .data import image_io
 from .data.folder_format import DEPTH_FACTOR
 from .errors import DataError
 from .atomic import (FILE_MODE, PathLike, atomic_open, atomic_write_bytes, atomic_write_json,  # noqa: F401
-                     atomic_write_text, make_temp_beside, to_jsonable)
+                     atomic_write_text, make_temp_beside, nearest_existing, to_jsonable)
 from .geometry import pose_from_tum, pose_to_tum
 
 METRIC_KEYS = (
@@ -188,9 +188,7 @@ def check_out_folder(out: PathLike) -> Path:
     """``--out`` as a folder: one that exists, or can be made (a DataError when it, or a
     folder above it, is a file), checked before a command does any work."""
     out = Path(out)
-    folder = out
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    folder = nearest_existing(out)
     if not folder.is_dir():
         what = "is a file" if folder == out else f"cannot be made: {folder} is a file"
         raise DataError(f"--out {what}, not a folder for the outputs", out)
@@ -230,7 +228,7 @@ def output_folder_lock(out: PathLike, command: str) -> Iterator[Path]:
                             f"it or choose another --out", out) from None
         except OSError as exc:
             warnings.warn(f"{out}: the folder cannot be locked ({exc.strerror or exc}); a "
-                          f"second {command} run into it would not be refused")
+                          f"second run into it would not be refused")
         if locked:
             handle.truncate(0)
             handle.write(f"{command}, pid {os.getpid()}")  # "a+": at 0 of the emptied file

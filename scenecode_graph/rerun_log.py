@@ -13,8 +13,9 @@
 Entities. ``world`` is the estimate's frame: SLAM puts its first keyframe at the identity, so
 world is that camera's frame, x right, y down, z forward (declared RDF, so the viewer's "up" is
 the first camera's up); the ground truth, which lives in the dataset's own world, is drawn
-through the estimate's first pose (``T_est(0) T_gt(0)^-1 T_gt(i)``), so the two strips start
-together and can be compared by eye (the benchmarks' ATE aligns them properly)::
+through the estimate of the first frame logged with both poses, f (``T_est(f) T_gt(f)^-1
+T_gt(i)``; the ground truth of frames before f is not drawn), so the two strips start together
+and can be compared by eye (the benchmarks' ATE aligns them properly)::
 
   /                                   AnnotationContext: the 13 classes' names and colours (static)
   world/camera                        Transform3D T_world_cam of the current frame    [frame]
@@ -58,7 +59,7 @@ import gtsam
 import numpy as np
 import rerun as rr
 
-from .atomic import replace_durably
+from .atomic import nearest_existing, replace_durably
 from .classes import CLASS_COLOURS, CLASS_NAMES
 from .errors import DataError
 from .geometry import PinholeCamera
@@ -148,9 +149,7 @@ def check_target(target: str) -> None:
     final = Path(where)
     if final.is_dir():
         raise DataError(f"rerun target {target!r}: {final} is a folder, not a file")
-    folder = final.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    folder = nearest_existing(final.parent)
     if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
         raise DataError(f"rerun target {target!r}: cannot write into {final.parent} "
                         f"({folder} is {'not a folder' if not folder.is_dir() else 'read-only'})")

@@ -12,7 +12,8 @@ none). Every file is written atomically; the trajectory, keyframe list and PNGs 
 after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
 leaves complete files. A run first removes an earlier run's files from --out (its own names
 only); while it runs it holds ``.scenecode_graph.lock`` there, so that a second run into the
-same folder, of any of the project's commands, is refused. After the last frame all keyframes
+same folder, of this command or of fuse_labels / two_view (which take the same lock), is
+refused. After the last frame all keyframes
 are refined together once (``--no-final-refinement`` skips that).
 """
 from __future__ import annotations
@@ -91,16 +92,18 @@ SYNTHETIC_DEFAULTS = {"seed": 0, "frames": 60, "baseline": "small"}
 
 def open_frames(args, model):
     from .data.sources import cli_synthetic_options, open_sequence
-    from .data.synthetic import HOLD_OUT_SEED, held_out_seed
+    from .data.synthetic import held_out_seed
     W, H = model.config.width, model.config.height
     synthetic = cli_synthetic_options(
         args.dataset, args.path, {k: getattr(args, k) for k in SYNTHETIC_DEFAULTS},
-        SYNTHETIC_DEFAULTS)
+        SYNTHETIC_DEFAULTS, kinds=DATASETS)
     if args.dataset == "synthetic":
-        if synthetic["seed"] >= HOLD_OUT_SEED:
-            raise DataError(f"--seed is the held-out room's index i (seed 1,000,000 + i), "
-                            f"0..{HOLD_OUT_SEED - 1}: got {synthetic['seed']}")
-        source = open_sequence("synthetic", None, seed=held_out_seed(synthetic["seed"]),
+        try:
+            seed = held_out_seed(synthetic["seed"])
+        except DataError as exc:
+            raise DataError(f"--seed is the held-out room's index i (seed 1,000,000 + i): "
+                            f"{exc}") from None
+        source = open_sequence("synthetic", None, seed=seed,
                                num_frames=synthetic["frames"], width=W, height=H,
                                baseline=synthetic["baseline"])
     else:

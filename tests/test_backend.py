@@ -72,6 +72,12 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
         parts = errors_by_kind(r.graph, kmap.values)
         assert set(parts) == set(r.graph.kinds) and all(e >= 0 for e in parts.values())
         assert sum(parts.values()) == pytest.approx(r.graph.error(kmap.values), rel=1e-12)
+    graph = reports[0].graph  # a factor pushed past KeyframeGraph.add still counts
+    graph.push_back(gtsam.PriorFactorPose3(X(1), frames[1].pose,
+                                           gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+    parts = errors_by_kind(graph, kmap.values)
+    assert parts["PriorFactorPose3"] > 0
+    assert sum(parts.values()) == pytest.approx(graph.error(kmap.values), rel=1e-12)
 
 
 def test_isam2_and_lm_reach_the_same_optimum(frames):

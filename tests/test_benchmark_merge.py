@@ -40,7 +40,7 @@ def test_a_failed_sequence_is_counted_not_hidden_in_the_means(capsys):
     ok, failed = _part(1, 0.4)["modes"]["mono"]["sequences"][0], {"seed": 2, "mapping": []}
     failed.update({k: None for k in slam.KEYS})
     out = slam.summarise([ok, failed])
-    assert (out["sequences"], out["failed_seeds"]) == (2, [2])
+    assert (out["sequences_averaged"], out["failed_seeds"]) == (2, [2])
     assert out["ate_rmse_m"] == pytest.approx(0.4)  # the mean of the one that has an ATE
     assert "1 of 2 sequences have no ATE (seeds [2])" in capsys.readouterr().out
     assert slam.summarise([ok])["failed_seeds"] == []

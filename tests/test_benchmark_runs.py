@@ -47,5 +47,5 @@ def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
     assert m["ate_percent_of_length"] == pytest.approx(100 * m["ate_rmse_m"] / length)
     assert m["ate_rmse_sim3_m"] <= m["ate_rmse_m"] + 1e-12  # Sim3 has one freedom more
     summary = slam.summarise([m])
-    assert (summary["sequences"], summary["failed_seeds"]) == (1, [])
+    assert (summary["sequences_averaged"], summary["failed_seeds"]) == (1, [])
     assert summary["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])

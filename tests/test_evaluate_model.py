@@ -110,6 +110,6 @@ def test_bad_models_and_frames_are_named(tmp_path, untrained_model_path, capsys)
                                 "--scenes", "3"]) == 2
     assert "--scenes: for --dataset synthetic only" in capsys.readouterr().err
     assert evaluate_model.main(["--dataset", "kinect", "--path", str(tmp_path)]) == 2
-    assert "unknown source kind 'kinect'" in capsys.readouterr().err
+    assert "unknown --dataset 'kinect'; known: synthetic, folder" in capsys.readouterr().err
     assert evaluate_model.main(["--scenes", "1", "--out", str(tmp_path)]) == 2  # a folder
     assert "--out must be a file" in capsys.readouterr().err

@@ -86,7 +86,9 @@ def test_tum_association_matches_the_greedy_matching_of_all_pairs():
     a = np.sort(np.arange(300) / 30.0 + rng.normal(0, 0.004, 300))
     b = np.delete(np.arange(250) / 25.0 + rng.normal(0, 0.004, 250), np.arange(0, 250, 7))
     rng.shuffle(b)
-    for max_dt in (0.005, 0.02, 0.05):
+    edges = np.round(rng.random((2, 400)), 2)  # many pairs exactly max_dt apart, in floats
+    cases = [(a, b, max_dt) for max_dt in (0.005, 0.02, 0.05)] + [(*edges, 0.05)]
+    for a, b, max_dt in cases:
         diff = np.abs(a[:, None] - b[None, :])
         ia, ib = np.nonzero(diff <= max_dt)
         want, used_a, used_b = {}, set(), set()
@@ -105,6 +107,13 @@ def test_tum_default_intrinsics_follow_folder_name(tmp_path):
     src = TUMSource(seq)
     assert (src.camera.fx, src.camera.cx) == (535.4, 320.1)
     assert src[0].depth.shape == (480, 640)
+    link = tmp_path / "rgbd_dataset_freiburg1_xyz"  # a link's own name counts, not its target's
+    link.symlink_to(seq)
+    assert TUMSource(link).camera.fx == 517.3
+    plain = tmp_path / "my_sequence"
+    write_tum(plain, n=1, cam=PinholeCamera(525.0, 525.0, 319.5, 239.5, 640, 480))
+    with pytest.warns(UserWarning, match="my_sequence: no Freiburg camera .* ROS's default"):
+        assert TUMSource(plain).camera.fx == 525.0
     with pytest.raises(DataError, match="max_dt must be a positive number of seconds, got 0"):
         TUMSource(seq, max_dt=0)
     with pytest.raises(DataError, match="depth_factor must be a positive"):

@@ -151,6 +151,19 @@ def test_a_sequence_whose_frames_cannot_be_read_is_refused_before_the_old_run_go
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
+def test_frames_that_fail_only_during_the_run_still_stop_it(tmp_path, untrained_model_path,
+                                                             monkeypatch, capsys):
+    """The up-front check reads two frames; should the rest fail while the run reads them,
+    the run still ends with the count, not with a trajectory of one frame."""
+    seq, _ = _write_folder(tmp_path / "data")
+    for png in sorted((seq / "rgb").glob("*.png"))[1:]:
+        png.write_bytes(b"not a png")
+    monkeypatch.setattr(run_sequence, "check_readable", lambda *args, **kwargs: None)
+    rc, messages = _run_folder(seq, tmp_path / "out", untrained_model_path)
+    assert rc == 2 and sum("skipped" in m for m in messages) == 5
+    assert "only 1 of the 6 frames could be read (5 skipped" in capsys.readouterr().err
+
+
 def test_an_error_during_the_run_keeps_its_recording_apart(tmp_path, untrained_model_path,
                                                            monkeypatch):
     """What a run recorded before an error is kept as run.partial.rrd at once (not at
@@ -225,8 +238,9 @@ def test_options_of_another_source_are_refused_not_dropped(tmp_path, untrained_m
     out = tmp_path / "out"
     common = ["--model", str(untrained_model_path), "--out", str(out), "--quiet"]
     assert run_sequence.main(["--path", str(seq), *common]) == 2
-    assert "--path is not used with --dataset synthetic (the default): pass --dataset " \
-        "folder|" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--path is not used with --dataset synthetic (the default without --dataset): " \
+        "pass --dataset folder|tum|7scenes|scenenet with it" in err
     assert run_sequence.main(["--dataset", "folder", "--path", str(seq), "--frames", "3",
                               "--baseline", "large", *common]) == 2
     assert "--frames, --baseline: for --dataset synthetic only, not folder" in \
@@ -284,8 +298,8 @@ def test_a_mapping_level_the_keyframes_lack_is_refused_before_any_work(capsys):
 
 def test_a_seed_past_the_held_out_rooms_is_refused_by_name(untrained_model_path, capsys):
     assert run_sequence.main(["--seed", "1000000", "--model", str(untrained_model_path)]) == 2
-    assert "--seed is the held-out room's index i (seed 1,000,000 + i), 0..999999: got " \
-        "1000000" in capsys.readouterr().err
+    assert "--seed is the held-out room's index i (seed 1,000,000 + i): held-out scene index " \
+        "must be in 0..999999, got 1000000" in capsys.readouterr().err
 
 
 def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrained_model_path,
@@ -353,9 +367,12 @@ def test_a_run_holds_its_folder_for_the_whole_run(tmp_path, untrained_model_path
     assert inner == [2] and "another run (run_sequence" in capsys.readouterr().err
 
 
-def test_sigterm_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrained_model_path):
-    """SIGTERM (timeout, a job scheduler) unwinds like Ctrl-C: status 130, one line instead of
-    a traceback, the trajectory written so far complete, the recording kept apart."""
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrained_model_path,
+                                                                signame):
+    """SIGTERM (timeout, a job scheduler) unwinds like Ctrl-C: one line instead of a
+    traceback, the trajectory written so far complete, the recording kept apart; and the
+    process still ends by SIGTERM, as a scheduler or a shell loop expects."""
     import os
     import signal
     import subprocess
@@ -371,9 +388,9 @@ def test_sigterm_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrain
     while not (out / "trajectory.txt").is_file() and time.time() < deadline:
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be stopped"
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(getattr(signal, signame))
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130
+    assert proc.returncode == -getattr(signal, signame)
     assert "interrupted: stopped before the end" in err and "Traceback" not in err
     rows = [line.split() for line in (out / "trajectory.txt").read_text().splitlines()
             if not line.startswith("#")]

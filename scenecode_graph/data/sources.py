@@ -89,19 +89,22 @@ LOADERS: Dict[str, Callable[..., FrameSource]] = {
 
 
 def cli_synthetic_options(dataset: str, path, given: Dict[str, object],
-                          defaults: Dict[str, object]) -> Dict[str, object]:
+                          defaults: Dict[str, object],
+                          kinds: Sequence[str] = tuple(LOADERS)) -> Dict[str, object]:
     """The command-line check shared by the CLIs that take ``--dataset`` and ``--path``:
     ``--path`` belongs to the other kinds, and the synthetic-only options (``given``: those the
     user passed, by option name without dashes) to synthetic, so that neither is dropped
     without a word (a ``--path`` left without ``--dataset folder`` would otherwise run the
-    built-in room). Returns the synthetic options, ``defaults`` filled in ({} for other
-    kinds)."""
+    built-in room). ``kinds``: the datasets the command takes. Returns the synthetic options,
+    ``defaults`` filled in ({} for other kinds)."""
+    if dataset not in kinds:
+        raise DataError(f"unknown --dataset {dataset!r}; known: {', '.join(kinds)}")
     given = {k: v for k, v in given.items() if v is not None}
     if dataset == "synthetic":
         if path is not None:
-            raise DataError("--path is not used with --dataset synthetic (the default): pass "
-                            f"--dataset {'|'.join(k for k in LOADERS if k != 'synthetic')} "
-                            "with it", path)
+            raise DataError("--path is not used with --dataset synthetic (the default without "
+                            f"--dataset): pass --dataset "
+                            f"{'|'.join(k for k in kinds if k != 'synthetic')} with it", path)
         return {**defaults, **given}
     if path is None:
         raise DataError(f"--dataset {dataset} needs --path")

@@ -15,6 +15,8 @@
 """
 from __future__ import annotations
 
+import os
+import warnings
 from pathlib import Path
 from typing import List, Optional, Tuple
 
@@ -35,12 +37,16 @@ ROS_DEFAULT = (525.0, 525.0, 319.5, 239.5)
 
 
 def default_camera(seq_dir) -> PinholeCamera:
-    """The Freiburg camera named in the sequence folder's own name (not in the folders above
-    it: an fr3 sequence inside ``fr1_runs/`` is fr3), else ROS's default."""
-    name = Path(seq_dir).resolve().name.lower()
+    """The Freiburg camera named in the sequence folder's own name (as given, a link's own
+    name too; not the folders above it: an fr3 sequence inside ``fr1_runs/`` is fr3), else
+    ROS's default, with a warning."""
+    name = Path(os.path.abspath(seq_dir)).name.lower()
     for key, k in FREIBURG_INTRINSICS.items():
         if key in name or key.replace("freiburg", "fr") + "_" in name:
             return PinholeCamera(*k, 640, 480)
+    warnings.warn(f"{seq_dir}: no Freiburg camera (freiburg1/2/3, fr1_/fr2_/fr3_) in the "
+                  f"folder's name: ROS's default intrinsics {ROS_DEFAULT}; pass a camera to "
+                  "override", stacklevel=3)
     return PinholeCamera(*ROS_DEFAULT, 640, 480)
 
 
@@ -80,7 +86,10 @@ def associate(a: np.ndarray, b: np.ndarray, max_dt: float) -> dict:
     # the candidate pairs only (a few per stamp), not an len(a) x len(b) matrix
     order_b = np.argsort(b, kind="stable")
     sb = b[order_b]
-    lo, hi = np.searchsorted(sb, a - max_dt, "left"), np.searchsorted(sb, a + max_dt, "right")
+    # the window a little wider than max_dt, so that rounding in a +- max_dt loses no pair;
+    # the exact test |a - b| <= max_dt below decides
+    slack = max_dt * (1 + 1e-9) + 1e-12 * np.abs(a)
+    lo, hi = np.searchsorted(sb, a - slack, "left"), np.searchsorted(sb, a + slack, "right")
     ia = np.repeat(np.arange(len(a)), hi - lo)
     ib = order_b[np.concatenate([np.arange(s, e) for s, e in zip(lo, hi)] or [[]]).astype(int)]
     dt = np.abs(a[ia] - b[ib])
