@@ -85,6 +85,22 @@ def test_interrupted_write_leaves_no_half_sequence(tmp_path):
     assert [p for p in tmp_path.iterdir() if p.name.endswith(".partial")] == []
 
 
+def test_two_writers_of_one_new_name_keep_the_first_and_say_so(tmp_path):
+    """The second writer finds the name taken only at its rename: a DataError naming the
+    sequence, the first writer's frames kept, no temp folder left."""
+    first, second = FolderWriter(tmp_path), FolderWriter(tmp_path)
+
+    def frames_while_the_other_finishes():
+        yield from make_frames(1)
+        first.write_sequence("s", make_frames(3))  # lands while the second is still writing
+        yield from make_frames(1)
+
+    with pytest.raises(DataError, match=r"s: sequence was put in place by another writer"):
+        second.write_sequence("s", frames_while_the_other_finishes())
+    assert len(FolderDataset(tmp_path).sequence("s")) == 3
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".s.")] == []
+
+
 def test_existing_sequence_is_kept_unless_overwrite(tmp_path):
     w = FolderWriter(tmp_path)
     w.write_sequence("s", make_frames(3))

@@ -288,13 +288,18 @@ class FolderWriter:
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=str(self.root)))
         try:
             self._write_frames(tmp, name, frames, camera)
-            if final.exists():
+            if overwrite and final.exists():
                 trash = self.root / f".{name}.{uuid.uuid4().hex}.old"
                 os.replace(final, trash)
                 os.replace(tmp, final)
                 shutil.rmtree(trash, ignore_errors=True)
             else:
-                os.replace(tmp, final)
+                try:
+                    os.replace(tmp, final)
+                except OSError as exc:  # a folder there now: another writer of the same name
+                    raise DataError(f"sequence was put in place by another writer while this "
+                                    f"one wrote it ({exc.strerror or exc}); kept theirs",
+                                    final) from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
