@@ -383,7 +383,10 @@ def test_a_signal_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrai
         [sys.executable, "-m", "scenecode_graph.run_sequence", "--oracle", "--frames", "200",
          "--model", str(untrained_model_path), "--out", str(out), "--quiet",
          "--no-final-refinement"], stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"})
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        # a shell's background job (CI) starts with SIGINT ignored, and Python then leaves it
+        # ignored: the run gets the disposition a terminal's foreground command has
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not (out / "trajectory.txt").is_file() and time.time() < deadline:
         time.sleep(0.2)
