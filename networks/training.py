@@ -117,9 +117,8 @@ class Trainer:
                 what = (f"{n_then} training images, this run has {n_now}" if n_then != n_now
                         else f"other training images ({n_now} of them, as many as the "
                              "checkpoint's, but not the same; a folder dataset of another size "
-                             "than the model's also differs when resized with another rule, "
-                             "and depth and labels are resized at pixel centres since session "
-                             "14)")
+                             "than the model's also differs if the run predates the resizing "
+                             "of depth and labels at pixel centres, INTER_NEAREST_EXACT)")
                 raise TrainingError(f"{path}: checkpoint was trained on {what}; resume with the "
                                     "same data options as the run had (--data, --path, "
                                     "--num-frames, --sequence-length, --seed, --width/--height;"

@@ -220,8 +220,8 @@ def run(args) -> Trainer:
     elif args.data == "folder":
         open_folder_dataset(args)
     from networks.training import TrainingError
-    if out.exists() and not out.is_dir():
-        raise TrainingError(f"--out {out} is a file, not a folder for the run")
+    from .outputs import check_out_folder
+    check_out_folder(out)  # a file there (or above it) is refused by name
     if args.resume and args.overwrite:
         raise TrainingError("--resume continues the run in --out and --overwrite starts it "
                             "afresh: pass one of them")

@@ -150,7 +150,7 @@ def test_cli_bad_options_give_a_message(tmp_path, capsys):
     assert "pass one of them" in capsys.readouterr().err
     (tmp_path / "afile").write_text("x")
     assert main(TINY + ["--out", str(tmp_path / "afile")]) == 2
-    assert "is a file, not a folder for the run" in capsys.readouterr().err
+    assert "afile: --out is a file, not a folder" in capsys.readouterr().err
     # a run already in --out is not replaced by a forgotten --resume
     (tmp_path / "held").mkdir()
     (tmp_path / "held" / "checkpoint.pt").write_bytes(b"an earlier run")
