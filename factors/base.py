@@ -76,10 +76,10 @@ class ResidualConfig:
         down-weighted (photometric, geometric, full semantic factor).
     occlusion_threshold / occlusion_weight: weight (0-1) of points lying behind the target
         view's surface by more than this relative depth, where that depth is given: the
-        geometric factor (B's decoded depth), the photometric factor (its ``depth_b``) and the
-        fixed-association semantic factor (its ``depth_b``; it drops such points, weight 0,
-        threshold 0.1 when None, and takes no slant weight). The full semantic factor has no
-        occlusion test. A target depth <= 0 (a hole in a measured depth map) counts as a surface
+        geometric factor (B's decoded depth), the photometric and full semantic factors (their
+        ``depth_b``, frozen, off by default) and the fixed-association semantic factor (its
+        ``depth_b``; it drops such points, weight 0, threshold 0.1 when None, and takes no slant
+        weight). A target depth <= 0 (a hole in a measured depth map) counts as a surface
         in front, so the point is treated as hidden, as the element-wise label fusion drops it.
     compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
     chunk_rows: rows reduced per BLAS call (4096: the chunk buffer stays near the cache,

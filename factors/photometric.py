@@ -8,11 +8,11 @@ import numpy as np
 
 import gtsam
 
-from scenecode_graph.geometry import PinholeCamera, bilinear, relative_pose
+from scenecode_graph.geometry import PinholeCamera, relative_pose
 from scenecode_graph.keys import D, X, describe
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig
-from .warp import bilinear_grad, occlusion_weight, strided_pixels, warp
+from .warp import FrozenOccluder, bilinear_grad, strided_pixels, warp
 
 
 @dataclass
@@ -24,11 +24,11 @@ class ImageView:
     intensity: np.ndarray  # H x W float64
 
 
-class PhotometricResidual(DenseResidual):
+class PhotometricResidual(FrozenOccluder, DenseResidual):
     """Numpy core of :class:`PhotometricFactor`.
 
     ``depth_b`` (optional H x W metres, e.g. B's current depth estimate) enables the occlusion
-    down-weighting; it is a frozen weight, refresh it with :meth:`set_depth_b`.
+    down-weighting (:class:`~factors.warp.FrozenOccluder`).
     """
 
     kind = "photometric"
@@ -47,13 +47,7 @@ class PhotometricResidual(DenseResidual):
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.i_a = i_a.reshape(-1)[index]
         self._i_b_flat = np.ascontiguousarray(self.i_b).reshape(-1)
-        self.depth_b = None
-        if depth_b is not None:
-            self.set_depth_b(depth_b)
-
-    def set_depth_b(self, depth_b: np.ndarray):
-        self.depth_b = self.check_array("depth_b", depth_b, self.camera.shape)
-        self._cache = None
+        self.set_depth_b(depth_b)
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code = variables
@@ -61,11 +55,7 @@ class PhotometricResidual(DenseResidual):
                                                            self.config.slant_max_deg)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * slant
-        if self.depth_b is not None:
-            db, _, _ = bilinear(self.depth_b, w.uv)
-            weight = weight * occlusion_weight(w.z, db, self.config.occlusion_threshold,
-                                               self.config.occlusion_weight)
+        weight = (ok & w.valid) * slant * self.occluder_weight(w)
         return w, ddp, weight, (w.column_map(self.dofs[2]) if jacobians else None)
 
     def column_map(self, state):

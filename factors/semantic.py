@@ -19,7 +19,7 @@ from scenecode_graph.geometry import bilinear, relative_pose
 from scenecode_graph.linear_decoding import softmax
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import (bilinear_corners, gather_corners,
+from .warp import (FrozenOccluder, bilinear_corners, gather_corners,
                    occlusion_weight, strided_pixels, warp)
 
 
@@ -61,9 +61,13 @@ class _SemanticBase(DenseResidual):
         return self.js_a[sl] if self._all_pixels else self.js_a[self.index[sl]]
 
 
-class SemanticResidual(_SemanticBase):
+class SemanticResidual(FrozenOccluder, _SemanticBase):
+    """Numpy core of :class:`SemanticFactor`. ``depth_b`` (optional H x W metres, e.g. B's
+    current depth estimate) enables the occlusion down-weighting, as in the photometric factor
+    (:class:`~factors.warp.FrozenOccluder`)."""
+
     def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,
-                 config: Optional[ResidualConfig] = None):
+                 config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
         config = config or ResidualConfig.default(self.kind)
         cd = int(np.shape(kf_a.prox_jacobian)[-1])
         cs_a = int(np.shape(kf_a.logits_jacobian)[-1]) if kf_a.logits_jacobian is not None else 0
@@ -76,6 +80,7 @@ class SemanticResidual(_SemanticBase):
         self.check_cameras(kf_a.camera, kf_b.camera)
         self._semantic_inputs(kf_a, kf_b, index)
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
+        self.set_depth_b(depth_b)
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code_d, code_a, code_b = variables
@@ -83,7 +88,7 @@ class SemanticResidual(_SemanticBase):
                                                            self.config.slant_max_deg)
         w = warp(self.camera, self.rays, depth, relative_pose(T_a, T_b), self.config.min_depth,
                  jacobians)
-        weight = (ok & w.valid) * slant
+        weight = (ok & w.valid) * slant * self.occluder_weight(w)
         logits_a = self._logits_a(code_a)
         logits_b = self.l0_b + self.js_b @ code_b
         T = w.column_map(sum(self.dofs[2:])) if jacobians else None
@@ -204,12 +209,13 @@ class FixedAssociationResidual(_SemanticBase):
 
 
 class SemanticFactor(DenseFactor):
-    """gtsam.CustomFactor on (X(a), X(b), D(a), S(a), S(b))."""
+    """gtsam.CustomFactor on (X(a), X(b), D(a), S(a), S(b)); ``depth_b`` (optional) down-weights
+    points hidden in B, with ``config.occlusion_threshold`` / ``occlusion_weight``."""
 
     def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,
-                 config: Optional[ResidualConfig] = None):
+                 config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
         super().__init__(SemanticResidual(kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a,
-                                          key_sem_a, key_sem_b, config))
+                                          key_sem_a, key_sem_b, config, depth_b))
 
 
 class FixedAssociationSemanticFactor(DenseFactor):

@@ -26,7 +26,7 @@ from typing import Optional
 import gtsam
 import numpy as np
 
-from scenecode_graph.geometry import PinholeCamera
+from scenecode_graph.geometry import PinholeCamera, bilinear
 from scenecode_graph.linear_decoding import (MIN_PROXIMITY, depth_derivative,
                                              proximity_to_depth)
 
@@ -329,3 +329,29 @@ def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optio
     if threshold is None:
         return np.ones(len(z_b))
     return np.where(z_b > depth_b_at_w * (1.0 + threshold), weight, 1.0)
+
+
+class FrozenOccluder:
+    """Mixin of a residual with no variable for view B's depth (photometric, full semantic):
+    an optional H x W depth map of B (metres, e.g. B's estimate when the graph is built) for the
+    occlusion down-weighting (paper sec. 5). It is a frozen weight: no derivative flows through
+    it, and it goes stale as the estimate moves; refresh it with :meth:`set_depth_b`. Without
+    it, or with ``config.occlusion_threshold`` None, every weight is 1.
+
+    Needs ``self.camera``, ``self.config`` and ``check_array`` (a DenseResidual)."""
+
+    depth_b = None
+
+    def set_depth_b(self, depth_b: Optional[np.ndarray]):
+        self.depth_b = (None if depth_b is None
+                        else self.check_array("depth_b", depth_b, self.camera.shape))
+        self._cache = None  # the weights change: a cached linearisation is stale
+
+    def occluder_weight(self, w: "Warp"):
+        """Per-point weight at the warp ``w``: ``config.occlusion_weight`` where the point lies
+        behind ``depth_b`` by more than ``config.occlusion_threshold`` (relative), else 1."""
+        if self.depth_b is None:
+            return 1.0
+        db, _, _ = bilinear(self.depth_b, w.uv)
+        return occlusion_weight(w.z, db, self.config.occlusion_threshold,
+                                self.config.occlusion_weight)

@@ -172,6 +172,12 @@ def linked_groups(pairs: Sequence[Tuple[int, int]]) -> List[list]:
     return sorted(groups.values(), key=lambda g: min(k for p in g for k in p))
 
 
+def _occluder(kmap: KeyframeMap, b: int, level: int, config: ResidualConfig):
+    """B's depth, frozen at the build, for the occlusion down-weighting (paper sec. 5) of a factor
+    with no variable for it (photometric, full semantic); None when the test is off."""
+    return kmap.depth(b, level) if config.occlusion_threshold is not None else None
+
+
 def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tuple[int, int]],
                      config: GraphConfig, geometry: bool, semantic: Optional[str]) -> None:
     """The dense factors of ``pairs``: photometric and geometric ones when ``geometry``; the
@@ -186,11 +192,9 @@ def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tu
         ka, kb = kmap[a], kmap[b]
         A, B = ka.level(L), kb.level(L)
         if geometry and config.photometric is not None:
-            # occlusion down-weighting (paper sec. 5) needs B's depth, frozen at the build
-            occluder = (kmap.depth(b, L) if config.photometric.occlusion_threshold is not None
-                        else None)
             graph.add(PhotometricFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key,
-                                        config=config.photometric, depth_b=occluder))
+                                        config=config.photometric,
+                                        depth_b=_occluder(kmap, b, L, config.photometric)))
         if geometry and config.geometric is not None:
             graph.add(GeometricFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key, kb.depth_key,
                                       config=config.geometric))
@@ -200,7 +204,8 @@ def add_pair_factors(graph: KeyframeGraph, kmap: KeyframeMap, pairs: Sequence[Tu
             continue
         if semantic == "full":
             graph.add(SemanticFactor(A, B, ka.pose_key, kb.pose_key, ka.depth_key, ka.semantic_key,
-                                     kb.semantic_key, config=config.semantic))
+                                     kb.semantic_key, config=config.semantic,
+                                     depth_b=_occluder(kmap, b, L, config.semantic)))
         else:
             graph.add(FixedAssociationSemanticFactor(
                 A, B, ka.semantic_key, kb.semantic_key, kmap.depth(a, L), kmap.pose(a),

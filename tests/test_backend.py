@@ -368,25 +368,30 @@ def test_depth_only_keyframes_run_every_stage_and_codeless_ones_are_refused(fram
         kmap.add(frames[2], oracle_decoding(frames[2], rng, np.zeros(0)), frames[2].pose)
 
 
-def test_photometric_occlusion_weighting_uses_the_other_keyframes_depth(frames, monkeypatch):
+@pytest.mark.parametrize("kind", ["photometric", "semantic"])
+def test_occlusion_weighting_uses_the_other_keyframes_depth(frames, monkeypatch, kind):
+    """The photometric and the full semantic factor take B's depth from the map when their
+    config turns the occlusion test on."""
     rng = np.random.default_rng(6)
     kmap, truths = two_view_map(frames, rng)
-    for i, (c_d, _) in enumerate(truths):  # the true depths
+    for i, (c_d, _) in enumerate(truths):  # the true depths; zero semantic codes disagree
         kmap.values.update(D(i), c_d)
-    occluding = ResidualConfig.default("photometric").with_(occlusion_threshold=0.1,
-                                                            occlusion_weight=0.1)
+    occluding = ResidualConfig.default(kind).with_(occlusion_threshold=0.1, occlusion_weight=0.1)
 
-    def error(photometric):
-        graph = build_graph(kmap, [(0, 1)], "geometry",
-                            GraphConfig(level=2, geometric=None, photometric=photometric,
-                                        depth_prior_sigma=1e6))  # the photometric error only
-        return graph.error(kmap.values)
-    plain = error(ResidualConfig.default("photometric"))
+    def error(residual):  # that residual's error only
+        only = dict(geometric=None, photometric=None, semantic=None, depth_prior_sigma=1e6,
+                    semantic_prior_sigma=1e6)
+        only[kind] = residual
+        stage = "geometry" if kind == "photometric" else "joint"
+        return build_graph(kmap, [(0, 1)], stage, GraphConfig(level=2, **only)).error(
+            kmap.values)
+    plain = error(ResidualConfig.default(kind))
+    assert plain > 0
     assert error(occluding) == pytest.approx(plain, rel=0.05)  # true depths: few hidden
     depth = kmap.depth  # keyframe 1's surface twice as close: A's points all lie behind it
     monkeypatch.setattr(kmap, "depth", lambda i, level=0, zero_code=False:
                         depth(i, level, zero_code) * (0.5 if i == 1 else 1.0))
-    assert error(ResidualConfig.default("photometric")) == pytest.approx(plain)
+    assert error(ResidualConfig.default(kind)) == pytest.approx(plain)
     assert error(occluding) < 0.2 * plain
 
 

@@ -156,21 +156,43 @@ def test_strided_factors(stride):
                  [T_a, T_b, cd, sa, sb], min_valid=20)
 
 
-def test_photometric_with_occlusion_depth():
-    """With B's depth given, occluded points get the (frozen) occlusion weight."""
-    kf_a, kf_b, T_a, T_b = two_views(6)
+@pytest.mark.parametrize("kind", ["photometric", "semantic"])
+def test_occlusion_depth(kind):
+    """With B's depth given, occluded points get the (frozen) occlusion weight, in the
+    photometric and the full semantic factor alike; the Jacobians stay exact."""
+    kf_a, kf_b, T_a, T_b = two_views(6, semantic_code=5, classes=4)
     rng = np.random.default_rng(80)
     code = rng.normal(size=8)
     depth_b = kf_b.depth(rng.normal(size=8))
     depth_b[:, : depth_b.shape[1] // 2] *= 0.5  # a surface in front over half of B
-    cfg = ResidualConfig.default("photometric").with_(occlusion_threshold=0.1)
-    f = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg, depth_b=depth_b)
-    plain = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg)
-    w, w_plain = f.residual.point_weights([T_a, T_b, code]), plain.residual.point_weights(
-        [T_a, T_b, code])
+    cfg = ResidualConfig.default(kind).with_(occlusion_threshold=0.1, occlusion_weight=0.1)
+    if kind == "photometric":
+        def make(**kw):
+            return PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg, **kw)
+        values = [T_a, T_b, code]
+    else:
+        def make(**kw):
+            return SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), cfg, **kw)
+        values = [T_a, T_b, code, rng.normal(size=5), rng.normal(size=5)]
+    f, plain = make(depth_b=depth_b), make()
+    w, w_plain = f.residual.point_weights(values), plain.residual.point_weights(values)
     hidden = (w > 0) & (w < w_plain)
     assert hidden.sum() > 20  # some points are down-weighted ...
     np.testing.assert_allclose(w[hidden], 0.1 * w_plain[hidden], rtol=1e-9)  # ... by 0.1
-    check_blocks(f, [T_a, T_b, code])
+    assert f.error(_values(f, values)) < plain.error(_values(plain, values))
+    check_blocks(f, values)
     f.residual.set_depth_b(np.full_like(depth_b, 1e3))  # nothing in front: the plain weights
-    np.testing.assert_allclose(f.residual.point_weights([T_a, T_b, code]), w_plain)
+    np.testing.assert_allclose(f.residual.point_weights(values), w_plain)
+    assert f.error(_values(f, values)) == pytest.approx(plain.error(_values(plain, values)))
+    f.residual.set_depth_b(None)  # and off again
+    np.testing.assert_allclose(f.residual.point_weights(values), w_plain)
+
+
+def _values(factor, values) -> gtsam.Values:
+    out = gtsam.Values()
+    for key, v in zip(factor.keys(), values):
+        if isinstance(v, gtsam.Pose3):
+            out.insert(key, v)
+        else:
+            out.insert(key, np.asarray(v, float))
+    return out
