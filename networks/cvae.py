@@ -147,9 +147,18 @@ class SceneCodeNet(nn.Module):
 
     @torch.no_grad()
     def linearise(self, rgb):
-        """(P0 BxHxW, Jp BxHxWxK, S0 BxCxHxW, Js BxCxHxWxK, b BxHxW): the exact affine maps."""
-        fd, fs, b = self.features(rgb)
-        size = rgb.shape[-2:]
-        p0, jp = self.depth_head.affine(fd, size)
-        s0, js = self.semantic_head.affine(fs, size)
+        """(P0 BxHxW, Jp BxHxWxK, S0 BxCxHxW, Js BxCxHxWxK, b BxHxW): the exact affine maps.
+
+        Always in eval mode (batch normalisation from its running statistics, which stay as
+        they are), so each image's maps do not depend on the batch; the caller's mode is
+        restored."""
+        was_training = self.training
+        self.eval()
+        try:
+            fd, fs, b = self.features(rgb)
+            size = rgb.shape[-2:]
+            p0, jp = self.depth_head.affine(fd, size)
+            s0, js = self.semantic_head.affine(fs, size)
+        finally:
+            self.train(was_training)
         return p0[:, 0], jp[:, 0], s0, js, b

@@ -26,7 +26,8 @@ def plot_history(history, path) -> None:
     axes[2].set_title("val mIoU")
     for ax in axes:
         ax.set_xlabel("epoch")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # a run without validation has no val lines
+            ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     try:

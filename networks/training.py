@@ -3,7 +3,9 @@
 Everything random is a function of (seed, epoch, step, rank): the data order of an epoch, the
 augmentation and the reparameterisation noise of a step. A checkpoint (every ``checkpoint_every``
 steps and at every epoch end, written atomically) stores model, optimizer, position and history,
-so a resumed run continues exactly as if it had never stopped.
+so a resumed run continues exactly as if it had never stopped (bit for bit on the CPU; on a GPU
+up to its nondeterministic kernels, such as the backward pass of bilinear upsampling, which make
+even an uninterrupted run unrepeatable in the last bits).
 
 Under torch.distributed (WORLD_SIZE > 1) the model is wrapped in DistributedDataParallel, each
 rank takes every world-th sample of the epoch's permutation, and only rank 0 writes files.
@@ -123,11 +125,16 @@ class Trainer:
                                     "same data options as the run had (--data, --path, "
                                     "--num-frames, --sequence-length, --seed, --width/--height;"
                                     " its train.log records its command)")
-        if tr["epoch"] > self.cfg.epochs:
-            raise TrainingError(f"{path}: the run has trained {tr['epoch']} epochs, more than "
-                                f"--epochs {self.cfg.epochs}; pass --epochs {tr['epoch']} or more "
-                                f"to continue it (an earlier epoch is kept only as epochN.pt, "
-                                f"with --keep-epochs)")
+        # a checkpoint from inside an epoch holds that epoch's weights, part-trained: it can
+        # only be continued to the epoch's end, never be written as an earlier epoch's model
+        started = tr["epoch"] + (1 if tr["step_in_epoch"] > 0 else 0)
+        if started > self.cfg.epochs:
+            where = (f"has trained {tr['epoch']} epochs" if started == tr["epoch"] else
+                     f"stopped {tr['step_in_epoch']} steps into epoch {started}")
+            raise TrainingError(f"{path}: the run {where}, more than --epochs "
+                                f"{self.cfg.epochs}; pass --epochs {started} or more to continue "
+                                f"it (an earlier epoch is kept only as epochN.pt, with "
+                                f"--keep-epochs)")
         load_state(self.model, data, str(path))
         self.opt.load_state_dict(tr["optimizer"])
         self.epoch, self.step_in_epoch, self.step = tr["epoch"], tr["step_in_epoch"], tr["step"]
@@ -161,6 +168,14 @@ class Trainer:
                                 f"last checkpoint is unchanged")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        # a finite loss can still have an infinite gradient (an overflow in the backward pass):
+        # the step would write NaN weights, and the next checkpoint would keep them. DDP has
+        # averaged the gradients already, so every rank sees the same and stops together
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        if grads and not bool(torch.isfinite(torch.stack([g.norm() for g in grads])).all()):
+            raise TrainingError(f"non-finite gradient at step {self.step} (epoch {self.epoch}, "
+                                f"batch {self.step_in_epoch}), loss {parts['loss']:.4g}; "
+                                f"training stopped, the last checkpoint is unchanged")
         self.opt.step()
         parts["kl_beta"] = beta
         return parts

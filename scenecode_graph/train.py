@@ -44,7 +44,10 @@ def parse_args(argv=None):
                    help="synthetic/toy validation frames (default 100)")
     p.add_argument("--sequence-length", type=int_at_least(1), default=20,
                    help="synthetic frames per generated sequence (more sequences = more rooms)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="held out of --data folder")
+    p.add_argument("--val-fraction", type=fraction, default=0.1,
+                   help="share of a --data folder held out for validation, in [0, 1): its last "
+                        "sequences (its last frames if it has one sequence); 0 holds out "
+                        "nothing (default 0.1)")
     d, t = NetworkConfig(), TrainConfig()
     p.add_argument("--backbone", default=d.backbone)
     p.add_argument("--width", type=int, default=d.width)
@@ -152,13 +155,30 @@ def load_data(args, width, height):
     ds = open_folder_dataset(args)
     seqs = ds.sequences
     if len(seqs) >= 2:
-        nval = max(1, round(args.val_fraction * len(seqs)))
-        train = [f for s in seqs[:-nval] for f in ds.sequence(s)]
-        val = [f for s in seqs[-nval:] for f in ds.sequence(s)]
+        nval = held_out_count(args.val_fraction, len(seqs))
+        train = [f for s in seqs[:len(seqs) - nval] for f in ds.sequence(s)]
+        val = [f for s in seqs[len(seqs) - nval:] for f in ds.sequence(s)]
         return train, val
     allf = list(ds.sequence(seqs[0]))
-    nval = max(1, round(args.val_fraction * len(allf))) if args.val_fraction > 0 else 0
+    nval = held_out_count(args.val_fraction, len(allf))
     return allf[:len(allf) - nval], allf[len(allf) - nval:]
+
+
+def held_out_count(val_fraction: float, n: int) -> int:
+    """How many of ``n`` sequences (or frames) ``--val-fraction`` holds out: none for 0, else
+    at least one, and never all of them."""
+    if val_fraction <= 0 or n < 2:
+        return 0
+    return min(n - 1, max(1, round(val_fraction * n)))
+
+
+def fraction(text: str) -> float:
+    """An argparse type: a number in [0, 1)."""
+    import argparse
+    value = float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1), got {value}")
+    return value
 
 
 def open_folder_dataset(args):

@@ -95,6 +95,27 @@ def test_precompute_and_evaluate_use_eval_mode_and_restore_the_callers(model):
     assert scores == ref_scores
 
 
+def test_linearise_is_per_image_and_leaves_the_batch_statistics_alone(model):
+    """Called on a model in train mode, linearise still uses the running statistics: an
+    image's maps do not depend on the batch, and the model's mode and buffers stay as they
+    were."""
+    frames = toy_frames(3, W, H, 4)
+    rgb = torch.from_numpy(np.stack([f.rgb.transpose(2, 0, 1) for f in frames])).float()
+    buffers = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+    model.train()
+    try:
+        alone = model.linearise(rgb[:1])
+        batch = model.linearise(rgb)
+        assert model.training
+    finally:
+        model.eval()
+    for a, b in zip(alone, batch):
+        torch.testing.assert_close(a[0], b[0], rtol=0, atol=1e-4)  # train mode: 2e-2
+    for k, v in model.state_dict().items():
+        if k in buffers:
+            assert torch.equal(v, buffers[k]), k
+
+
 def test_precompute_resizes_other_sizes_or_refuses(model):
     big = toy_frames(1, 2 * W, 2 * H, seed=3)[0]
     dec = precompute(model, [big], levels=2)[0]
@@ -234,6 +255,39 @@ def test_losses_match_the_paper_formulas():
     valid = torch.tensor([[[True, False, False]], [[True, True, True]]])
     b = torch.ones(2, 1, 3)
     assert proximity_l1_uncertainty(pred, target, b, valid).item() == pytest.approx(0.25)
+
+
+def test_total_loss_weights_the_terms_as_documented():
+    """exp(-s) CE + s (Kendall) and beta KL / (H W), at s and beta away from 0 and 1, where a
+    sign error or a dropped term shows."""
+    from networks.losses import total_loss
+    g = torch.Generator().manual_seed(3)
+    b_, h, w, c, k = 2, 3, 4, 5, 6
+    out = {"proximity": torch.rand(b_, h, w, generator=g),
+           "uncertainty": 0.1 + torch.rand(b_, h, w, generator=g),
+           "logits": torch.randn(b_, c, h, w, generator=g),
+           "mu_d": torch.randn(b_, k, generator=g), "logvar_d": torch.randn(b_, k, generator=g),
+           "mu_s": torch.randn(b_, k, generator=g), "logvar_s": torch.randn(b_, k, generator=g)}
+    prox = torch.rand(b_, h, w, generator=g)
+    valid = torch.rand(b_, h, w, generator=g) > 0.3
+    labels = torch.randint(-1, c, (b_, h, w), generator=g)
+    s, beta = torch.tensor(0.7), 0.3
+    loss, parts = total_loss(out, prox, valid, labels, s, beta)
+    # the terms by hand, in float64
+    d = ((out["proximity"] - prox).abs() / out["uncertainty"] + out["uncertainty"].log())
+    l_d = float(d[valid].double().mean())
+    lp = torch.log_softmax(out["logits"].double(), 1)
+    known = labels >= 0
+    l_s = float(-lp.permute(0, 2, 3, 1)[known].gather(1, labels[known][:, None]).mean())
+
+    def kl(mu, lv):
+        mu, lv = mu.double(), lv.double()
+        return float((0.5 * (mu ** 2 + lv.exp() - 1 - lv).sum(1)).mean())
+    kl_term = (kl(out["mu_d"], out["logvar_d"]) + kl(out["mu_s"], out["logvar_s"])) / (h * w)
+    expected = l_d + np.exp(-0.7) * l_s + 0.7 + beta * kl_term
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    assert (parts["depth"], parts["semantic"], parts["kl"]) == pytest.approx(
+        (l_d, l_s, kl_term), rel=1e-5)
 
 
 def test_kl_weight_schedule():

@@ -252,3 +252,54 @@ def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
     log = (tmp_path / "out" / "train.log").read_text()
     assert "8 training images (8 per process), 4 validation" in log  # frames resized to 64x32
     assert "val zero_code(" in log
+
+
+def test_val_fraction_zero_holds_out_nothing_and_a_bad_one_is_refused(tmp_path, capsys):
+    from scenecode_graph.data.folder_format import FolderWriter
+    from scenecode_graph.train import held_out_count
+    assert [held_out_count(0.0, n) for n in (1, 2, 10)] == [0, 0, 0]
+    assert [held_out_count(0.1, n) for n in (1, 2, 10, 30)] == [0, 1, 1, 3]
+    assert held_out_count(0.9, 3) == 2  # never every sequence
+    writer = FolderWriter(tmp_path / "ds")
+    for s in range(3):
+        writer.write_sequence(f"seq_{s:03d}", toy_frames(4, W, H, seed=s))
+    args = TINY[TINY.index("--width"):TINY.index("--epochs")]
+    folder = ["--data", "folder", "--path", str(tmp_path / "ds"), "--epochs", "1", *args]
+    assert main(folder + ["--out", str(tmp_path / "out"), "--val-fraction", "0"]) == 0
+    assert "12 training images (12 per process), 0 validation" in (
+        tmp_path / "out" / "train.log").read_text()
+    with pytest.raises(SystemExit):
+        main(folder + ["--out", str(tmp_path / "bad"), "--val-fraction", "1"])
+    assert "--val-fraction: must lie in [0, 1), got 1.0" in capsys.readouterr().err
+
+
+def test_a_run_stopped_inside_its_last_epoch_is_not_ended_by_a_resume(tmp_path, capsys):
+    """A checkpoint from inside epoch 2 holds part-trained weights: resuming it with
+    --epochs 1 would write them as the model of a 1-epoch run."""
+    out = tmp_path / "run"
+    r = run_cli(TINY + ["--out", str(out), "--abort-after-step", "7"])  # 6 steps per epoch
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    state = read_checkpoint(out / "checkpoint.pt")["train"]
+    assert (state["epoch"], state["step_in_epoch"]) == (1, 2)
+    assert main(TINY + ["--out", str(out), "--resume", "--epochs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "stopped 2 steps into epoch 2, more than --epochs 1; pass --epochs 2" in err
+    assert not (out / "model.pt").exists()
+
+
+def test_a_non_finite_gradient_stops_before_the_step_and_keeps_the_last_checkpoint(tmp_path):
+    data = TensorData.from_frames(toy_frames(12, W, H, seed=0), W, H)
+    cfg = TrainConfig(epochs=1, batch_size=4, checkpoint_every=1, seed=0)
+    trainer = Trainer(tiny_cfg(), cfg, data, None, tmp_path)
+    torch.set_num_threads(1)
+    calls = []
+
+    def overflow(grad):  # the loss stays finite; the second step's gradient does not
+        calls.append(1)
+        return grad * float("inf") if len(calls) == 2 else grad
+    trainer.model.semantic_log_var.register_hook(overflow)
+    with pytest.raises(TrainingError, match=r"non-finite gradient at step 1 \(epoch 0, batch 1\)"):
+        trainer.run()
+    assert all(torch.isfinite(p).all() for p in trainer.model.parameters())  # no step taken
+    state = read_checkpoint(tmp_path / "checkpoint.pt")["train"]
+    assert state["step"] == 1
