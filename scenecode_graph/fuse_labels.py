@@ -118,6 +118,11 @@ def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, 
             rec.update({k: s[k] for k in ("pixel_acc", "class_acc", "miou") if k in s})
         summary["methods"][method] = rec
         print(f"{method:15s} " + "  ".join(f"{k} {v:.3f}" for k, v in rec.items()))
+    # the code-fusion solves' faults (e.g. an undetermined direction without the prior)
+    summary["faults"] = dict(getattr(fused, "faults", {}))
+    for method, faults in summary["faults"].items():
+        for fault in faults:
+            print(f"  fault ({method}): {fault}")
     atomic_write_json(out / "fusion.json", summary)
     print(f"outputs in {out}")
 

@@ -11,7 +11,8 @@ and lastly jointly optimise both geometry and semantics". The stages here:
   move;
 * ``joint``     everything: photometric, geometric and full semantic factors, all priors.
 
-Pairs are linked in both directions when enough of one view lands in the other. Keyframes listed
+Pairs are linked, in both directions, when enough of each view lands in the other (both
+overlaps reach ``min_overlap``). Keyframes listed
 in ``fixed`` (old keyframes of a sliding window) are held by tight priors at their estimate.
 The graph is a plain ``gtsam.NonlinearFactorGraph``: users may add their own factors to it.
 """
@@ -75,7 +76,15 @@ class KeyframeGraph(gtsam.NonlinearFactorGraph):
 
     def add(self, factor, kind: Optional[str] = None):
         super().add(factor)
+        # factors put in by GTSAM's own methods (push_back, addPriorPose3, ...) are not seen
+        # here: pad their slots, so that kinds[i] stays factor i's
+        self.kinds += [None] * (self.size() - 1 - len(self.kinds))
         self.kinds.append(kind or getattr(factor, "kind", type(factor).__name__))
+
+    def kind(self, i: int) -> str:
+        """Factor i's type: as recorded by ``add``, else its class name."""
+        recorded = self.kinds[i] if i < len(self.kinds) else None
+        return recorded or type(self.at(i)).__name__
 
 
 def errors_by_kind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> Dict[str, float]:
@@ -83,19 +92,20 @@ def errors_by_kind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> D
     parts sum to ``graph.error(values)``. Right after the solver's own error evaluation this
     costs little: each dense factor caches its evaluation at the values it last saw."""
     out: Dict[str, float] = {}
-    kinds = getattr(graph, "kinds", [])
     for i in range(graph.size()):
         f = graph.at(i)
         if f is None:  # removed factors leave a null slot
             continue
-        # a factor added past KeyframeGraph.add (push_back) has no recorded type
-        kind = kinds[i] if i < len(kinds) else type(f).__name__
+        kind = graph.kind(i) if isinstance(graph, KeyframeGraph) else type(f).__name__
         out[kind] = out.get(kind, 0.0) + float(f.error(values))
     return out
 
 
-def overlap(kmap: KeyframeMap, a: int, b: int, level: int = 2) -> float:
-    """Fraction of keyframe a's pixels that land inside b's image in front of it (current depth)."""
+def overlap(kmap: KeyframeMap, a: int, b: int, level: Optional[int] = None) -> float:
+    """Fraction of keyframe a's pixels that land inside b's image in front of it (current depth),
+    at pyramid ``level`` (default 2, or the coarsest both keyframes have: enough to judge)."""
+    if level is None:
+        level = min(2, len(kmap[a].levels) - 1, len(kmap[b].levels) - 1)
     cam_a = kmap[a].level(level).camera
     cam_b = kmap[b].level(level).camera
     _, _, valid = correspondences(cam_a, kmap.depth(a, level),

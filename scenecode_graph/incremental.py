@@ -193,6 +193,13 @@ class IncrementalMap:
                 callback(stage, it, current, e, local)
             if abs(errors[-2] - e) <= cfg.relative_tolerance * max(errors[-2], 1e-12):
                 break
+        if errors[-1] > errors[0] * (1 + cfg.relative_tolerance):
+            # within the divergence limit, yet worse than the start: kept (iSAM2 continues
+            # from it), but not silently
+            fault = (f"keyframe {k}, {stage}: ended above its start (error {errors[-1]:.4g}, "
+                     f"start {errors[0]:.4g})")
+            warnings.warn(f"scenecode_graph.incremental: {fault}")
+            faults.append(fault)
         self.kmap.update(good)
         # the live iSAM2: its marginals are this estimate's until its next update
         return StageReport(stage, errors, faults, local, marginals=self.isam)
@@ -311,7 +318,7 @@ class IncrementalMap:
     def _append(self, new: KeyframeGraph) -> None:
         for i in range(new.size()):
             position = self.factors.size()
-            self.factors.add(new.at(i), new.kinds[i])
+            self.factors.add(new.at(i), new.kind(i))
             for j in {gtsam.Symbol(key).index() for key in new.at(i).keys()}:
                 self._on[j].append(position)
 
@@ -319,7 +326,7 @@ class IncrementalMap:
         """The factors on any keyframe of ``linked``, in the order iSAM2 got them."""
         local = KeyframeGraph()
         for position in sorted({p for j in linked for p in self._on[j]}):
-            local.add(self.factors.at(position), self.factors.kinds[position])
+            local.add(self.factors.at(position), self.factors.kind(position))
         return local
 
     def _anchored(self, graph: KeyframeGraph, positions, keys) -> KeyframeGraph:
@@ -327,7 +334,7 @@ class IncrementalMap:
         at the map's estimate on each of ``keys``."""
         out = KeyframeGraph()
         for i in positions:
-            out.add(graph.at(i), graph.kinds[i])
+            out.add(graph.at(i), graph.kind(i))
         for key in keys:
             out.add(prior_at(self.kmap.values, key, self.config.solver.fallback_prior_sigma),
                     "fallback_prior")

@@ -220,10 +220,21 @@ def fit_code(decoding: LinearDecoding, target: np.ndarray, mask: Optional[np.nda
     return code
 
 
+class FusedLabels(dict):
+    """method -> reference-view probabilities (H x W x C), as ``fuse_all`` returns them, and
+    ``faults``: method -> the faults its code-fusion solve reported (methods without any are
+    left out), e.g. an undetermined code direction without the prior."""
+
+    def __init__(self):
+        super().__init__()
+        self.faults: Dict[str, List[str]] = {}
+
+
 def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
-             methods: Sequence[str] = METHODS) -> Dict[str, np.ndarray]:
+             methods: Sequence[str] = METHODS) -> FusedLabels:
     """Reference-view probabilities for ``methods`` of Table 2 (``single`` is the zero code)."""
-    out = {"single": softmax(views[0].levels[0].logits0)}
+    out = FusedLabels()
+    out["single"] = softmax(views[0].levels[0].logits0)
     if len(views) == 1:
         return out
     tol = config.occlusion_tolerance
@@ -231,14 +242,24 @@ def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
         out["multiplication"] = elementwise_fusion(views, "multiplication", tol)
     if "average" in methods:
         out["average"] = elementwise_fusion(views, "average", tol)
+
+    def by_code(method, cfg=config, **kw):
+        logits, _, result = code_fusion(views, cfg, **kw)
+        out[method] = softmax(logits)
+        if result.faults:
+            out.faults[method] = list(result.faults)
     if "code" in methods:
-        out["code"] = softmax(code_fusion(views, config, use_prior=True)[0])
+        by_code("code", use_prior=True)
     if "code_no_prior" in methods:
-        out["code_no_prior"] = softmax(code_fusion(views, config, use_prior=False)[0])
+        by_code("code_no_prior", use_prior=False)
     if "code_label_prior" in methods:
-        out["code_label_prior"] = softmax(code_fusion(views, config, label_prior=True)[0])
+        by_code("code_label_prior", label_prior=True)
     if "code_all_pairs" in methods:
         all_pairs = replace(config, pairing="all")
-        same = "code" in out and all_pairs.pairs(len(views)) == config.pairs(len(views))
-        out["code_all_pairs"] = out["code"] if same else softmax(code_fusion(views, all_pairs)[0])
+        if "code" in out and all_pairs.pairs(len(views)) == config.pairs(len(views)):
+            out["code_all_pairs"] = out["code"]
+            if "code" in out.faults:
+                out.faults["code_all_pairs"] = out.faults["code"]
+        else:
+            by_code("code_all_pairs", cfg=all_pairs)
     return out

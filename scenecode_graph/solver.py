@@ -8,9 +8,13 @@ first and after every iteration. Faults are handled here, in one place, never as
   variable, ``fallback_prior_sigma``); if that fails too, the factors touching the named variable
   are dropped and the rest solved again, up to ``MAX_DROPS`` variables; each step is reported
   in ``SolveResult.faults``, with a warning. A dropped variable keeps its starting value in the
-  result. That is iSAM2's path. GTSAM's Levenberg-Marquardt never raises it: its damping
-  (diag(H), at least 1e-6) keeps every damped system solvable, so an undetermined direction
-  simply gets no step and keeps its starting value. To report that too, LM's solution is
+  result. The variable GTSAM names is where elimination broke down, which need not be the one
+  the data leave free (hence "near"). ``SolveResult.errors`` stay those of the graph as given,
+  without the anchor priors and with any dropped factors, so that they compare with
+  ``graph.error``; the fallback's own objective decides the steps. That is iSAM2's path.
+  GTSAM's Levenberg-Marquardt never raises it: its damping (diag(H), at least 1e-6) keeps
+  every damped system solvable, so an undetermined direction simply gets no step and keeps its
+  starting value. To report that too, LM's solution is
   checked once at the end (``check_determinacy``: one more linearisation and elimination) and
   a fault and a warning name the variable;
 * divergence (error not finite, above ``divergence_factor`` x the initial error, a pose whose
@@ -35,7 +39,7 @@ import gtsam
 import numpy as np
 
 from .errors import DataError, FactorError, check_config
-from .keys import describe, prior_at, value_at, values_used_by
+from .keys import describe, prior_at, subset, value_at, values_used_by
 
 
 MAX_DROPS = 3  # variables whose factors the fallback may drop in one solve
@@ -92,7 +96,11 @@ IterationCallback = Callable[[int, gtsam.Values, float], None]
 def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
           config: SolverConfig = SolverConfig(),
           callback: Optional[IterationCallback] = None) -> SolveResult:
-    """Optimise ``graph`` from ``values`` (only the keys the graph uses are optimised)."""
+    """Optimise ``graph`` from ``values`` (only the keys the graph uses are optimised).
+
+    ``callback(iteration, values, error)`` gets a copy of each iteration's estimate, which it
+    may keep."""
+    given = graph
     values = values_used_by(values, graph)
     start = values
     bad = [k for k in values.keys() if not valid_at(values, k)]
@@ -103,11 +111,11 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     attempts = 2 + MAX_DROPS  # as given, with anchor priors, then one drop per attempt
     for attempt in range(attempts):
         try:
-            result = _run(graph, values, config, callback)
+            result = _run(graph, values, config, callback, measured=given)
             result.faults = faults + result.faults
-            for key in start.keys():  # a dropped variable keeps its starting value
-                if not result.values.exists(key):
-                    result.values.insert(key, value_at(start, key))
+            # a dropped variable keeps its starting value
+            result.values.insert(subset(start, [k for k in start.keys()
+                                                if not result.values.exists(k)]))
             return result
         except RuntimeError as exc:
             if not is_indeterminate(exc):
@@ -130,12 +138,16 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             faults.append(fault)
     warnings.warn("scenecode_graph.solver: optimisation failed; returning the initial estimate")
     faults.append("optimisation failed; initial estimate returned")
-    return SolveResult(gtsam.Values(start), [_error(graph, values)], faults)
+    return SolveResult(gtsam.Values(start), [_error(given, start)], faults)
 
 
-def _run(graph, values, config, callback) -> SolveResult:
+def _run(graph, values, config, callback, measured=None) -> SolveResult:
+    """One optimisation of ``graph``; the errors recorded are ``measured``'s (the graph as
+    given to ``solve``, which a fallback may have changed into ``graph``)."""
+    measured = graph if measured is None else measured
     e0 = _error(graph, values)
-    errors = [e0]
+    objective = [e0]  # what the steps are judged by
+    errors = [_error(measured, values)]
     faults: List[str] = []
     best, best_error = values, e0
     if config.method == "lm":
@@ -148,7 +160,9 @@ def _run(graph, values, config, callback) -> SolveResult:
         params.setDiagonalDamping(True)
         params.setlambdaUpperBound(1e10)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        step = lambda: (opt.iterate(), opt.values())[1]  # noqa: E731
+        # a copy: opt.values() refers into the optimiser's state, which the next iterate()
+        # frees (a kept reference then reads freed memory and can crash the interpreter)
+        step = lambda: (opt.iterate(), gtsam.Values(opt.values()))[1]  # noqa: E731
     else:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.0)  # dense factors: relinearise every update
@@ -178,16 +192,18 @@ def _run(graph, values, config, callback) -> SolveResult:
                           f"initial {e0:.4g}); returning the last good estimate")
             faults.append(f"diverged at iteration {it}")
             break
-        errors.append(e)
+        objective.append(e)
+        errors.append(e if measured is graph else _error(measured, current))
         if e <= best_error:
             best, best_error = current, e
         if callback is not None:
-            callback(it, current, e)
-        prev = errors[-2]
+            callback(it, current, errors[-1])
+        prev = objective[-2]
         if abs(prev - e) <= config.relative_tolerance * max(prev, 1e-12) or \
                 e <= config.absolute_tolerance:
             break
-        if config.method == "isam2" and e > prev and len(errors) > 2 and errors[-2] > errors[-3]:
+        if config.method == "isam2" and e > prev and len(objective) > 2 and \
+                objective[-2] > objective[-3]:
             break  # iSAM2's steps are undamped: two rises in a row mean it oscillates
     if config.method == "lm" and config.check_determinacy:
         faults.extend(_undetermined(graph, best))
@@ -229,14 +245,14 @@ def all_valid(values: gtsam.Values) -> bool:
 
 def valid_at(values: gtsam.Values, key: int) -> bool:
     """The value at ``key`` finite and, for a pose, its rotation orthonormal (to 1e-6)."""
-    try:
-        v, R = values.atVector(key), None
-    except RuntimeError:
-        v = values.atPose3(key).matrix()
-        R = v[:3, :3]
-    if not np.all(np.isfinite(v)):
+    value = value_at(values, key)
+    m = value.matrix() if hasattr(value, "matrix") else np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(m)):
         return False
-    return R is None or bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6))
+    if isinstance(value, (gtsam.Pose3, gtsam.Rot3)):  # Pose2/Rot2 keep theta, not a matrix
+        R = m[:3, :3]
+        return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6))
+    return True
 
 
 def _with_anchor_priors(graph, values, sigma) -> gtsam.NonlinearFactorGraph:

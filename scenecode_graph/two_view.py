@@ -6,13 +6,19 @@ SLAM's front-end does), and run the staged schedule (geometry and pose, then sem
 jointly). Keyframe 0 holds the gauge (its pose stays the identity, or the pose
 given for it), so the result is the pose of view B relative to view A plus both views' codes.
 
+Two images need not overlap, and from images alone that is known only from the estimate: a
+failed alignment (the schedule then starts from the given motion) and an estimate in which less
+than ``min_overlap`` of either view lands in the other are reported in ``faults`` (and in
+``two_view.json``), with a warning, not hidden.
+
     python -m scenecode_graph.two_view IMAGE_A IMAGE_B [--hfov 60] [--out DIR]
 """
 from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
 
@@ -21,6 +27,7 @@ import numpy as np
 
 from .data.frame import Frame
 from .errors import DataError, run_cli
+from .graph_builder import overlap
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
 from .tracking import Tracker, TrackingConfig
@@ -30,6 +37,7 @@ from .tracking import Tracker, TrackingConfig
 class TwoViewResult:
     kmap: KeyframeMap
     reports: List[StageReport]
+    faults: List[str] = field(default_factory=list)  # alignment, overlap and every stage's
 
     @property
     def T_ba(self) -> gtsam.Pose3:
@@ -55,6 +63,7 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
     pose_a = gtsam.Pose3() if pose_a is None else pose_a
     T_ba = gtsam.Pose3() if initial_T_ba is None else initial_T_ba
     pose_b = pose_a.compose(T_ba.inverse())
+    faults: List[str] = []
     if align:
         h, w = decodings[0][0].camera.shape
         seen_b = frame_b if frame_b.camera.shape == (h, w) else frame_b.resized(w, h)
@@ -62,11 +71,26 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
             decodings[0][0].depth_code_size), seen_b, pose_b)
         if result.ok:
             pose_b = result.pose
+        else:
+            faults.append(_warn("the coarse-to-fine alignment failed; the schedule started "
+                                "from the " + ("given" if initial_T_ba else "identity")
+                                + " motion"))
     kmap = KeyframeMap()
     kmap.add(frame_a, decodings[0], pose_a, index=0)
     kmap.add(frame_b, decodings[1], pose_b, index=1)
     reports = optimise_map(kmap, [(0, 1), (1, 0)], config, gauge=0)
-    return TwoViewResult(kmap, reports)
+    faults += [f"{r.stage}: {f}" for r in reports for f in r.faults]
+    seen = min(overlap(kmap, 0, 1), overlap(kmap, 1, 0))
+    if seen < config.graph.min_overlap:
+        faults.append(_warn(f"in the estimate only {100 * seen:.0f} % of a view lands in the "
+                            f"other (min_overlap {100 * config.graph.min_overlap:.0f} %): the "
+                            f"images may not overlap, and the motion is not to be trusted"))
+    return TwoViewResult(kmap, reports, faults)
+
+
+def _warn(fault: str) -> str:
+    warnings.warn(f"scenecode_graph.two_view: {fault}")
+    return fault
 
 
 def _field_of_view(text: str) -> float:
@@ -130,6 +154,7 @@ def write_two_view_outputs(out: Path, result) -> None:
                "T_ba_translation_m": T.translation().tolist(),
                "T_ba_matrix": T.matrix().tolist(),
                "stages": {r.stage: r.errors for r in result.reports},
+               "faults": list(result.faults),
                "codes": {name: {"depth": result.kmap.depth_code(i).tolist(),
                                 "semantic": result.kmap.semantic_code(i).tolist()}
                          for i, name in enumerate("ab")}}
@@ -142,6 +167,8 @@ def write_two_view_outputs(out: Path, result) -> None:
     for r in result.reports:
         print(f"  stage {r.stage:9s} error {r.errors[0]:.4g} -> {r.errors[-1]:.4g} "
               f"({len(r.errors) - 1} iterations)")
+    for fault in result.faults:
+        print(f"  fault: {fault}")
 
 
 if __name__ == "__main__":

@@ -78,6 +78,14 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
     parts = errors_by_kind(graph, kmap.values)
     assert parts["PriorFactorPose3"] > 0
     assert sum(parts.values()) == pytest.approx(graph.error(kmap.values), rel=1e-12)
+    # ... and a factor added by add() after it keeps its own type, not the pushed one's
+    n = graph.size()
+    graph.add(gtsam.PriorFactorVector(D(1), np.zeros(8), gtsam.noiseModel.Isotropic.Sigma(8, 1)),
+              "my_prior")
+    assert (graph.kind(n - 1), graph.kind(n)) == ("PriorFactorPose3", "my_prior")
+    after = errors_by_kind(graph, kmap.values)
+    assert after["PriorFactorPose3"] == pytest.approx(parts["PriorFactorPose3"])
+    assert after["my_prior"] == pytest.approx(graph.at(n).error(kmap.values))
 
 
 def test_isam2_and_lm_reach_the_same_optimum(frames):
@@ -232,6 +240,28 @@ def test_indeterminate_system_falls_back_and_reports():
     np.testing.assert_allclose(result.values.atVector(S(1)), 0.5, atol=1e-6)
     np.testing.assert_allclose(result.values.atVector(S(0)), 0.0, atol=1e-9)
     assert result.errors[-1] < result.errors[0]
+    # the errors are the graph's as given, not those of the graph with the anchor priors
+    assert result.errors[0] == pytest.approx(graph.error(values))
+    assert result.errors[-1] == pytest.approx(graph.error(result.values))
+
+
+@pytest.mark.parametrize("method", ["lm", "isam2"])
+def test_the_callback_may_keep_each_iterations_estimate(method):
+    """GTSAM's LM frees its previous state at each iteration: the callback gets a copy."""
+    k = S(0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorVector(k, np.ones(2), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)))
+    values = gtsam.Values()
+    values.insert(k, np.zeros(2))
+    kept = []
+    result = solve(graph, values, SolverConfig(method, lambda_initial=10.0, relative_tolerance=0),
+                   lambda it, v, e: kept.append((v, e)))
+    assert len(kept) >= (3 if method == "lm" else 1)  # iSAM2: one Gauss-Newton step
+    read = [v.atVector(k) for v, _ in kept]  # read after the solve: freed memory would crash
+    assert all(np.all(np.isfinite(x)) for x in read)
+    for x, (_, e) in zip(read, kept):  # each estimate is the one its error was computed at
+        assert e == pytest.approx(0.5 * np.sum((x - 1) ** 2), abs=1e-12)
+    np.testing.assert_allclose(read[-1], result.values.atVector(k))
 
 
 def test_lm_reports_an_undetermined_variable_that_its_damping_kept_in_place():
@@ -401,11 +431,11 @@ def _indeterminate_while(graph_has):
     from scenecode_graph import solver as solver_module
     real, seen = solver_module._run, []
 
-    def run(graph, values, config, callback):
+    def run(graph, values, config, callback, **kw):
         seen.append(graph.size())
         if graph_has(graph):
             raise RuntimeError("Indeterminate linear system detected ... Symbol: s0")
-        return real(graph, values, config, callback)
+        return real(graph, values, config, callback, **kw)
     return run, seen
 
 
@@ -511,3 +541,31 @@ def test_each_group_of_linked_keyframes_without_a_fixed_one_gets_a_gauge(frames)
     assert sorted(gtsam.Symbol(g.at(i).keys()[0]).index()
                   for g in [build_graph(kmap, linked, "geometry", GraphConfig(level=2))]
                   for i, kind in enumerate(g.kinds) if kind == "gauge") == [0]
+
+
+@pytest.mark.parametrize("method", ["lm", "isam2"])
+def test_a_users_own_variables_of_other_types_are_solved_and_anchored(method):
+    """Variables under other letters, of types other than Pose3 and vectors, go through solve,
+    its validity checks and its weak-prior fallback (iSAM2: y0 is undetermined at first)."""
+    r, y, p = gtsam.symbol("r", 0), gtsam.symbol("y", 0), gtsam.symbol("p", 0)
+    target = gtsam.Rot3.Rz(0.3)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorRot3(r, target, gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    graph.add(gtsam.PriorFactorPoint3(p, np.ones(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    # y0 only in a between factor with itself undetermined: iSAM2 raises, LM reports
+    graph.add(gtsam.BetweenFactorPose2(y, gtsam.symbol("y", 1), gtsam.Pose2(1, 0, 0),
+                                       gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    values = gtsam.Values()
+    values.insert(r, gtsam.Rot3())
+    values.insert(p, np.zeros(3))
+    values.insert(y, gtsam.Pose2())
+    values.insert(gtsam.symbol("y", 1), gtsam.Pose2(0.5, 0, 0))
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig(method, max_iterations=10))
+    # (iSAM2's fallback anchors every variable at its start with sigma 1: a 1 % pull)
+    angle = np.linalg.norm(gtsam.Rot3.Logmap(target.between(result.values.atRot3(r))))
+    assert angle < 0.01
+    np.testing.assert_allclose(result.values.atPoint3(p), 1.0, atol=0.02)
+    assert result.errors[-1] < 0.05 * result.errors[0]
+    assert any("indeterminate" in f for f in result.faults)

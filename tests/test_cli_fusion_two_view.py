@@ -25,6 +25,10 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     for m in METHODS:
         assert (out / f"labels_{m}.png").is_file() and (out / f"entropy_{m}.png").is_file()
         assert 0 <= summary["methods"][m]["miou"] <= 1
+    # without the prior, this untrained model's codes leave a direction undetermined: the
+    # solver's report reaches the summary, and only there
+    assert list(summary["faults"]) == ["code_no_prior"]
+    assert summary["faults"]["code_no_prior"][0].startswith("indeterminate system near s")
 
 
 def test_fuse_labels_into_a_folder_in_use_is_refused(tmp_path, untrained_model_path, capsys):
@@ -102,6 +106,38 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     assert any(v != 0 for v in summary["codes"]["a"]["depth"])  # optimised from zero
     for name in ("depth_a.png", "depth_b.png", "labels_a.png", "labels_b.png"):
         assert (out / name).is_file()
+
+
+def test_two_view_reports_a_failed_alignment_and_views_that_do_not_overlap(
+        tmp_path, untrained_model_path, monkeypatch):
+    import gtsam
+    from networks import load_model
+    from scenecode_graph.tracking import Tracker
+    model = load_model(untrained_model_path)
+    seq = SyntheticSequence(seed=4, num_frames=2, width=128, height=96, baseline="small")
+    real_track = Tracker.track
+
+    def fails(self, *args):
+        result = real_track(self, *args)
+        result.ok = False
+        return result
+    monkeypatch.setattr(Tracker, "track", fails)
+    with pytest.warns(UserWarning, match="alignment failed"):
+        result = two_view.two_view_sfm(model, seq[0], seq[1])
+    assert result.faults[0] == ("the coarse-to-fine alignment failed; the schedule started "
+                                "from the identity motion")
+    assert result.kmap.pose(1).equals(gtsam.Pose3(), 1e-2)  # the identity start, not the track
+    # turned away by 180 degrees: nothing of one view lands in the other
+    turned = gtsam.Pose3(gtsam.Rot3.Ry(np.pi), np.zeros(3))
+    with pytest.warns(UserWarning, match="may not overlap"):
+        result = two_view.two_view_sfm(model, seq[0], seq[1], initial_T_ba=turned, align=False)
+    assert "only 0 % of a view lands in the other" in result.faults[-1]
+    # and the stages' own faults: with no overlap, x1 is left undetermined
+    assert any(f.startswith("geometry: indeterminate system") for f in result.faults[:-1])
+    out = tmp_path / "tv"
+    out.mkdir()
+    two_view.write_two_view_outputs(out, result)
+    assert json.loads((out / "two_view.json").read_text())["faults"] == result.faults
 
 
 @pytest.mark.parametrize("value", ["0", "180", "-10"])

@@ -336,3 +336,17 @@ def test_a_marginal_the_solver_cannot_give_leaves_that_keyframes_maps(frames):
         ok = update_uncertainty(kmap, inc.factors, [0, 1, 2], level=2, marginals=Missing())
     assert ok == {0: True, 1: False, 2: True}
     assert (kmap[1].depth_std == 7.0).all()
+
+
+def test_an_update_that_ends_above_its_start_is_reported(frames, monkeypatch):
+    """Within the divergence limit (10x) an iterate is kept, as iSAM2 continues from it; one
+    that leaves the stage worse than it started is a fault, not a silent result."""
+    kmap = three_view_map(frames, cs=0)
+    inc = IncrementalMap(kmap, MappingConfig(graph=GRAPH, solver=SolverConfig(max_iterations=3)))
+    inc.add(0, [])
+    errors = iter([1.0, 5.0, 5.0, 5.0])  # the start, then a five-fold rise that stays
+    monkeypatch.setattr(IncrementalMap, "_error", staticmethod(lambda g, v: next(errors)))
+    with pytest.warns(UserWarning, match="ended above its start"):
+        report = inc.add(1, PAIRS[1])[0]
+    assert report.errors == [1.0, 5.0, 5.0]
+    assert report.faults == ["keyframe 1, geometry: ended above its start (error 5, start 1)"]
