@@ -24,7 +24,8 @@ weight s_i (validity, slant, occlusion) and Huber rho, IRLS weight w_i = rho'(|r
     cost   E  = sum_i s_i rho(|r_i|)                      (what ``error`` reports, GTSAM's 0.5|e|^2)
     rows      = sqrt(s_i w_i) [r_i, J_i]                   H = J^T J, g = J^T r (one BLAS call
                                                            on [J r] per chunk, accumulated)
-    g is the exact gradient of E (for frozen s_i), H its Gauss-Newton/IRLS approximation.
+    g is the exact gradient of E for fixed s_i (the static weights are recomputed at each
+    evaluation, not differentiated), H its Gauss-Newton/IRLS approximation.
 
 Since 2 rho(s) >= w(s) s^2 (equality inside the Huber threshold), the weighted rows alone would
 under-report the cost. The remainder row carries the difference, with a zero Jacobian:
@@ -59,9 +60,23 @@ from .warp import DepthDecoder
 
 POSE = "pose"  # variable kind of a gtsam.Pose3 key; an int kind is a vector of that size
 
+# decoder arrays whose last axis a constructor reads: (rank, what a keyframe without it lacks)
+_DECODER_ARRAYS = {"prox_jacobian": (3, "depth decoding"), "logits0": (3, "semantic decoder"),
+                   "logits_jacobian": (4, "semantic decoder")}
+
 
 def _is_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+# ResidualConfig's real-valued fields (True: None allowed), checked before any comparison so
+# that sigma="1" is refused by name rather than by a numpy TypeError
+_NUMBER_FIELDS = {"sigma": False, "huber": True, "min_depth": False, "slant_max_deg": True,
+                  "occlusion_threshold": True, "occlusion_weight": False, "rank_tol": False}
 
 
 @dataclass(frozen=True)
@@ -77,10 +92,16 @@ class ResidualConfig:
     occlusion_threshold / occlusion_weight: weight (0-1) of points lying behind the target
         view's surface by more than this relative depth, where that depth is given: the
         geometric factor (B's decoded depth), the photometric and full semantic factors (their
-        ``depth_b``, frozen, off by default) and the fixed-association semantic factor (its
+        ``depth_b``, a fixed map, off by default) and the fixed-association semantic factor (its
         ``depth_b``; it drops such points, weight 0, threshold 0.1 when None, and takes no slant
-        weight). A target depth <= 0 (a hole in a measured depth map) counts as a surface
-        in front, so the point is treated as hidden, as the element-wise label fusion drops it.
+        weight). Like every static weight it is recomputed at each evaluation (at the current
+        warp), not differentiated. ``depth_b`` is sampled bilinearly at the warped point, holes
+        (depth <= 0, e.g. in a measured depth map) included as zeros: a hole pulls the sampled
+        depth down at every point whose 4 bilinear corners include it, and such a point counts
+        as hidden once the hole corners' bilinear weight exceeds about threshold /
+        (1 + threshold). So holes remove more points than the nearest-pixel rule of
+        ``geometry.correspondences`` (a superset; about 3x as many around isolated holes at the
+        0.1 threshold; ``tests/test_factor_checks.py`` pins this).
     compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
     chunk_rows: rows reduced per BLAS call (4096: the chunk buffer stays near the cache,
         measured faster than 8192 and 2048 on 256x192 and 128x96). rank_tol: relative
@@ -99,6 +120,15 @@ class ResidualConfig:
     rank_tol: float = 1e-12
 
     def __post_init__(self):
+        for name, optional in _NUMBER_FIELDS.items():
+            value = getattr(self, name)
+            if not (_is_number(value) or (optional and value is None)):
+                raise FactorError(f"ResidualConfig: {name} must be a number"
+                                  f"{' or None' if optional else ''}, got {value!r} "
+                                  f"({type(value).__name__})")
+        if not isinstance(self.compress, (bool, np.bool_)):
+            raise FactorError(f"ResidualConfig: compress must be True or False, got "
+                              f"{self.compress!r}")
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise FactorError(f"ResidualConfig: sigma must be positive and finite, "
                               f"got {self.sigma}")
@@ -200,11 +230,11 @@ class DenseResidual:
         self.config = config
         self.num_points = int(num_points)
         self.rows_per_point = int(rows_per_point)
-        self.name = f"{self.kind} factor ({', '.join(describe(k) for k in self.keys)})"
+        self.name = self.factor_name(self.keys)
         if len(set(self.keys)) != len(self.keys):
             raise FactorError(f"{self.name}: the same key appears twice")
-        if not isinstance(config, ResidualConfig):
-            raise FactorError(f"{self.name}: config must be a ResidualConfig, got {type(config)}")
+        if not isinstance(config, ResidualConfig):  # begin() gives the same message earlier
+            raise self.fail(f"config must be a ResidualConfig, got {type(config).__name__}")
         self.dofs = [6 if k == POSE else int(k) for k in self.var_kinds]
         self.num_dof = sum(self.dofs)
         full = self.num_points * self.rows_per_point + 1
@@ -272,8 +302,39 @@ class DenseResidual:
         return self.scratch(name, shape, np.int64)
 
     # -- input checks --------------------------------------------------------------------
+    def factor_name(self, keys: Sequence[int]) -> str:
+        """What messages call the factor, e.g. 'photometric factor (x0, x1, d0)'."""
+        return f"{self.kind} factor ({', '.join(describe(int(k)) for k in keys)})"
+
     def fail(self, message: str) -> FactorError:
         return FactorError(f"{self.name}: {message}")
+
+    def begin(self, keys: Sequence[int], config, default: Optional[str] = None
+              ) -> ResidualConfig:
+        """First step of a constructor, before it reads anything: names the factor (so the
+        checks that run before ``super().__init__`` can name it too) and returns ``config``,
+        checked, or ``ResidualConfig.default(default or kind)`` when it is None."""
+        self.name = self.factor_name(keys)
+        if config is None:
+            return ResidualConfig.default(default or self.kind)
+        if not isinstance(config, ResidualConfig):
+            raise self.fail(f"config must be a ResidualConfig, got {type(config).__name__}")
+        return config
+
+    def decoder_size(self, kf, label: str, array: str) -> int:
+        """The last axis of decoder ``array`` of keyframe ``kf`` ('prox_jacobian': depth code
+        size, 'logits_jacobian': semantic code size, 'logits0': classes), checked present and
+        of the right rank: a keyframe decoded without it gets a FactorError, not an IndexError.
+        The values are checked later, by ``check_depth_decoding`` / ``check_semantic_decoding``."""
+        if not isinstance(getattr(kf, "camera", None), PinholeCamera):
+            raise self.fail(f"{label} has no PinholeCamera .camera")
+        rank, what = _DECODER_ARRAYS[array]
+        a = getattr(kf, array, None)
+        if a is None:
+            raise self.fail(f"{label} has no {what} ({array} is None)")
+        if np.ndim(a) != rank:
+            raise self.fail(f"{label} {array} has shape {np.shape(a)}, expected {rank} axes")
+        return int(np.shape(a)[-1])
 
     def check_array(self, label: str, array, shape: Tuple) -> np.ndarray:
         """float64 copy-free view of ``array``; FactorError on a wrong shape or NaN/inf."""
@@ -296,10 +357,21 @@ class DenseResidual:
             raise self.fail(f"{what} have different intrinsics {ka[2:]} and {kb[2:]}")
 
     def check_image(self, kf, label: str) -> np.ndarray:
+        """The H x W intensity of ``kf``: floats in [0, 1] (a small overshoot allowed). An 8-bit
+        image (0-255) would otherwise make every pixel a Huber outlier, silently."""
         cam = getattr(kf, "camera", None)
         if not isinstance(cam, PinholeCamera):
             raise self.fail(f"{label} has no PinholeCamera .camera")
-        return self.check_array(f"{label} intensity", getattr(kf, "intensity", None), cam.shape)
+        raw = getattr(kf, "intensity", None)
+        if raw is not None and np.asarray(raw).dtype.kind in "biu":
+            raise self.fail(f"{label} intensity has dtype {np.asarray(raw).dtype}: intensities "
+                            f"must be floats in [0, 1] (divide an 8-bit image by 255)")
+        image = self.check_array(f"{label} intensity", raw, cam.shape)
+        lo, hi = float(image.min()), float(image.max())
+        if lo < -0.01 or hi > 1.01:
+            raise self.fail(f"{label} intensity spans [{lo:.4g}, {hi:.4g}]: intensities must "
+                            f"be floats in [0, 1]")
+        return image
 
     def check_depth_decoding(self, kf, label: str) -> Tuple[np.ndarray, np.ndarray]:
         """(prox0 H x W, prox_jacobian H x W x Cd) of a LinearDecoding, checked."""
@@ -329,21 +401,27 @@ class DenseResidual:
     def check_variables(self, variables: Sequence) -> list:
         if len(variables) != len(self.keys):
             raise self.fail(f"expected {len(self.keys)} variables, got {len(variables)}")
-        out = []
-        for key, kind, v in zip(self.keys, self.var_kinds, variables):
-            if kind == POSE:
-                if not isinstance(v, gtsam.Pose3):
-                    raise self.fail(f"{describe(key)} must be a gtsam.Pose3, got {type(v)}")
-                if not np.all(np.isfinite(v.matrix())):
-                    raise self.fail(f"pose {describe(key)} contains NaN or infinite values")
-            else:
-                v = np.asarray(v, dtype=np.float64).reshape(-1)
-                if v.shape != (kind,):
-                    raise self.fail(f"code {describe(key)} has size {v.size}, expected {kind}")
-                if not np.all(np.isfinite(v)):
-                    raise self.fail(f"code {describe(key)} contains NaN or infinite values")
-            out.append(v)
-        return out
+        return [self.check_value(v, kind, f"{'pose' if kind == POSE else 'code'} {describe(key)}")
+                for key, kind, v in zip(self.keys, self.var_kinds, variables)]
+
+    def check_value(self, v, kind, what: str):
+        """``v`` as a variable of ``kind`` (a gtsam.Pose3, or a float64 code of that size);
+        ``what`` names it in the FactorError ('pose x1', 'held depth code')."""
+        if kind == POSE:
+            if not isinstance(v, gtsam.Pose3):
+                raise self.fail(f"{what} must be a gtsam.Pose3, got {type(v).__name__}")
+            if not np.all(np.isfinite(v.matrix())):
+                raise self.fail(f"{what} contains NaN or infinite values")
+            return v
+        try:
+            v = np.asarray(v, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise self.fail(f"{what} must be a vector of numbers, got {type(v).__name__}") from None
+        if v.shape != (kind,):
+            raise self.fail(f"{what} has size {v.size}, expected {kind}")
+        if not np.all(np.isfinite(v)):
+            raise self.fail(f"{what} contains NaN or infinite values")
+        return v
 
     def read(self, values: gtsam.Values) -> list:
         variables = []

@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 
 from scenecode_graph.errors import FactorError
-from scenecode_graph.keys import describe
 
 from .base import DenseFactor, DenseResidual, ResidualConfig, Rows
 
@@ -17,10 +16,13 @@ class CodePriorResidual(DenseResidual):
     kind = "code_prior"
 
     def __init__(self, key: int, dim: int, sigma: float):
+        self.name = self.factor_name([key])
         if int(dim) != dim or dim < 1:
-            raise FactorError(f"code_prior factor ({describe(key)}): dim must be a positive "
-                              f"integer, got {dim}")
-        config = ResidualConfig(sigma=float(sigma), huber=None, compress=False)
+            raise self.fail(f"dim must be a positive integer, got {dim}")
+        try:
+            config = ResidualConfig(sigma=sigma, huber=None, compress=False)
+        except FactorError as e:  # name the factor and its key, not only the config
+            raise self.fail(str(e).replace("ResidualConfig: ", "", 1)) from None
         super().__init__([key], [int(dim)], int(dim), 1, config)
         self._eye = np.eye(int(dim))
 

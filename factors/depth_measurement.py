@@ -18,8 +18,8 @@ class DepthMeasurementResidual(DenseResidual):
 
     def __init__(self, kf_a, key_depth_a: int, measured_depth: np.ndarray,
                  config: Optional[ResidualConfig] = None):
-        config = config or ResidualConfig.default(self.kind)
-        cd = int(np.shape(kf_a.prox_jacobian)[-1])
+        config = self.begin([key_depth_a], config)
+        cd = self.decoder_size(kf_a, "keyframe", "prox_jacobian")
         index, _ = strided_pixels(kf_a.camera, config.stride)
         super().__init__([key_depth_a], [cd], len(index), 1, config)
         self.decoder = self.depth_decoder(kf_a, "keyframe", index)

@@ -25,12 +25,12 @@ class GeometricResidual(DenseResidual):
 
     def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_depth_b,
                  config: Optional[ResidualConfig] = None):
-        config = config or ResidualConfig.default(self.kind)
-        cd_a = int(np.shape(kf_a.prox_jacobian)[-1])
-        cd_b = int(np.shape(kf_b.prox_jacobian)[-1])
+        keys = [key_pose_a, key_pose_b, key_depth_a, key_depth_b]
+        config = self.begin(keys, config)
+        cd_a = self.decoder_size(kf_a, "keyframe A", "prox_jacobian")
+        cd_b = self.decoder_size(kf_b, "keyframe B", "prox_jacobian")
         index, self.rays = strided_pixels(kf_a.camera, config.stride)
-        super().__init__([key_pose_a, key_pose_b, key_depth_a, key_depth_b],
-                         [POSE, POSE, cd_a, cd_b], len(index), 1, config)
+        super().__init__(keys, [POSE, POSE, cd_a, cd_b], len(index), 1, config)
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)

@@ -25,9 +25,9 @@ class LabelPriorResidual(DenseResidual):
     kind = "label_prior"
 
     def __init__(self, kf, key_sem, config: Optional[ResidualConfig] = None):
-        config = config or ResidualConfig.default("semantic")
-        cs = int(np.shape(kf.logits_jacobian)[-1]) if kf.logits_jacobian is not None else 0
-        c = int(np.shape(kf.logits0)[-1]) if kf.logits0 is not None else 1
+        config = self.begin([key_sem], config, "semantic")
+        cs = self.decoder_size(kf, "keyframe", "logits_jacobian")
+        c = self.decoder_size(kf, "keyframe", "logits0")
         index, _ = strided_pixels(kf.camera, config.stride)
         super().__init__([key_sem], [cs], len(index), c, config)
         l0, js = self.check_semantic_decoding(kf, "keyframe")

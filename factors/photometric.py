@@ -9,7 +9,7 @@ import numpy as np
 import gtsam
 
 from scenecode_graph.geometry import PinholeCamera, relative_pose
-from scenecode_graph.keys import D, X, describe
+from scenecode_graph.keys import X, describe
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig
 from .warp import FrozenOccluder, bilinear_grad, strided_pixels, warp
@@ -35,11 +35,16 @@ class PhotometricResidual(FrozenOccluder, DenseResidual):
 
     def __init__(self, kf_a, kf_b, key_pose_a: int, key_pose_b: int, key_depth_a: int,
                  config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
-        config = config or ResidualConfig.default(self.kind)
-        cd = int(np.shape(kf_a.prox_jacobian)[-1])
+        keys = [key_pose_a, key_pose_b, key_depth_a]
+        config = self.begin(keys, config)
+        cd = self.decoder_size(kf_a, "keyframe A", "prox_jacobian")
         index, self.rays = strided_pixels(kf_a.camera, config.stride)
-        super().__init__([key_pose_a, key_pose_b, key_depth_a], [POSE, POSE, cd], len(index), 1,
-                         config)
+        super().__init__(keys, [POSE, POSE, cd], len(index), 1, config)
+        self._views(kf_a, kf_b, index)
+        self.set_depth_b(depth_b)
+
+    def _views(self, kf_a, kf_b, index):
+        """The checked images and A's depth decoder at the sampled pixels ``index``."""
         self.camera = kf_a.camera
         i_a = self.check_image(kf_a, "keyframe A")
         self.i_b = self.check_image(kf_b, "view B")
@@ -47,7 +52,6 @@ class PhotometricResidual(FrozenOccluder, DenseResidual):
         self.decoder = self.depth_decoder(kf_a, "keyframe A", index)
         self.i_a = i_a.reshape(-1)[index]
         self._i_b_flat = np.ascontiguousarray(self.i_b).reshape(-1)
-        self.set_depth_b(depth_b)
 
     def prepare(self, variables, jacobians):
         T_a, T_b, code = variables
@@ -99,12 +103,14 @@ class TrackingResidual(PhotometricResidual):
 
     def __init__(self, kf_a, kf_b, keyframe_pose: gtsam.Pose3, depth_code: np.ndarray,
                  key_pose_b: int = X(1), config: Optional[ResidualConfig] = None):
-        super().__init__(kf_a, kf_b, X(0), key_pose_b, D(0), config)
-        held = self.check_variables([keyframe_pose, keyframe_pose, depth_code])
-        self.keyframe_pose, self.depth_code = held[0], held[2]
-        self.keys, self.var_kinds, self.dofs, self.num_dof = [int(key_pose_b)], [POSE], [6], 6
-        self.dim = 7 if self.config.compress else self.num_points + 1
-        self.name = f"{self.kind} tracking factor ({describe(key_pose_b)})"
+        config = self.begin([key_pose_b], config)
+        cd = self.decoder_size(kf_a, "keyframe A", "prox_jacobian")
+        index, self.rays = strided_pixels(kf_a.camera, config.stride)
+        # the base on X(b) alone: the held pose and code are no variables (and have no keys)
+        DenseResidual.__init__(self, [key_pose_b], [POSE], len(index), 1, config)
+        self._views(kf_a, kf_b, index)
+        self.keyframe_pose = self.check_value(keyframe_pose, POSE, "held keyframe pose")
+        self.depth_code = self.check_value(depth_code, cd, "held depth code")
         self._depth = self.decoder.at(self.depth_code, True)
         self._slant = self.decoder.slant_weight(self.depth_code, self.config.slant_max_deg)
 
@@ -114,3 +120,6 @@ class TrackingResidual(PhotometricResidual):
         w = warp(self.camera, self.rays, depth, relative_pose(self.keyframe_pose, T_b),
                  self.config.min_depth, jacobians)
         return w, ddp, (ok & w.valid) * self._slant, (w.pose_map(False) if jacobians else None)
+
+    def factor_name(self, keys):
+        return f"{self.kind} tracking factor ({', '.join(describe(int(k)) for k in keys)})"

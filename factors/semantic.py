@@ -42,6 +42,12 @@ def softmax_jvp_into(sp: np.ndarray, p: np.ndarray, x: np.ndarray, out: np.ndarr
 class _SemanticBase(DenseResidual):
     kind = "semantic"
 
+    def _semantic_sizes(self, kf_a, kf_b):
+        """(code size of A, of B, classes), read before the arrays are checked."""
+        return (self.decoder_size(kf_a, "keyframe A", "logits_jacobian"),
+                self.decoder_size(kf_b, "keyframe B", "logits_jacobian"),
+                self.decoder_size(kf_a, "keyframe A", "logits0"))
+
     def _semantic_inputs(self, kf_a, kf_b, index):
         l0_a, js_a = self.check_semantic_decoding(kf_a, "keyframe A")
         l0_b, js_b = self.check_semantic_decoding(kf_b, "keyframe B")
@@ -68,14 +74,12 @@ class SemanticResidual(FrozenOccluder, _SemanticBase):
 
     def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,
                  config: Optional[ResidualConfig] = None, depth_b: Optional[np.ndarray] = None):
-        config = config or ResidualConfig.default(self.kind)
-        cd = int(np.shape(kf_a.prox_jacobian)[-1])
-        cs_a = int(np.shape(kf_a.logits_jacobian)[-1]) if kf_a.logits_jacobian is not None else 0
-        cs_b = int(np.shape(kf_b.logits_jacobian)[-1]) if kf_b.logits_jacobian is not None else 0
+        keys = [key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b]
+        config = self.begin(keys, config)
+        cd = self.decoder_size(kf_a, "keyframe A", "prox_jacobian")
+        cs_a, cs_b, c = self._semantic_sizes(kf_a, kf_b)
         index, self.rays = strided_pixels(kf_a.camera, config.stride)
-        c = int(np.shape(kf_a.logits0)[-1]) if kf_a.logits0 is not None else 1
-        super().__init__([key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b],
-                         [POSE, POSE, cd, cs_a, cs_b], len(index), c, config)
+        super().__init__(keys, [POSE, POSE, cd, cs_a, cs_b], len(index), c, config)
         self.camera = kf_a.camera
         self.check_cameras(kf_a.camera, kf_b.camera)
         self._semantic_inputs(kf_a, kf_b, index)
@@ -157,10 +161,8 @@ class FixedAssociationResidual(_SemanticBase):
 
     def __init__(self, kf_a, kf_b, key_sem_a, key_sem_b, depth_a, pose_a, pose_b,
                  depth_b=None, config: Optional[ResidualConfig] = None):
-        config = config or ResidualConfig.default("semantic")
-        cs_a = int(np.shape(kf_a.logits_jacobian)[-1]) if kf_a.logits_jacobian is not None else 0
-        cs_b = int(np.shape(kf_b.logits_jacobian)[-1]) if kf_b.logits_jacobian is not None else 0
-        c = int(np.shape(kf_a.logits0)[-1]) if kf_a.logits0 is not None else 1
+        config = self.begin([key_sem_a, key_sem_b], config, "semantic")
+        cs_a, cs_b, c = self._semantic_sizes(kf_a, kf_b)
         index, rays = strided_pixels(kf_a.camera, config.stride)
         super().__init__([key_sem_a, key_sem_b], [cs_a, cs_b], len(index), c, config)
         self.check_cameras(kf_a.camera, kf_b.camera)
@@ -176,6 +178,8 @@ class FixedAssociationResidual(_SemanticBase):
         self.weight = w.valid.astype(float)
         if depth_b is not None:
             depth_b = self.check_array("depth_b", depth_b, cam.shape)
+            # bilinear, holes (<= 0) included: a hole also hides the points around it
+            # (see ResidualConfig.occlusion_threshold); label fusion's figures rest on this
             db, _, _ = bilinear(depth_b, w.uv)
             thr = 0.1 if config.occlusion_threshold is None else config.occlusion_threshold
             self.weight *= occlusion_weight(w.z, db, thr, 0.0)
@@ -220,7 +224,9 @@ class SemanticFactor(DenseFactor):
 
 class FixedAssociationSemanticFactor(DenseFactor):
     """gtsam.CustomFactor on (S(a), S(b)); correspondences from ``depth_a`` (H x W metres) and
-    the poses (T_world_cam), fixed at construction; ``depth_b`` drops points hidden in B."""
+    the poses (T_world_cam), fixed at construction; ``depth_b`` drops points hidden in B, and
+    those whose bilinear sample of ``depth_b`` a hole (<= 0) pulls down (see
+    ``ResidualConfig.occlusion_threshold``)."""
 
     def __init__(self, kf_a, kf_b, key_sem_a, key_sem_b, depth_a, pose_a, pose_b,
                  depth_b=None, config: Optional[ResidualConfig] = None):

@@ -281,8 +281,8 @@ class DepthDecoder:
 
         cos(theta) between the surface normal (central differences of back-projected
         neighbours) and the viewing ray; beyond ``max_angle_deg`` the weight is
-        cos(theta) / cos(max) < 1. A weight, not a residual term: it is frozen at the
-        linearisation point (like the IRLS weights), not differentiated.
+        cos(theta) / cos(max) < 1. A weight, not a residual term: like the IRLS weights it is
+        recomputed at each evaluation, not differentiated.
         """
         if max_angle_deg is None:
             return np.ones(len(self.index))
@@ -325,7 +325,9 @@ class DepthDecoder:
 def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optional[float],
                      weight: float) -> np.ndarray:
     """``weight`` where the warped point lies behind B's surface by more than a relative
-    ``threshold`` (it is likely hidden in B), else 1. Frozen at the linearisation point."""
+    ``threshold`` (it is likely hidden in B), else 1. A static weight: recomputed at each
+    evaluation (at the current warp), not differentiated. ``depth_b_at_w`` <= 0 (a hole)
+    counts as a surface in front."""
     if threshold is None:
         return np.ones(len(z_b))
     return np.where(z_b > depth_b_at_w * (1.0 + threshold), weight, 1.0)
@@ -334,9 +336,10 @@ def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optio
 class FrozenOccluder:
     """Mixin of a residual with no variable for view B's depth (photometric, full semantic):
     an optional H x W depth map of B (metres, e.g. B's estimate when the graph is built) for the
-    occlusion down-weighting (paper sec. 5). It is a frozen weight: no derivative flows through
-    it, and it goes stale as the estimate moves; refresh it with :meth:`set_depth_b`. Without
-    it, or with ``config.occlusion_threshold`` None, every weight is 1.
+    occlusion down-weighting (paper sec. 5). The map is fixed (it goes stale as the estimate
+    moves; refresh it with :meth:`set_depth_b`); the weight is recomputed from it at each
+    evaluation, at the current warp, and not differentiated. Without it, or with
+    ``config.occlusion_threshold`` None, every weight is 1.
 
     Needs ``self.camera``, ``self.config`` and ``check_array`` (a DenseResidual)."""
 
@@ -349,7 +352,12 @@ class FrozenOccluder:
 
     def occluder_weight(self, w: "Warp"):
         """Per-point weight at the warp ``w``: ``config.occlusion_weight`` where the point lies
-        behind ``depth_b`` by more than ``config.occlusion_threshold`` (relative), else 1."""
+        behind ``depth_b`` by more than ``config.occlusion_threshold`` (relative), else 1.
+
+        ``depth_b`` is sampled bilinearly, holes (<= 0) included, so a hole lowers the sampled
+        depth at every point whose 4 bilinear corners include it: such a point is down-weighted
+        when the hole corners' weight exceeds about threshold / (1 + threshold) (see
+        ``ResidualConfig``), not only where the hole is the nearest pixel."""
         if self.depth_b is None:
             return 1.0
         db, _, _ = bilinear(self.depth_b, w.uv)

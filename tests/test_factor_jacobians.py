@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
 
-from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
-                     GeometricFactor, LabelPriorFactor, PhotometricFactor, ResidualConfig,
-                     SemanticFactor)
+from factors import (CodePriorFactor, DenseFactor, DepthMeasurementFactor,
+                     FixedAssociationSemanticFactor, GeometricFactor, LabelPriorFactor,
+                     PhotometricFactor, ResidualConfig, SemanticFactor, TrackingResidual)
 from factors.scene import two_views
 from scenecode_graph.keys import D, S, X
 
@@ -154,6 +154,63 @@ def test_strided_factors(stride):
                  [T_a, T_b, cd, ca], min_valid=20)
     check_blocks(SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), cfg["semantic"]),
                  [T_a, T_b, cd, sa, sb], min_valid=20)
+
+
+def raw_rows(factor, variables):
+    res = factor.residual
+    return res.rows(res.prepare(res.check_variables(variables), False),
+                    slice(0, res.num_points), False)
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_strided_fixed_association_and_unary_factors(stride):
+    """The strided branches of the factors that implement ``rows``: Jacobians, and the
+    residuals and weights being the stride-1 ones at every stride-th pixel."""
+    kf_a, kf_b, T_a, T_b = two_views(5, semantic_code=5, classes=4)
+    rng = np.random.default_rng(90 + stride)
+    cd, sa, sb = (rng.normal(size=n) for n in (8, 5, 5))
+    measured = kf_a.depth(rng.normal(size=8)) + 0.05 * rng.normal(size=kf_a.camera.shape)
+    measured[:3] = 0.0  # no measurement
+    depth_a = kf_a.depth(np.zeros(8))
+    sem = ResidualConfig.default("semantic")
+    depth = ResidualConfig.default("depth")
+    cases = [
+        (lambda c: FixedAssociationSemanticFactor(kf_a, kf_b, S(0), S(1), depth_a, T_a, T_b,
+                                                  config=c), sem, [sa, sb]),
+        (lambda c: LabelPriorFactor(kf_a, S(0), c), sem.with_(sigma=0.02), [sa]),
+        (lambda c: DepthMeasurementFactor(kf_a, D(0), measured, c), depth, [cd]),
+    ]
+    h, w = kf_a.camera.shape
+    index = (np.arange(0, h, stride)[:, None] * w + np.arange(0, w, stride)).ravel()
+    for make, cfg, variables in cases:
+        f = make(cfg.with_(stride=stride))
+        check_blocks(f, variables, min_valid=20)
+        one, strided = raw_rows(make(cfg), variables), raw_rows(f, variables)
+        m = f.residual.rows_per_point
+        assert f.residual.num_points == len(index)
+        np.testing.assert_array_equal(strided.weight, one.weight[index])
+        np.testing.assert_allclose(strided.r.reshape(-1, m), one.r.reshape(-1, m)[index],
+                                   rtol=0, atol=1e-12)
+
+
+def test_strided_tracking_pose_block():
+    """Tracking's pose block is the full photometric factor's X(b) block, at stride 2 too."""
+    kf_a, kf_b, T_a, T_b = two_views(5)
+    code = np.random.default_rng(95).normal(size=8)
+    cfg = ResidualConfig.default("photometric").with_(stride=2)
+    full = PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), cfg)
+    track = DenseFactor(TrackingResidual(kf_a, kf_b, T_a, code, X(1), cfg))
+    r_f, blocks_f, E_f = full.linearize_arrays(T_a, T_b, code)
+    r_t, (block_t,), E_t = track.linearize_arrays(T_b)
+    assert track.residual.num_points == 16 * 12 and E_t == pytest.approx(E_f, rel=1e-12)
+    np.testing.assert_allclose(r_t, r_f, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(block_t, blocks_f[1], rtol=0,
+                               atol=1e-12 * np.abs(blocks_f[1]).max())
+    H_f, g_f, _ = full.normal_equations(T_a, T_b, code)
+    H_t, g_t, _ = track.normal_equations(T_b)
+    np.testing.assert_allclose(H_t, H_f[6:12, 6:12], rtol=1e-10, atol=1e-12 * np.abs(H_t).max())
+    np.testing.assert_allclose(g_t, g_f[6:12], rtol=1e-10, atol=1e-12 * np.abs(g_t).max())
+    check_blocks(track, [T_b], min_valid=20)
 
 
 @pytest.mark.parametrize("kind", ["photometric", "semantic"])
