@@ -70,11 +70,13 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
             elif not r.is_keyframe:
                 track_s.append(r.seconds)
     seconds = time.perf_counter() - t0
-    length = trajectory_length([f.pose for f in frames])
+    by_index = {f.index: f for f in frames}
+    # the ground-truth path over the frames the ATE covers, the tracked ones (a lost frame is
+    # left out of both; in the committed runs every frame was tracked, so it is the whole path)
+    length = trajectory_length([by_index[i].pose for i, _, _ in slam.trajectory])
 
     def evaluate():
-        m = evaluate_run(slam.kmap, slam.trajectory, {f.index: f for f in frames}, seconds,
-                         len(frames))
+        m = evaluate_run(slam.kmap, slam.trajectory, by_index, seconds, len(frames))
         m["trajectory_length_m"] = length
         add_percentages(m)
         m.update(median_scaled_depth(slam.kmap))
@@ -111,12 +113,16 @@ def median_scaled_depth(kmap):
 
 
 def add_percentages(m):
-    """ATE as a percentage of the trajectory length, rigid (SE3) and similarity (Sim3) aligned:
-    monocular scale is unobservable but for the network's depth prior, so the usual monocular
-    protocol is the Sim3 one; both are reported."""
+    """ATE as a percentage of the trajectory length (the ground-truth path over the tracked
+    frames, those the ATE is over), rigid (SE3) and similarity (Sim3) aligned: monocular scale
+    is unobservable but for the network's depth prior, so the usual monocular protocol is the
+    Sim3 one; both are reported. None where the ATE is, or the path has no length (a camera
+    that never moved: no percentage of it)."""
+    length = m.get("trajectory_length_m")
     for key, ate in (("ate_percent_of_length", "ate_rmse_m"),
                      ("ate_sim3_percent_of_length", "ate_rmse_sim3_m")):
-        m[key] = 100 * m[ate] / m["trajectory_length_m"] if m.get(ate) is not None else None
+        defined = m.get(ate) is not None and length is not None and length > 0
+        m[key] = 100 * m[ate] / length if defined else None
 
 
 def summarise(per_seq):

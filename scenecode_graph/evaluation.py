@@ -4,29 +4,51 @@ ATE RMSE of the tracked frames, with the poses where the map finally places them
 (``SemanticSlam.trajectory``; rigid and similarity alignment, TUM protocol), depth abs-rel of
 each keyframe's zero-code and optimised depth, semantic mIoU of zero-code and fused labels (all
 at the model's resolution, unknown pixels masked), and frames per second. A metric whose ground
-truth (or, for keyframes decoded without a semantic output, whose estimate) is missing is None
-(null in metrics.json).
+truth (or, for keyframes decoded without a semantic output, whose estimate) is missing, or that
+is undefined on what the run gave (the Sim3 ATE of a run whose estimated positions all coincide:
+a camera that never moved), is None (null in metrics.json); ``evaluate_run_explained`` also says
+why for each.
 """
 from __future__ import annotations
 
-from typing import Dict, Optional
+import math
+from typing import Dict, Optional, Tuple
 
 
+from .errors import DataError
 from .keyframes import KeyframeMap
 from .metrics import DepthAccumulator, SemanticAccumulator, ate_rmse
 
 
 def evaluate_run(kmap: KeyframeMap, trajectory, frames_by_index: Dict[int, object],
                  seconds: float, frames: int) -> Dict[str, Optional[float]]:
+    """The metrics of ``evaluate_run_explained``, without the reasons."""
+    return evaluate_run_explained(kmap, trajectory, frames_by_index, seconds, frames)[0]
+
+
+def evaluate_run_explained(kmap: KeyframeMap, trajectory, frames_by_index: Dict[int, object],
+                           seconds: float, frames: int
+                           ) -> Tuple[Dict[str, Optional[float]], Dict[str, str]]:
+    """(metrics, reasons): every metric, None where it cannot be had, and for each None metric
+    why (metric name -> reason). Never raises for a metric that is undefined on this run: the
+    run's work is not lost for one number."""
     gt = [(pose, frames_by_index[i].pose) for i, _, pose in trajectory
           if frames_by_index[i].pose is not None]
     out: Dict[str, Optional[float]] = {k: None for k in (
         "ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
         "miou_zero_code", "miou_fused")}
+    reasons: Dict[str, str] = {}
     if len(gt) >= 2:
         est, ref = [p for p, _ in gt], [g for _, g in gt]
-        out["ate_rmse_m"] = ate_rmse(est, ref)
-        out["ate_rmse_sim3_m"] = ate_rmse(est, ref, sim3=True)
+        for key, sim3 in (("ate_rmse_m", False), ("ate_rmse_sim3_m", True)):
+            try:
+                out[key] = ate_rmse(est, ref, sim3=sim3)
+            except DataError as exc:  # e.g. Sim3 of positions that all coincide: no scale
+                reasons[key] = str(exc)
+    else:
+        for key in ("ate_rmse_m", "ate_rmse_sim3_m"):
+            reasons[key] = (f"{len(gt)} tracked frame(s) with a ground-truth pose; the ATE "
+                            f"needs at least 2")
     zero, opt = DepthAccumulator(), DepthAccumulator()
     sem_zero, sem_fused = SemanticAccumulator(), SemanticAccumulator()
     have_depth = have_labels = False
@@ -41,11 +63,28 @@ def evaluate_run(kmap: KeyframeMap, trajectory, frames_by_index: Dict[int, objec
             sem_zero.update(f.labels, kmap.labels(kf.index, zero_code=True))
             sem_fused.update(f.labels, kmap.labels(kf.index))
             have_labels = True
+    depth_keys = ("depth_abs_rel_zero_code", "depth_abs_rel_optimised")
     if have_depth:
-        out["depth_abs_rel_zero_code"] = zero.scores()["abs_rel"]
-        out["depth_abs_rel_optimised"] = opt.scores()["abs_rel"]
+        out[depth_keys[0]] = _finite(zero.scores()["abs_rel"])
+        out[depth_keys[1]] = _finite(opt.scores()["abs_rel"])
+    for key in depth_keys:
+        if out[key] is None:
+            reasons[key] = ("no keyframe has a valid ground-truth depth pixel" if have_depth
+                            else "no keyframe has ground-truth depth")
+    label_keys = ("miou_zero_code", "miou_fused")
     if have_labels:
-        out["miou_zero_code"] = sem_zero.scores()["miou"]
-        out["miou_fused"] = sem_fused.scores()["miou"]
+        out[label_keys[0]] = _finite(sem_zero.scores()["miou"])
+        out[label_keys[1]] = _finite(sem_fused.scores()["miou"])
+    for key in label_keys:
+        if out[key] is None:
+            reasons[key] = ("no keyframe has a labelled ground-truth pixel" if have_labels
+                            else "no keyframe has ground-truth labels and a semantic decoding")
     out["frames_per_second"] = frames / seconds if seconds > 0 else None
-    return out
+    if out["frames_per_second"] is None:
+        reasons["frames_per_second"] = f"no time measured ({seconds} s)"
+    return out, reasons
+
+
+def _finite(value: float) -> Optional[float]:
+    """``value``, or None for NaN (a score over no pixel)."""
+    return float(value) if math.isfinite(value) else None

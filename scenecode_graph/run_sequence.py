@@ -53,7 +53,8 @@ def parse_args(argv=None):
     p.add_argument("--oracle", action="store_true",
                    help="diagnostics: keyframe decoders built from ground-truth depth and labels "
                         "(scenecode_graph.oracle) instead of the network: isolates tracking and "
-                        "mapping from the network's errors; needs depth and labels")
+                        "mapping from the network's errors; needs depth and labels (a "
+                        "sequence without them is refused before anything is removed)")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm",
                    help="solver of each window update and of the final refinement")
     p.add_argument("--backend", choices=("window", "isam2"), default="window",
@@ -61,7 +62,8 @@ def parse_args(argv=None):
                         "one incremental iSAM2 over the whole map (more accurate on training "
                         "rooms, but each update's cost grows with the map: benchmarks/README)")
     p.add_argument("--start", type=int_at_least(0), default=0, help="first frame")
-    p.add_argument("--end", type=int, default=None, help="frame to stop before")
+    p.add_argument("--end", type=_positive, default=None,
+                   help="frame to stop before (past the sequence's end: its end)")
     p.add_argument("--stride", type=_positive, default=1, help="use every n-th frame")
     p.add_argument("--mapping-level", type=int, default=1,
                    choices=range(SlamConfig.pyramid_levels),
@@ -108,6 +110,13 @@ def open_frames(args, model):
                                baseline=synthetic["baseline"])
     else:
         source = open_sequence(args.dataset, args.path)
+    where = args.path or "synthetic"
+    if args.start >= len(source):
+        raise DataError(f"--start {args.start} is past the end of the sequence, which has "
+                        f"{len(source)} frames (0..{len(source) - 1})", where)
+    if args.end is not None and args.end <= args.start:
+        raise DataError(f"--end {args.end} must be after --start {args.start} (--end is the "
+                        f"frame to stop before)", where)
     end = len(source) if args.end is None else min(args.end, len(source))
     indices = list(range(args.start, end, args.stride))
     if len(indices) < 2:
@@ -185,6 +194,22 @@ def check_readable(source, indices, need: int = 2) -> None:
                     f"that could not: {first_error}): a run needs at least {need}")
 
 
+def check_oracle_input(source, indices, where=None) -> None:
+    """``--oracle`` builds each keyframe's decoder from its ground-truth depth and labels:
+    refuse, before anything is removed, a sequence whose first readable frame lacks them (a
+    modality is in every frame of a sequence or in none)."""
+    for i in indices:
+        try:
+            frame = source[i]
+        except DataError:
+            continue  # check_readable has made sure that some frames can be read
+        missing = [name for name in ("depth", "labels") if getattr(frame, name) is None]
+        if missing:
+            raise DataError(f"--oracle needs ground-truth depth and labels, and frame {i} "
+                            f"({frame.source}) has no {' and no '.join(missing)}", where)
+        return
+
+
 def rerun_target(args):
     """The rerun target: by default a recording beside the other outputs; ``off``: none."""
     if args.rerun is None:
@@ -212,6 +237,7 @@ def run(args) -> dict:
     check_readable(source, indices)  # before the old run is cleared
     decoder = model
     if args.oracle:
+        check_oracle_input(source, indices, args.path or "synthetic")  # so is this
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
     config = slam_config(args)
@@ -239,7 +265,7 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 
 def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
     """run_into's work, logging to ``logger``."""
-    from .evaluation import evaluate_run
+    from .evaluation import evaluate_run_explained
     from .graph_builder import errors_by_kind
     from .rerun_log import graph_elements
     from .slam import SemanticSlam
@@ -278,7 +304,7 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
             changed = sorted(set(keyframes_moved_by(stages)) | set(changed))
             # the incremental backend's iSAM2 holds the marginals itself (no Marginals rebuild)
             update_uncertainty(slam.kmap, final, changed, marginals=stages[-1].marginals)
-            nodes, edges = graph_elements(final, final.kinds)
+            nodes, edges = graph_elements(final, [final.kind(i) for i in range(final.size())])
             logger.log_graph(nodes, edges)
         for i in changed:
             log_keyframe(slam, i)
@@ -339,13 +365,15 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
             logger.set_frame(after + g)
             on_map_update(slam, stages, [])
         refine_seconds = time.perf_counter() - t1
-    metrics = evaluate_run(slam.kmap, slam.trajectory, frames_by_index, seconds,
-                           len(frames_by_index))
+    # a metric undefined on this run (the Sim3 ATE of a camera that never moved) is null,
+    # and the summary says why: the run's work is written all the same
+    metrics, reasons = evaluate_run_explained(slam.kmap, slam.trajectory, frames_by_index,
+                                              seconds, len(frames_by_index))
     if refine_seconds is not None:  # not in frames_per_second: that is the online loop's
         metrics["final_refinement_seconds"] = refine_seconds
     write_outputs(out, slam, frames_by_index, metrics)
     logger.close()
-    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out))
+    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons))
     return metrics
 
 
@@ -359,7 +387,8 @@ def keyframes_moved_by(stages) -> List[int]:
     return sorted(touched - {i for a in stages for i in a.graph.held})
 
 
-def summary(m, frames, keyframes, skipped, out) -> str:
+def summary(m, frames, keyframes, skipped, out, reasons=None) -> str:
+    """The closing lines; ``reasons`` (metric -> why it is None) adds one line per metric."""
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
     lines = [f"frames {frames} ({skipped} skipped on reading), keyframes {keyframes}, "
@@ -370,8 +399,9 @@ def summary(m, frames, keyframes, skipped, out) -> str:
              f"{f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
              f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "
              f"{f(m['depth_abs_rel_optimised'], '.3f')}",
-             f"mIoU: zero code {f(m['miou_zero_code'], '.3f')}, fused {f(m['miou_fused'], '.3f')}",
-             f"outputs in {out}"]
+             f"mIoU: zero code {f(m['miou_zero_code'], '.3f')}, fused {f(m['miou_fused'], '.3f')}"]
+    lines += [f"{key} n/a: {why}" for key, why in (reasons or {}).items()]
+    lines.append(f"outputs in {out}")
     return "\n".join(lines)
 
 

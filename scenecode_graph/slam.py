@@ -5,7 +5,8 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
 1. **Tracking** aligns the frame to the last keyframe photometrically (``tracking.Tracker``).
    A failed frame is skipped with a warning and the next one is tracked against the keyframe
    again, from the constant-velocity guess carried over the skipped frames (and, if that fails,
-   from the last good pose); nothing of a failed frame enters the map.
+   from the last good pose, unless that is where the first try started); nothing of a failed
+   frame enters the map.
 2. **Keyframing**: a frame becomes a keyframe when its motion from the last keyframe passes a
    translation (relative to the keyframe's median depth) or rotation threshold, when its
    overlap with the keyframe drops below a threshold, or when its photometric inlier ratio
@@ -22,7 +23,8 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
    iSAM2 relinearises only what moves.
 
 At the end of a sequence ``refine`` can optimise all keyframes together, once (offline: its cost
-grows with the map; not done by default, see benchmarks/README.md).
+grows with the map; ``process`` never does it, ``run_sequence`` does it after the last frame by
+default, see benchmarks/README.md). The motion model then starts from the refined map.
 
 Monocular initialisation needs no special case: the first keyframe's zero-code depth is a
 metric depth prior, so the second frame is tracked against it like any other, pure rotation
@@ -164,6 +166,7 @@ class SemanticSlam:
         self.stage_callback = stage_callback
         self._last_pose: Optional[gtsam.Pose3] = None
         self._velocity = gtsam.Pose3()
+        self._velocity_span = 1  # frames the velocity was measured over (1 + skipped ones)
         self._skipped = 0  # frames skipped since the last tracked one
         self._reference_inliers = None  # inlier ratio of the first frame tracked to the keyframe
         if config.rgbd and config.mapping.graph.depth_measurement is None:
@@ -212,8 +215,9 @@ class SemanticSlam:
                 return report
             pose = tracked = _orthonormal(result.pose)
             # per frame, also when frames were skipped since the last tracked one
+            self._velocity_span = 1 + self._skipped
             self._velocity = _orthonormal(
-                _power(self._last_pose.between(pose), 1.0 / (1 + self._skipped)))
+                _power(self._last_pose.between(pose), 1.0 / self._velocity_span))
             self._skipped = 0
             report = FrameReport(frame.index, pose, False, result, 0.0)
             if self._needs_keyframe(kf, pose, result):
@@ -232,11 +236,12 @@ class SemanticSlam:
 
     def _track(self, kf: Keyframe, frame: Frame) -> TrackingResult:
         """Track against ``kf`` from the constant-velocity guess (over any skipped frames);
-        if that fails, again from the last good pose (a stop or a reversal)."""
+        if that fails, again from the last good pose (a stop or a reversal), unless the guess
+        was that pose (no motion yet): the same start would only repeat the same result."""
         args = (kf.levels, self.kmap.pose(kf.index), self.kmap.depth_code(kf.index), frame)
         guess = self._last_pose.compose(_power(self._velocity, 1 + self._skipped))
         result = self.tracker.track(*args, guess)
-        if not result.ok:
+        if not result.ok and not guess.equals(self._last_pose, 1e-12):
             retry = self.tracker.track(*args, self._last_pose)
             if retry.ok or retry.cost < result.cost:
                 result = retry
@@ -287,14 +292,30 @@ class SemanticSlam:
         Frames follow their keyframes (``trajectory``). A map whose links fall apart into
         groups (no link crosses from one to the other) is refined group by group, each with its
         own gauge. Returns one list of stage reports per group, oldest group first ([] with no
-        links)."""
+        links). The motion model follows the map: a frame processed after it is tracked from
+        the last frame's refined pose, and the velocity is that of the refined trajectory."""
         pairs = self._pairs(range(len(self.kmap)))
         if self.incremental is not None:
             self.incremental.stale = True
-        return [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
-                             gauge=min(k for p in group for k in p),
-                             callback=self.stage_callback)
-                for group in linked_groups(pairs)]
+        reports = [optimise_map(self.kmap, group, self.config.mapping, fixed=[],
+                                gauge=min(k for p in group for k in p),
+                                callback=self.stage_callback)
+                   for group in linked_groups(pairs)]
+        self._follow_map()
+        return reports
+
+    def _follow_map(self):
+        """Restart the motion model from the map's current estimate (after ``refine`` moved the
+        keyframes): the last pose is the last tracked frame's keyframe composed with its pose
+        relative to it, and the velocity is measured, over the same frames as when it was
+        tracked, between the last two tracked frames as the map now places them."""
+        trajectory = self.trajectory
+        if not trajectory:
+            return
+        self._last_pose = _orthonormal(trajectory[-1][2])
+        if len(trajectory) >= 2:
+            self._velocity = _orthonormal(_power(trajectory[-2][2].between(trajectory[-1][2]),
+                                                 1.0 / self._velocity_span))
 
     def _pairs(self, positions) -> list:
         """Overlapping (predecessor, keyframe) links, both directions, of the keyframes at

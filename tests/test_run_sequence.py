@@ -44,6 +44,9 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     for kind in ("photometric", "geometric", "code_prior"):  # and STAGE/KIND
         assert f"factor_errors/geometry/{kind}" in entities, sorted(entities)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
+    # nor where the atomic writers put theirs, beside their files; the lock file stays
+    assert [p.name for p in out.glob(".*")] == [".scenecode_graph.lock"]
+    assert not list((out / "keyframes").glob(".*"))
 
 
 def test_the_incremental_backend_runs_end_to_end_with_its_own_uncertainty(tmp_path,
@@ -111,8 +114,16 @@ def test_final_refinement_moves_the_keyframes_and_writes_what_it_moved(tmp_path,
     assert refined["ate_rmse_m"] < 0.1
 
 
-def _write_folder(root: Path, n=6):
-    frames = list(SyntheticSequence(seed=3, num_frames=n, width=128, height=96, baseline="small"))
+def _write_folder(root: Path, n=6, still=False, truth=True):
+    """A folder sequence of ``n`` frames (``still``: all at the first pose; ``truth=False``:
+    no depth or labels)."""
+    seq = SyntheticSequence(seed=3, num_frames=n, width=128, height=96, baseline="small")
+    if still:
+        seq.poses = [seq.poses[0]] * n
+    frames = list(seq)
+    if not truth:
+        from dataclasses import replace
+        frames = [replace(f, depth=None, labels=None, instances=None) for f in frames]
     return FolderWriter(root).write_sequence("seq", frames), frames
 
 
@@ -203,6 +214,55 @@ def test_frame_of_another_size_is_skipped_with_a_warning_naming_it(tmp_path,
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["ate_rmse_m"] is not None
 
 
+def test_a_camera_that_never_moves_still_gets_its_metrics(tmp_path, untrained_model_path,
+                                                          capsys):
+    """All estimated positions coincide: the Sim3 alignment has no scale, so that ATE is null
+    and the summary says why; the run (exit 0) writes metrics.json and everything else."""
+    seq, _ = _write_folder(tmp_path / "data", n=4, still=True)
+    rc, _ = _run_folder(seq, tmp_path / "out", untrained_model_path)
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert set(metrics) == METRICS
+    assert metrics["ate_rmse_sim3_m"] is None
+    assert metrics["ate_rmse_m"] == pytest.approx(0.0, abs=1e-6)
+    assert metrics["miou_fused"] is not None and metrics["depth_abs_rel_optimised"] is not None
+    assert "ate_rmse_sim3_m n/a: similarity alignment needs at least two distinct estimated " \
+        "positions" in captured.out
+    traj = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
+    assert len([line for line in traj if not line.startswith("#")]) == 4
+
+
+def test_oracle_on_a_sequence_without_truth_is_refused_before_the_old_run_goes(
+        tmp_path, untrained_model_path, capsys):
+    seq, _ = _write_folder(tmp_path / "data", truth=False)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("from an earlier run")
+    rc, _ = _run_folder(seq, out, untrained_model_path)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "--oracle needs ground-truth depth and labels, and frame 0" in err
+    assert "has no depth and no labels" in err and str(seq) in err
+    assert (out / "metrics.json").read_text() == "from an earlier run"
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--start", "100"], "--start 100 is past the end of the sequence, which has 6 frames "
+                         "(0..5)"),
+    (["--start", "6"], "--start 6 is past the end of the sequence"),
+    (["--start", "4", "--end", "2"], "--end 2 must be after --start 4"),
+    (["--start", "3", "--end", "3"], "--end 3 must be after --start 3"),
+])
+def test_an_empty_frame_range_is_refused_by_its_options(options, message, tmp_path,
+                                                        untrained_model_path, capsys):
+    out = tmp_path / "out"
+    rc = run_sequence.main(["--frames", "6", *options, "--model", str(untrained_model_path),
+                            "--out", str(out), "--quiet"])
+    assert rc == 2 and f"synthetic: {message}" in capsys.readouterr().err
+    assert not out.exists()  # refused before any work
+
+
 def test_missing_frame_in_a_folder_is_a_clear_error(tmp_path, untrained_model_path, capsys):
     seq, _ = _write_folder(tmp_path / "data")
     (seq / "rgb" / "000004.png").unlink()
@@ -279,6 +339,8 @@ def test_the_default_run_records_to_rerun_beside_its_outputs():
     ("--link-neighbours", "-1", "must be >= 1, got -1"),
     ("--stride", "0", "must be >= 1, got 0"),
     ("--start", "-3", "must be >= 0, got -3"),
+    ("--end", "-3", "must be >= 1, got -3"),
+    ("--end", "0", "must be >= 1, got 0"),
     ("--frames", "1", "must be >= 2, got 1"),
     ("--window", "two", "invalid int>=1 value: 'two'"),
 ])

@@ -1,0 +1,219 @@
+"""The SLAM front end's motion model and keyframe rules, one at a time, and what evaluation and
+the benchmark report where a metric is undefined: oracle decoders on short synthetic sequences
+whose motion the tests choose."""
+import warnings
+from dataclasses import replace
+from types import SimpleNamespace
+
+import gtsam
+import numpy as np
+import pytest
+
+from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.evaluation import evaluate_run, evaluate_run_explained
+from scenecode_graph.geometry import correspondences, relative_pose
+from scenecode_graph.keyframes import KeyframeMap
+from scenecode_graph.metrics import trajectory_length
+from scenecode_graph.oracle import OracleDecoder
+from scenecode_graph.slam import SemanticSlam, SlamConfig
+
+# every keyframe rule off; a test turns one back on
+NO_RULE = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
+               keyframe_inlier_drop=0.0)
+
+
+def sequence(seed, motions):
+    """Frames of held-out room ``seed`` whose camera moves by ``motions`` (Pose3 relative to
+    the room's first pose, one per frame)."""
+    seq = SyntheticSequence(seed=held_out_seed(seed), num_frames=len(motions), width=128,
+                            height=96, baseline="small")
+    p0 = seq.poses[0]
+    seq.poses = [p0.compose(m) for m in motions]
+    return list(seq)
+
+
+def roll(deg):
+    """A turn about the optical axis (camera z)."""
+    return gtsam.Pose3(gtsam.Rot3.Yaw(np.deg2rad(deg)), np.zeros(3))
+
+
+def pan(deg):
+    """A turn about the camera's vertical axis (camera y)."""
+    return gtsam.Pose3(gtsam.Rot3.Pitch(np.deg2rad(deg)), np.zeros(3))
+
+
+def black(frame):
+    return replace(frame, rgb=np.zeros_like(frame.rgb), source="black")
+
+
+def spy_on_tracker(slam):
+    """Record (frame index, initial pose, result) of every tracker call."""
+    calls = []
+    track = slam.tracker.track
+
+    def spy(keyframe, keyframe_pose, depth_code, frame, initial_pose):
+        result = track(keyframe, keyframe_pose, depth_code, frame, initial_pose)
+        calls.append((frame.index, initial_pose, result))
+        return result
+    slam.tracker.track = spy
+    return calls
+
+
+def run(slam, frames):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [slam.process(f) for f in frames]
+
+
+def rotation_error_deg(pose, truth):
+    return np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(pose.between(truth).rotation())))
+
+
+def oracle_depth(frame, level=2):
+    """The zero-code depth that SLAM's keyframe rules see for a new keyframe of ``frame`` (its
+    codes start at zero), and the camera of that level."""
+    decoding = OracleDecoder()(frame)[level]
+    return decoding.depth(np.zeros(decoding.depth_code_size)), decoding.camera
+
+
+# -- the motion model ----------------------------------------------------------------------
+def test_a_failed_first_try_is_not_repeated_from_the_same_start():
+    """Before the camera has moved the constant-velocity guess is the last pose: a frame lost
+    there (a black frame just after the first keyframe) is tracked once, not twice from one
+    start; once there is a velocity, a lost frame still gets its retry from the last pose."""
+    frames = sequence(1, [roll(2 * i) for i in range(5)])
+    frames[1], frames[4] = black(frames[1]), black(frames[4])
+    slam = SemanticSlam(OracleDecoder(), SlamConfig())
+    calls = spy_on_tracker(slam)
+    reports = run(slam, frames)
+    per_frame = [sum(i == k for i, _, _ in calls) for k in range(5)]
+    assert per_frame == [0, 1, 1, 1, 2]
+    assert reports[1].pose is None and reports[4].pose is None
+    assert all(reports[k].tracking.ok for k in (2, 3))
+
+
+def test_the_retry_from_the_last_good_pose_recovers_a_camera_that_stopped():
+    """The camera rolls 8 degrees a frame, then stops while eight frames are lost: the
+    constant-velocity guess carried over them is 72 degrees off and fails; the retry from the
+    last good pose tracks the frame, at its true pose."""
+    frames = sequence(1, [roll(a) for a in (0, 8, 16)] + [roll(16)] * 9)
+    for k in range(3, 11):
+        frames[k] = black(frames[k])
+    slam = SemanticSlam(OracleDecoder(), SlamConfig())
+    calls = spy_on_tracker(slam)
+    reports = run(slam, frames)
+    last = [(start, result) for i, start, result in calls if i == 11]
+    assert len(last) == 2
+    (guess, first), (start, retry) = last
+    assert not first.ok and retry.ok and reports[11].tracking.ok
+    assert rotation_error_deg(guess, start) > 60  # the guess ran on over the lost frames
+    true = frames[0].pose.between(frames[11].pose)
+    assert rotation_error_deg(dict((i, p) for i, _, p in slam.trajectory)[11], true) < 0.5
+
+
+def test_refine_restarts_the_motion_model_from_the_refined_map():
+    """After ``refine`` moved the keyframes, the next frame is tracked from the last frame's
+    refined pose and the velocity of the refined trajectory, not from the stale online one."""
+    frames = list(SyntheticSequence(seed=held_out_seed(1), num_frames=14, width=128,
+                                    height=96, baseline="small"))
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(window=2))
+    run(slam, frames[:13])
+    assert len(slam.kmap) > slam.config.window  # the refinement reaches beyond the window
+    online = slam.trajectory[-1][2]
+    slam.refine()
+    (_, _, before), (_, _, last) = slam.trajectory[-2:]
+    assert not last.equals(online, 1e-4), "the refinement moved the last frame"
+    calls = spy_on_tracker(slam)
+    run(slam, frames[13:])
+    velocity = before.between(last)
+    assert calls[0][1].equals(last.compose(velocity), 1e-9)
+
+
+# -- the keyframe rules, one at a time -----------------------------------------------------
+def test_the_translation_rule_alone_makes_a_keyframe_where_the_motion_passes_it():
+    """The camera slides sideways 4 cm a frame; the threshold is 2.5 steps of the first
+    keyframe's median depth: the first new keyframe is the first frame more than 2.5 steps
+    (10 cm) from it, frame 3."""
+    step = 0.04
+    frames = sequence(1, [gtsam.Pose3(gtsam.Rot3(), np.array([step * i, 0, 0]))
+                          for i in range(5)])
+    depth, _ = oracle_depth(frames[0])
+    median = float(np.median(depth[depth > 0]))
+    threshold = 2.5 * step
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(**{**NO_RULE,
+                                                       "keyframe_translation": threshold / median}))
+    reports = run(slam, frames)
+    moved = [np.linalg.norm(frames[0].pose.between(f.pose).translation()) for f in frames]
+    expected = next(i for i, d in enumerate(moved) if d > threshold)
+    assert expected == 3
+    assert [i for i, r in enumerate(reports) if r.is_keyframe] == [0, expected]
+    assert all(r.tracking.ok for r in reports[1:])
+
+
+def test_the_overlap_rule_alone_makes_a_keyframe_where_the_overlap_drops_below_it():
+    """The camera pans 3 degrees a frame; the overlap of the first keyframe with each frame
+    (the share of its pixels that land in the frame, from its depth and the true motion) falls
+    by some 6 % a frame, and the threshold lies between frame 2's and frame 3's: the new
+    keyframe is frame 3, and the later frames overlap it by more than the threshold."""
+    frames = sequence(1, [pan(3 * i) for i in range(6)])
+    depth, cam = oracle_depth(frames[0])
+    overlap = [float(correspondences(cam, depth, relative_pose(frames[0].pose, f.pose),
+                                     cam)[2].mean()) for f in frames]
+    assert all(a > b + 0.04 for a, b in zip(overlap[:4], overlap[1:4]))  # clear steps
+    threshold = (overlap[2] + overlap[3]) / 2
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(**{**NO_RULE,
+                                                       "keyframe_min_overlap": threshold}))
+    reports = run(slam, frames)
+    assert [i for i, r in enumerate(reports) if r.is_keyframe] == [0, 3]
+    assert all(r.tracking.ok for r in reports[1:])
+
+
+# -- metrics that are undefined on a run ---------------------------------------------------
+def test_a_camera_that_never_moved_has_no_sim3_ate_and_says_why():
+    pose = gtsam.Pose3(gtsam.Rot3.Yaw(0.3), np.array([1.0, 2.0, 0.5]))
+    frames = {i: SimpleNamespace(pose=pose) for i in range(4)}
+    trajectory = [(i, 0.0, gtsam.Pose3()) for i in range(4)]
+    metrics, reasons = evaluate_run_explained(KeyframeMap(), trajectory, frames, 2.0, 4)
+    assert metrics["ate_rmse_m"] == pytest.approx(0.0, abs=1e-12)
+    assert metrics["ate_rmse_sim3_m"] is None
+    assert "two distinct estimated positions" in reasons["ate_rmse_sim3_m"]
+    assert metrics["depth_abs_rel_optimised"] is None  # no keyframe at all here
+    assert reasons["depth_abs_rel_optimised"] == "no keyframe has ground-truth depth"
+    assert metrics["frames_per_second"] == 2.0 and "frames_per_second" not in reasons
+    assert evaluate_run(KeyframeMap(), trajectory, frames, 2.0, 4) == metrics
+
+
+def test_the_benchmark_gives_no_percentage_of_a_path_without_length():
+    from benchmarks import slam as bench
+    m = {"ate_rmse_m": 0.0, "ate_rmse_sim3_m": None, "trajectory_length_m": 0.0}
+    bench.add_percentages(m)  # was a ZeroDivisionError
+    assert m["ate_percent_of_length"] is None and m["ate_sim3_percent_of_length"] is None
+    m = {"ate_rmse_m": 0.1, "ate_rmse_sim3_m": 0.05, "trajectory_length_m": 2.0}
+    bench.add_percentages(m)
+    assert (m["ate_percent_of_length"], m["ate_sim3_percent_of_length"]) == (5.0, 2.5)
+
+
+class _OracleModel(OracleDecoder):
+    """The oracle with the model's input size, as the benchmark's loop reads it."""
+    config = SimpleNamespace(width=128, height=96)
+
+
+def test_the_benchmark_measures_the_path_over_the_frames_its_ate_covers(monkeypatch):
+    """A lost frame is in neither the ATE nor the path length the percentage divides by."""
+    from benchmarks import slam as bench
+
+    class LastFrameBlack(SyntheticSequence):
+        def _load(self, i):
+            frame = super()._load(i)
+            return black(frame) if i == len(self) - 1 else frame
+    monkeypatch.setattr(bench, "SyntheticSequence", LastFrameBlack)
+    seed = held_out_seed(bench.SCENE_OFFSET)
+    m = bench.run_sequence(_OracleModel(), seed, 6, "small", rgbd=False)
+    poses = [f.pose for f in SyntheticSequence(seed=seed, num_frames=6, width=128, height=96,
+                                               baseline="small")]
+    assert m["tracked_frames"] == 5
+    assert m["trajectory_length_m"] == pytest.approx(trajectory_length(poses[:5]))
+    assert m["trajectory_length_m"] < trajectory_length(poses) - 1e-3
+    assert m["ate_percent_of_length"] == pytest.approx(
+        100 * m["ate_rmse_m"] / m["trajectory_length_m"])
+
