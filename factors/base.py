@@ -95,13 +95,11 @@ class ResidualConfig:
         ``depth_b``, a fixed map, off by default) and the fixed-association semantic factor (its
         ``depth_b``; it drops such points, weight 0, threshold 0.1 when None, and takes no slant
         weight). Like every static weight it is recomputed at each evaluation (at the current
-        warp), not differentiated. ``depth_b`` is sampled bilinearly at the warped point, holes
-        (depth <= 0, e.g. in a measured depth map) included as zeros: a hole pulls the sampled
-        depth down at every point whose 4 bilinear corners include it, and such a point counts
-        as hidden once the hole corners' bilinear weight exceeds about threshold /
-        (1 + threshold). So holes remove more points than the nearest-pixel rule of
-        ``geometry.correspondences`` (a superset; about 3x as many around isolated holes at the
-        0.1 threshold; ``tests/test_factor_checks.py`` pins this).
+        warp), not differentiated. ``depth_b`` is sampled by ``warp.occluder_depth``: a point
+        whose nearest pixel in it is a hole (depth <= 0, e.g. in a measured depth map or at the
+        edge blocks of ``geometry.downsample_depth``) counts as hidden, as in the element-wise
+        label fusion (``geometry.correspondences``); elsewhere the depth is bilinear over the
+        corners that are surfaces, so a hole hides no point around it.
     compress: hand GTSAM the exact compressed form (n + 1 rows) instead of one row per pixel.
     chunk_rows: rows reduced per BLAS call (4096: the chunk buffer stays near the cache,
         measured faster than 8192 and 2048 on 256x192 and 128x96). rank_tol: relative

@@ -19,7 +19,7 @@ from scenecode_graph.geometry import bilinear, relative_pose
 from scenecode_graph.linear_decoding import softmax
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig, Rows
-from .warp import (FrozenOccluder, bilinear_corners, gather_corners,
+from .warp import (FrozenOccluder, bilinear_corners, gather_corners, occluder_depth,
                    occlusion_weight, strided_pixels, warp)
 
 
@@ -178,9 +178,8 @@ class FixedAssociationResidual(_SemanticBase):
         self.weight = w.valid.astype(float)
         if depth_b is not None:
             depth_b = self.check_array("depth_b", depth_b, cam.shape)
-            # bilinear, holes (<= 0) included: a hole also hides the points around it
-            # (see ResidualConfig.occlusion_threshold); label fusion's figures rest on this
-            db, _, _ = bilinear(depth_b, w.uv)
+            # a hole (<= 0) hides the point whose nearest pixel it is, and no other
+            db = occluder_depth(depth_b, w.uv)
             thr = 0.1 if config.occlusion_threshold is None else config.occlusion_threshold
             self.weight *= occlusion_weight(w.z, db, thr, 0.0)
         h, wd = cam.shape
@@ -225,8 +224,7 @@ class SemanticFactor(DenseFactor):
 class FixedAssociationSemanticFactor(DenseFactor):
     """gtsam.CustomFactor on (S(a), S(b)); correspondences from ``depth_a`` (H x W metres) and
     the poses (T_world_cam), fixed at construction; ``depth_b`` drops points hidden in B, and
-    those whose bilinear sample of ``depth_b`` a hole (<= 0) pulls down (see
-    ``ResidualConfig.occlusion_threshold``)."""
+    those whose nearest pixel in it is a hole (<= 0; ``warp.occluder_depth``)."""
 
     def __init__(self, kf_a, kf_b, key_sem_a, key_sem_b, depth_a, pose_a, pose_b,
                  depth_b=None, config: Optional[ResidualConfig] = None):

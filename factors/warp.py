@@ -333,6 +333,32 @@ def occlusion_weight(z_b: np.ndarray, depth_b_at_w: np.ndarray, threshold: Optio
     return np.where(z_b > depth_b_at_w * (1.0 + threshold), weight, 1.0)
 
 
+def occluder_depth(depth_b: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """B's depth at N x 2 in-image points, for an occlusion test: bilinear where all four
+    corners are surfaces; where some are holes (<= 0, e.g. the edge blocks of
+    ``geometry.downsample_depth``), the bilinear mean of the others, and 0 (the point counts
+    as hidden) where the nearest pixel itself is a hole, the rule of the element-wise label
+    fusion (``geometry.correspondences``). So a hole hides only the points it is nearest to;
+    plain bilinear sampling (before session 15) let it pull the depth down, and so hide the
+    points, all around it: about 3x as many points, most of them on small objects, whose edges
+    are where ``downsample_depth`` puts its holes."""
+    h, w = depth_b.shape
+    idx, wts = bilinear_corners(uv, h, w)
+    corners = depth_b.reshape(-1)[idx]  # N x 4
+    solid = corners > 0
+    plain, _, _ = bilinear(depth_b, uv)
+    if solid.all():
+        return plain
+    kept = wts * solid
+    total = kept.sum(1)
+    mean = (kept * corners).sum(1) / np.where(total > 0, total, 1.0)
+    out = np.where(solid.all(1), plain, mean)
+    # the nearest pixel, as geometry.nearest_lookup rounds (a corner of the same cell)
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    return np.where(depth_b[v, u] > 0, out, 0.0)
+
+
 class FrozenOccluder:
     """Mixin of a residual with no variable for view B's depth (photometric, full semantic):
     an optional H x W depth map of B (metres, e.g. B's estimate when the graph is built) for the
@@ -352,14 +378,10 @@ class FrozenOccluder:
 
     def occluder_weight(self, w: "Warp"):
         """Per-point weight at the warp ``w``: ``config.occlusion_weight`` where the point lies
-        behind ``depth_b`` by more than ``config.occlusion_threshold`` (relative), else 1.
-
-        ``depth_b`` is sampled bilinearly, holes (<= 0) included, so a hole lowers the sampled
-        depth at every point whose 4 bilinear corners include it: such a point is down-weighted
-        when the hole corners' weight exceeds about threshold / (1 + threshold) (see
-        ``ResidualConfig``), not only where the hole is the nearest pixel."""
+        behind ``depth_b`` by more than ``config.occlusion_threshold`` (relative), else 1;
+        ``depth_b`` sampled by ``occluder_depth`` (a hole hides the points it is nearest to)."""
         if self.depth_b is None:
             return 1.0
-        db, _, _ = bilinear(self.depth_b, w.uv)
+        db = occluder_depth(self.depth_b, w.uv)
         return occlusion_weight(w.z, db, self.config.occlusion_threshold,
                                 self.config.occlusion_weight)

@@ -11,6 +11,7 @@ from factors import (CodePriorFactor, DenseFactor, DepthMeasurementFactor,
                      FixedAssociationSemanticFactor, GeometricFactor, ImageView, LabelPriorFactor,
                      PhotometricFactor, ResidualConfig, SemanticFactor, TrackingResidual)
 from factors.scene import two_views
+from factors.warp import occluder_depth
 from scenecode_graph.errors import FactorError
 from scenecode_graph.geometry import bilinear, correspondences, relative_pose
 from scenecode_graph.keys import D, S, X
@@ -179,13 +180,13 @@ def plane_depth(camera, normal, distance):
     return distance / (camera.rays() @ normal)
 
 
-def test_holes_in_depth_b_drop_their_bilinear_neighbourhood():
-    """The documented rule (ResidualConfig.occlusion_threshold): depth_b is sampled
-    bilinearly with holes as zeros, so the fixed-association factor drops a superset of the
-    points the nearest-pixel rule of geometry.correspondences drops: every point whose hole
-    corners carry more than about threshold / (1 + threshold) of its bilinear weight (about 3x
-    as many around isolated holes). Label fusion's figures rest on this: it must not change.
-    A plane seen by both views makes depth_b consistent with depth_a away from the holes."""
+def test_a_hole_in_depth_b_hides_only_the_points_it_is_nearest_to():
+    """The element-wise label fusion's rule (geometry.correspondences), in the fixed-association
+    and the photometric factor alike: a hole (depth <= 0) in depth_b hides the points whose
+    nearest pixel it is; elsewhere B's depth is the bilinear mean of the surface corners, so a
+    hole no longer pulls the depth down, and hides the points, around it (session 15; it did
+    before, dropping about 3x as many). Where depth_b has no hole the sampling is plain
+    bilinear, bit for bit. A plane seen by both views makes depth_b consistent with depth_a."""
     kf_a, kf_b, T_a, T_b = two_views(7, width=64, height=48, semantic_code=3, classes=4)
     cam = kf_a.camera
     normal, distance = np.array([0.15, -0.1, 1.0]), 2.0
@@ -193,7 +194,7 @@ def test_holes_in_depth_b_drop_their_bilinear_neighbourhood():
     T_ab = T_a.between(T_b)  # B's frame into A's
     R, t = T_ab.rotation().matrix(), T_ab.translation()
     depth_b = plane_depth(cam, R.T @ normal, distance - normal @ t)
-    holes = np.zeros(cam.shape, bool)  # isolated: neighbourhoods of two holes never overlap
+    holes = np.zeros(cam.shape, bool)
     grid = holes[::3, ::3]
     grid[...] = np.random.default_rng(0).random(grid.shape) < 0.3
     with_holes = np.where(holes, 0.0, depth_b)
@@ -206,27 +207,28 @@ def test_holes_in_depth_b_drop_their_bilinear_neighbourhood():
     T_ba = relative_pose(T_a, T_b)
     in_b = kept(None)
     uv, _, valid = correspondences(cam, depth_a, T_ba, cam)
+    uv = uv.reshape(-1, 2)
     assert np.array_equal(valid.ravel(), in_b) and in_b.sum() > 2000
     assert np.array_equal(kept(depth_b), in_b)  # consistent depths: nothing is hidden
-    fixed_drops = in_b & ~kept(with_holes)
+    inside = in_b
+    np.testing.assert_array_equal(occluder_depth(depth_b, uv[inside]),
+                                  bilinear(depth_b, uv[inside])[0])  # no hole: plain bilinear
     nearest_drops = in_b & ~correspondences(cam, depth_a, T_ba, cam, with_holes)[2].ravel()
     assert nearest_drops.sum() > 30
-    assert np.all(fixed_drops[nearest_drops])  # a superset ...
-    assert 2.5 < fixed_drops.sum() / nearest_drops.sum() < 3.5  # ... about 3x as large
-    # exactly the points whose hole corners weigh more than threshold / (1 + threshold)
-    hole_weight = bilinear(holes.astype(float), uv.reshape(-1, 2))[0]
     for thr in (0.1, 0.3):
-        drops = in_b & ~kept(with_holes, thr)
-        cut = thr / (1 + thr)
-        assert np.all(drops[in_b & (hole_weight > cut + 0.01)])
-        assert not np.any(drops[hole_weight < cut - 0.01])
+        np.testing.assert_array_equal(in_b & ~kept(with_holes, thr), nearest_drops)
+    # the points next to a hole keep the plane's depth, from their other corners
+    near_hole = in_b & ~nearest_drops & (bilinear(holes.astype(float), uv)[0] > 0)
+    assert near_hole.sum() > 30
+    sampled = occluder_depth(with_holes, uv[near_hole])
+    np.testing.assert_allclose(sampled, bilinear(depth_b, uv[near_hole])[0], rtol=0.02)
     # the photometric factor's occlusion weight (FrozenOccluder) samples depth_b the same way
     flat_a = dataclasses.replace(kf_a, prox0=depth_to_proximity(depth_a))  # zero code: the plane
     cfg = ResidualConfig.default("photometric").with_(occlusion_threshold=0.1,
                                                       occlusion_weight=0.0, slant_max_deg=None)
     f = PhotometricFactor(flat_a, kf_b, X(0), X(1), D(0), cfg, depth_b=with_holes)
     weight = f.residual.prepare([T_a, T_b, np.zeros(8)], False)[2]
-    assert np.array_equal(weight > 0, in_b & ~fixed_drops)
+    assert np.array_equal(weight > 0, in_b & ~nearest_drops)
 
 
 def test_occlusion_weight_is_recomputed_at_each_evaluation():
