@@ -300,9 +300,12 @@ class DenseResidual:
         return self.scratch(name, shape, np.int64)
 
     # -- input checks --------------------------------------------------------------------
+    label = ""  # a word between kind and "factor" in messages ("tracking")
+
     def factor_name(self, keys: Sequence[int]) -> str:
         """What messages call the factor, e.g. 'photometric factor (x0, x1, d0)'."""
-        return f"{self.kind} factor ({', '.join(describe(int(k)) for k in keys)})"
+        kind = f"{self.kind} {self.label}" if self.label else self.kind
+        return f"{kind} factor ({', '.join(describe(int(k)) for k in keys)})"
 
     def fail(self, message: str) -> FactorError:
         return FactorError(f"{self.name}: {message}")

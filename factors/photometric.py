@@ -9,7 +9,7 @@ import numpy as np
 import gtsam
 
 from scenecode_graph.geometry import PinholeCamera, relative_pose
-from scenecode_graph.keys import X, describe
+from scenecode_graph.keys import X
 
 from .base import POSE, DenseFactor, DenseResidual, ResidualConfig
 from .warp import FrozenOccluder, bilinear_grad, strided_pixels, warp
@@ -101,6 +101,8 @@ class TrackingResidual(PhotometricResidual):
     computed once, and the reduction is 7 columns wide instead of 6 + 6 + Cd + 1.
     """
 
+    label = "tracking"
+
     def __init__(self, kf_a, kf_b, keyframe_pose: gtsam.Pose3, depth_code: np.ndarray,
                  key_pose_b: int = X(1), config: Optional[ResidualConfig] = None):
         config = self.begin([key_pose_b], config)
@@ -121,5 +123,3 @@ class TrackingResidual(PhotometricResidual):
                  self.config.min_depth, jacobians)
         return w, ddp, (ok & w.valid) * self._slant, (w.pose_map(False) if jacobians else None)
 
-    def factor_name(self, keys):
-        return f"{self.kind} tracking factor ({', '.join(describe(int(k)) for k in keys)})"

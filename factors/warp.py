@@ -26,7 +26,7 @@ from typing import Optional
 import gtsam
 import numpy as np
 
-from scenecode_graph.geometry import PinholeCamera, bilinear
+from scenecode_graph.geometry import PinholeCamera, bilinear, nearest_lookup
 from scenecode_graph.linear_decoding import (MIN_PROXIMITY, depth_derivative,
                                              proximity_to_depth)
 
@@ -340,8 +340,8 @@ def occluder_depth(depth_b: np.ndarray, uv: np.ndarray) -> np.ndarray:
     as hidden) where the nearest pixel itself is a hole, the rule of the element-wise label
     fusion (``geometry.correspondences``). So a hole hides only the points it is nearest to;
     plain bilinear sampling (before session 15) let it pull the depth down, and so hide the
-    points, all around it: about 3x as many points, most of them on small objects, whose edges
-    are where ``downsample_depth`` puts its holes."""
+    points, all around it: on label fusion's level-2 depths 13 % of the points against 5 %,
+    most of them on small objects, whose edges are where ``downsample_depth`` puts its holes."""
     h, w = depth_b.shape
     idx, wts = bilinear_corners(uv, h, w)
     corners = depth_b.reshape(-1)[idx]  # N x 4
@@ -353,10 +353,8 @@ def occluder_depth(depth_b: np.ndarray, uv: np.ndarray) -> np.ndarray:
     total = kept.sum(1)
     mean = (kept * corners).sum(1) / np.where(total > 0, total, 1.0)
     out = np.where(solid.all(1), plain, mean)
-    # the nearest pixel, as geometry.nearest_lookup rounds (a corner of the same cell)
-    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
-    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
-    return np.where(depth_b[v, u] > 0, out, 0.0)
+    # the nearest pixel (a corner of the same cell), looked up as correspondences does
+    return np.where(nearest_lookup(depth_b, uv) > 0, out, 0.0)
 
 
 class FrozenOccluder:

@@ -64,7 +64,8 @@ class FusionConfig:
     # the element-wise methods' occlusion test, at level 0: a reference pixel counts in view k
     # where its depth there is within this relative tolerance of the depth k sees. Code fusion's
     # semantic factors use their own, at their level: ``semantic.occlusion_threshold`` (None:
-    # 0.1), masking a point that lies more than that far behind k's bilinearly sampled depth
+    # 0.1), masking a point that lies more than that far behind k's depth, or whose nearest
+    # pixel in it is a hole, as here (``factors.warp.occluder_depth``)
     occlusion_tolerance: float = 0.05
     # sigma of the label-space prior of ``code_label_prior`` (probability units, with the
     # semantic factor's Huber threshold); chosen on training-range references, 2 views, with the

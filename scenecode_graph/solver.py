@@ -9,9 +9,9 @@ first and after every iteration. Faults are handled here, in one place, never as
   are dropped and the rest solved again, up to ``MAX_DROPS`` variables; each step is reported
   in ``SolveResult.faults``, with a warning. A dropped variable keeps its starting value in the
   result. The variable GTSAM names is where elimination broke down, which need not be the one
-  the data leave free (hence "near"). ``SolveResult.errors`` stay those of the graph as given,
-  without the anchor priors and with any dropped factors, so that they compare with
-  ``graph.error``; the fallback's own objective decides the steps. That is iSAM2's path.
+  the data leave free (hence "near"). ``SolveResult.errors`` are those of the graph as given,
+  without the anchor priors (so that they compare with ``graph.error``) and, once factors are
+  dropped, without those; the fallback's own objective decides the steps. That is iSAM2's path.
   GTSAM's Levenberg-Marquardt never raises it: its damping (diag(H), at least 1e-6) keeps
   every damped system solvable, so an undetermined direction simply gets no step and keeps its
   starting value. To report that too, LM's solution is
@@ -100,7 +100,9 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
 
     ``callback(iteration, values, error)`` gets a copy of each iteration's estimate, which it
     may keep."""
-    given = graph
+    # what the recorded errors are of: the graph as given, less any factors the fallback drops
+    # (never its anchor priors, which only steer the steps)
+    measured = graph
     values = values_used_by(values, graph)
     start = values
     bad = [k for k in values.keys() if not valid_at(values, k)]
@@ -111,7 +113,7 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     attempts = 2 + MAX_DROPS  # as given, with anchor priors, then one drop per attempt
     for attempt in range(attempts):
         try:
-            result = _run(graph, values, config, callback, measured=given)
+            result = _run(graph, values, config, callback, measured=measured)
             result.faults = faults + result.faults
             # a dropped variable keeps its starting value
             result.values.insert(subset(start, [k for k in start.keys()
@@ -133,12 +135,13 @@ def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                     break
                 fault = f"indeterminate system near {name}: dropped its factors"
                 graph = _without_key(graph, key)
+                measured = _without_key(measured, key)
                 values = values_used_by(values, graph)
             warnings.warn(f"scenecode_graph.solver: {fault}")
             faults.append(fault)
     warnings.warn("scenecode_graph.solver: optimisation failed; returning the initial estimate")
     faults.append("optimisation failed; initial estimate returned")
-    return SolveResult(gtsam.Values(start), [_error(given, start)], faults)
+    return SolveResult(gtsam.Values(start), [_error(measured, start)], faults)
 
 
 def _run(graph, values, config, callback, measured=None) -> SolveResult:

@@ -457,6 +457,28 @@ def test_the_fallback_drops_the_named_variable_and_solves_the_rest(monkeypatch):
     np.testing.assert_allclose(result.values.atVector(S(0)), 0.0)  # kept at its start
 
 
+def test_errors_after_a_drop_are_those_of_the_graph_without_the_dropped_factors(monkeypatch):
+    """The recorded errors leave out the dropped variable's factors, which cannot be evaluated
+    without it (a prior on s0 here, where the zero-information factor above would not care)."""
+    from scenecode_graph import solver as solver_module
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorVector(S(0), np.ones(3), gtsam.noiseModel.Unit.Create(3)))
+    graph.add(gtsam.PriorFactorVector(S(1), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
+    values = gtsam.Values()
+    values.insert(S(0), np.zeros(3))
+    values.insert(S(1), np.ones(3))
+    run, seen = _indeterminate_while(lambda g: S(0) in g.keyVector())
+    monkeypatch.setattr(solver_module, "_run", run)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        result = solve(graph, values, SolverConfig("isam2", max_iterations=3))
+    assert result.faults[1] == "indeterminate system near s0: dropped its factors"
+    np.testing.assert_allclose(result.values.atVector(S(0)), 0.0)  # kept at its start
+    np.testing.assert_allclose(result.values.atVector(S(1)), 0.5, atol=1e-6)  # weak anchor
+    assert result.errors[0] == pytest.approx(1.5)  # s1's prior alone, at the start
+    assert result.errors[-1] == pytest.approx(0.5 * 3 * 0.25, rel=1e-6)
+
+
 def test_a_fallback_that_never_succeeds_reports_only_what_it_tried(monkeypatch):
     from scenecode_graph import solver as solver_module
     graph, values = undetermined_graph()

@@ -25,10 +25,29 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     for m in METHODS:
         assert (out / f"labels_{m}.png").is_file() and (out / f"entropy_{m}.png").is_file()
         assert 0 <= summary["methods"][m]["miou"] <= 1
-    # without the prior, this untrained model's codes leave a direction undetermined: the
-    # solver's report reaches the summary, and only there
-    assert list(summary["faults"]) == ["code_no_prior"]
-    assert summary["faults"]["code_no_prior"][0].startswith("indeterminate system near s")
+    # (without the prior an untrained model's system can be near undetermined: a fault may
+    # appear, and is recorded; the test below checks that plumbing)
+    assert set(summary["faults"]) <= set(METHODS)
+
+
+def test_fuse_labels_records_each_code_fusion_solves_faults(tmp_path, untrained_model_path,
+                                                           monkeypatch):
+    from scenecode_graph import label_fusion
+    real_solve = label_fusion.solve
+
+    def reporting(graph, values, config):  # a fault named by the graph's size
+        result = real_solve(graph, values, config)
+        result.faults.append(f"test fault, {graph.size()} factors")
+        return result
+    monkeypatch.setattr(label_fusion, "solve", reporting)
+    out = tmp_path / "fusion"
+    assert fuse_labels.main(["--frames", "0", "1", "--model", str(untrained_model_path),
+                             "--out", str(out)]) == 0
+    faults = json.loads((out / "fusion.json").read_text())["faults"]
+    # 2 views: 2 semantic factors, and 2 code priors where the method has them
+    assert faults == {"code": ["test fault, 4 factors"], "code_no_prior": ["test fault, 2 factors"],
+                      "code_label_prior": ["test fault, 6 factors"],
+                      "code_all_pairs": ["test fault, 4 factors"]}
 
 
 def test_fuse_labels_into_a_folder_in_use_is_refused(tmp_path, untrained_model_path, capsys):

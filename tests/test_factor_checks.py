@@ -185,8 +185,9 @@ def test_a_hole_in_depth_b_hides_only_the_points_it_is_nearest_to():
     and the photometric factor alike: a hole (depth <= 0) in depth_b hides the points whose
     nearest pixel it is; elsewhere B's depth is the bilinear mean of the surface corners, so a
     hole no longer pulls the depth down, and hides the points, around it (session 15; it did
-    before, dropping about 3x as many). Where depth_b has no hole the sampling is plain
-    bilinear, bit for bit. A plane seen by both views makes depth_b consistent with depth_a."""
+    before, dropping about 3x as many around these isolated holes). Where depth_b has no hole
+    the sampling is plain bilinear, bit for bit. A plane seen by both views makes depth_b
+    consistent with depth_a."""
     kf_a, kf_b, T_a, T_b = two_views(7, width=64, height=48, semantic_code=3, classes=4)
     cam = kf_a.camera
     normal, distance = np.array([0.15, -0.1, 1.0]), 2.0

@@ -215,7 +215,7 @@ def test_strided_tracking_pose_block():
 
 @pytest.mark.parametrize("kind", ["photometric", "semantic"])
 def test_occlusion_depth(kind):
-    """With B's depth given, occluded points get the (frozen) occlusion weight, in the
+    """With B's depth given, occluded points get the occlusion weight, in the
     photometric and the full semantic factor alike; the Jacobians stay exact."""
     kf_a, kf_b, T_a, T_b = two_views(6, semantic_code=5, classes=4)
     rng = np.random.default_rng(80)
