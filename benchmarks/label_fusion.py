@@ -33,8 +33,8 @@ from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.errors import ConfigError, FactorError
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
-from scenecode_graph.label_fusion import (FusionConfig, METHODS, fit_code, fuse_all,
-                                         reference_correspondences)
+from scenecode_graph.label_fusion import (ASSOCIATION_DEPTHS, FusionConfig, METHODS, fit_code,
+                                         fuse_all, reference_correspondences)
 from scenecode_graph.linear_decoding import softmax
 from scenecode_graph.metrics import (SemanticAccumulator, confusion_matrix, entropy,
                                      motion_statistics, paired_bootstrap_miou)
@@ -109,6 +109,10 @@ def main(argv=None):
     p.add_argument("--semantic-huber", type=float, default=FusionConfig().semantic.huber,
                    help="Huber threshold of the semantic factors, in sigmas (0: none); the "
                         "default is FusionConfig's")
+    p.add_argument("--association-depth", choices=ASSOCIATION_DEPTHS,
+                   default=FusionConfig.association_depth,
+                   help="code fusion's association depth at its level "
+                        "(FusionConfig.association_depth)")
     p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma,
                    help="zero-code prior of code fusion (FusionConfig.prior_sigma, tuned for "
                         "the shipped model; re-tune it for another model)")
@@ -149,7 +153,8 @@ def main(argv=None):
     except FactorError as exc:
         p.error(f"{exc} (--semantic-huber)")
     try:
-        config = replace(config, prior_sigma=args.prior_sigma)
+        config = replace(config, prior_sigma=args.prior_sigma,
+                         association_depth=args.association_depth)
     except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma)")
     from networks import load_model
@@ -207,7 +212,8 @@ def main(argv=None):
                      "semantic_sigma": config.semantic.sigma,
                      "semantic_huber": config.semantic.huber,
                      "iterations": config.solver.max_iterations,
-                     "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing}
+                     "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing,
+                     "association_depth": config.association_depth}
     result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "reference_motion": to_reference,
               "seconds": time.time() - t0,

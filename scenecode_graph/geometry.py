@@ -10,6 +10,8 @@
 """
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
@@ -273,6 +275,24 @@ def nearest_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
     return image[v, u]
+
+
+def median_downsample_depth(depth: np.ndarray, levels: int = 1) -> np.ndarray:
+    """Depth at a coarser pyramid level: the median of each 2^levels x 2^levels block's valid
+    (> 0) depths, 0 only where none is valid. Unlike ``downsample_depth`` it leaves no hole at
+    a depth edge: the block takes the depth of the surface most of its pixels see (only a
+    block split half and half gets the mean of the two middle depths)."""
+    d = np.asarray(depth, dtype=np.float64)
+    k = 2 ** levels
+    h, w = d.shape
+    if h % k or w % k:
+        raise DataError(f"cannot take {k}x{k} blocks of a depth image of size {w}x{h}")
+    blocks = d.reshape(h // k, k, w // k, k).transpose(0, 2, 1, 3).reshape(h // k, w // k, k * k)
+    blocks = np.where(blocks > 0, blocks, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks: no valid depth
+        out = np.nanmedian(blocks, axis=-1)
+    return np.where(np.isfinite(out), out, 0.0)
 
 
 def downsample_depth(depth: np.ndarray, levels: int = 1, max_ratio: float = 1.05) -> np.ndarray:

@@ -35,13 +35,19 @@ from factors import (CodePriorFactor, FixedAssociationSemanticFactor, LabelPrior
 from factors.semantic import softmax_jvp
 
 from .errors import check_config
-from .geometry import bilinear, correspondences, downsample_depth, relative_pose
+from .geometry import (bilinear, correspondences, downsample_depth, median_downsample_depth,
+                       relative_pose)
 from .keys import S
 from .linear_decoding import LinearDecoding, softmax
 from .solver import SolverConfig, solve
 
 METHODS = ("single", "multiplication", "average", "code", "code_no_prior", "code_label_prior",
            "code_all_pairs")
+# the depth of code fusion's data association at its level: "block_mean" (downsample_depth: 2x2
+# means level by level, no depth where a block straddles an edge) or "block_median" (the median
+# of each block's depths, median_downsample_depth: no hole at edges; worse on training-range
+# set D, session 15: code fusion -0.07 / -0.13 / -0.19 at 2 / 3 / 4 views, so not the default)
+ASSOCIATION_DEPTHS = ("block_mean", "block_median")
 # which views the semantic factors link: "reference" (the paper's: every later view to the first)
 # or "all" (every pair of views; not in the paper), each pair in both directions
 PAIRINGS = ("reference", "all")
@@ -73,6 +79,7 @@ class FusionConfig:
     label_prior_sigma: float = 0.2
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=6))
     pairing: str = "reference"
+    association_depth: str = "block_mean"
 
     def with_semantic_huber(self, huber: Optional[float]) -> "FusionConfig":
         """This config with the semantic factors' Huber threshold (sigmas; 0 or None:
@@ -86,6 +93,15 @@ class FusionConfig:
                          "positive and finite")
         check_config("FusionConfig", "pairing", self.pairing, self.pairing in PAIRINGS,
                      f"one of {PAIRINGS}")
+        check_config("FusionConfig", "association_depth", self.association_depth,
+                     self.association_depth in ASSOCIATION_DEPTHS, f"one of {ASSOCIATION_DEPTHS}")
+
+    def level_depth(self, depth: np.ndarray) -> np.ndarray:
+        """A view's true depth (level 0) at the semantic factors' level, as
+        ``association_depth`` says."""
+        if self.association_depth == "block_median":
+            return median_downsample_depth(depth, self.level)
+        return downsample_depth(depth, self.level)
 
     def pairs(self, n_views: int) -> List[tuple]:
         """The (a, b) view pairs that get a semantic factor a -> b (each pair both ways)."""
@@ -157,7 +173,7 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
     list of optimised codes, solver result). ``label_prior`` adds a LabelPriorFactor
     (``config.label_prior_sigma``) to every view."""
     L = config.level
-    depths = [downsample_depth(v.depth, L) for v in views]
+    depths = [config.level_depth(v.depth) for v in views]
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for i, v in enumerate(views):

@@ -191,6 +191,19 @@ def test_fusion_config_refuses_a_non_positive_sigma(name):
         FusionConfig(**{name: 0.0})
 
 
+def test_fusion_config_association_depth_chooses_the_level_depth():
+    from scenecode_graph.geometry import downsample_depth, median_downsample_depth
+    depth = np.full((8, 8), 2.0)
+    depth[:, :3] = 1.0  # an edge inside the second column of 2x2 blocks
+    np.testing.assert_array_equal(FusionConfig(level=1).level_depth(depth),
+                                  downsample_depth(depth, 1))
+    np.testing.assert_array_equal(
+        FusionConfig(level=1, association_depth="block_median").level_depth(depth),
+        median_downsample_depth(depth, 1))
+    with pytest.raises(ValueError, match="FusionConfig: association_depth must be one of"):
+        FusionConfig(association_depth="nearest")
+
+
 def test_fit_code_recovers_the_code_of_known_probabilities(frames):
     # oracle decoding: the truth is the softmax at a known code; fitting to it finds that code
     rng = np.random.default_rng(5)

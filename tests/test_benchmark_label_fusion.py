@@ -230,3 +230,22 @@ def test_pooled_parts_give_the_whole_runs_comparisons(tmp_path, monkeypatch,
     with pytest.raises(DataError, match="config is .*: pool runs of one model and setting"):
         compare_label_fusion.pool([tmp_path / "part1_per_image.npz",
                                    tmp_path / "tight_per_image.npz"])
+
+
+def test_association_depth_reaches_code_fusion(tmp_path, monkeypatch, untrained_model_path):
+    from scenecode_graph import label_fusion as fusion
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    seen = []
+    real = fusion.FusionConfig.level_depth
+
+    def recording(self, depth):
+        seen.append(self.association_depth)
+        return real(self, depth)
+    monkeypatch.setattr(fusion.FusionConfig, "level_depth", recording)
+    label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
+                       "--methods", "code", "--association-depth", "block_median",
+                       "--model", str(untrained_model_path), "--result-name", "median",
+                       "--out", str(tmp_path / "m")])
+    data = json.loads((tmp_path / "median.json").read_text())
+    assert data["config"]["association_depth"] == "block_median"
+    assert seen and set(seen) == {"block_median"}

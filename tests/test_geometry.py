@@ -116,3 +116,22 @@ def test_correspondences_match_projection_and_occlusion():
     # B sees a closer surface everywhere: every correspondence is occluded
     _, _, valid_occ = correspondences(cam, depth_a, T_ba, cam, depth_b=np.full((24, 32), 1.0))
     assert not valid_occ.any()
+
+
+def test_block_median_depth_leaves_no_hole_at_an_edge():
+    from scenecode_graph.geometry import downsample_depth, median_downsample_depth
+    d = np.array([[1.0, 1.0, 2.0, 2.0],
+                  [1.0, 5.0, 2.0, 0.0],   # an edge (1 | 5) and a hole (0) in the blocks
+                  [0.0, 0.0, 3.0, 3.0],
+                  [0.0, 0.0, 3.0, 4.0]])
+    np.testing.assert_array_equal(median_downsample_depth(d, 1), [[1.0, 2.0], [0.0, 3.0]])
+    np.testing.assert_array_equal(downsample_depth(d, 1), [[0.0, 0.0], [0.0, 0.0]])
+    # two levels: one 4x4 block, its valid depths' median
+    valid = d[d > 0]
+    assert median_downsample_depth(d, 2)[0, 0] == np.median(valid)
+    # on a smooth surface both agree to within the surface's slope over a block
+    ramp = np.add.outer(np.linspace(2, 2.1, 8), np.linspace(0, 0.05, 8))
+    np.testing.assert_allclose(median_downsample_depth(ramp, 2), downsample_depth(ramp, 2),
+                               rtol=1e-12)
+    with pytest.raises(DataError, match="4x4 blocks of a depth image of size 6x4"):
+        median_downsample_depth(np.ones((4, 6)), 2)
