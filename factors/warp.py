@@ -342,13 +342,13 @@ def occluder_depth(depth_b: np.ndarray, uv: np.ndarray) -> np.ndarray:
     plain bilinear sampling (before session 15) let it pull the depth down, and so hide the
     points, all around it: on label fusion's level-2 depths 13 % of the points against 5 %,
     most of them on small objects, whose edges are where ``downsample_depth`` puts its holes."""
+    plain, _, _ = bilinear(depth_b, uv)
+    if depth_b.min() > 0:  # no hole (decoded depths): nothing more per evaluation
+        return plain
     h, w = depth_b.shape
     idx, wts = bilinear_corners(uv, h, w)
     corners = depth_b.reshape(-1)[idx]  # N x 4
     solid = corners > 0
-    plain, _, _ = bilinear(depth_b, uv)
-    if solid.all():
-        return plain
     kept = wts * solid
     total = kept.sum(1)
     mean = (kept * corners).sum(1) / np.where(total > 0, total, 1.0)

@@ -172,7 +172,7 @@ class Trainer:
         # the step would write NaN weights, and the next checkpoint would keep them. DDP has
         # averaged the gradients already, so every rank sees the same and stops together
         grads = [p.grad for p in self.model.parameters() if p.grad is not None]
-        if not all(bool(torch.isfinite(g).all()) for g in grads):
+        if grads and not bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
             raise TrainingError(f"non-finite gradient at step {self.step} (epoch {self.epoch}, "
                                 f"batch {self.step_in_epoch}), loss {parts['loss']:.4g}; "
                                 f"training stopped, the last checkpoint is unchanged")

@@ -63,22 +63,18 @@ def evaluate_run_explained(kmap: KeyframeMap, trajectory, frames_by_index: Dict[
             sem_zero.update(f.labels, kmap.labels(kf.index, zero_code=True))
             sem_fused.update(f.labels, kmap.labels(kf.index))
             have_labels = True
-    depth_keys = ("depth_abs_rel_zero_code", "depth_abs_rel_optimised")
-    if have_depth:
-        out[depth_keys[0]] = _finite(zero.scores()["abs_rel"])
-        out[depth_keys[1]] = _finite(opt.scores()["abs_rel"])
-    for key in depth_keys:
-        if out[key] is None:
-            reasons[key] = ("no keyframe has a valid ground-truth depth pixel" if have_depth
-                            else "no keyframe has ground-truth depth")
-    label_keys = ("miou_zero_code", "miou_fused")
-    if have_labels:
-        out[label_keys[0]] = _finite(sem_zero.scores()["miou"])
-        out[label_keys[1]] = _finite(sem_fused.scores()["miou"])
-    for key in label_keys:
-        if out[key] is None:
-            reasons[key] = ("no keyframe has a labelled ground-truth pixel" if have_labels
-                            else "no keyframe has ground-truth labels and a semantic decoding")
+    # (keys, accumulators, score, whether any ground truth, why None with it, why without)
+    for keys, accumulators, score, have, empty, absent in (
+            (("depth_abs_rel_zero_code", "depth_abs_rel_optimised"), (zero, opt), "abs_rel",
+             have_depth, "no keyframe has a valid ground-truth depth pixel",
+             "no keyframe has ground-truth depth"),
+            (("miou_zero_code", "miou_fused"), (sem_zero, sem_fused), "miou", have_labels,
+             "no keyframe has a labelled ground-truth pixel",
+             "no keyframe has ground-truth labels and a semantic decoding")):
+        for key, acc in zip(keys, accumulators):
+            out[key] = _finite(acc.scores()[score]) if have else None
+            if out[key] is None:
+                reasons[key] = empty if have else absent
     out["frames_per_second"] = frames / seconds if seconds > 0 else None
     if out["frames_per_second"] is None:
         reasons["frames_per_second"] = f"no time measured ({seconds} s)"

@@ -114,7 +114,8 @@ def test_code_prior_sigma_error_names_the_factor_and_key():
 
 # -- the tracking residual's keys and held variables -------------------------------------
 def test_tracking_on_pose_key_x0(scene):
-    """X(0) used to be refused ("the same key appears twice") by the placeholder keys."""
+    """The held keyframe pose and code are no variables and have no keys, so the tracked
+    frame may be X(0): the same system as on X(1), in a GTSAM graph too."""
     kf_a, kf_b, T_a, T_b = scene
     code = np.random.default_rng(3).normal(size=8)
     on_x0 = TrackingResidual(kf_a, kf_b, T_a, code, key_pose_b=X(0))
