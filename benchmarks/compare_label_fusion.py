@@ -1,6 +1,7 @@
 """Compare two label-fusion runs on the same references, image by image.
 
     python -m benchmarks.compare_label_fusion A B [--result-name NAME] [--resamples 2000]
+                                              [--drop-mismatched]
     python -m benchmarks.compare_label_fusion --pool A B [C ...] --result-name NAME
 
 A and B are runs of ``python -m benchmarks.label_fusion --per-image`` (a result name, e.g.
@@ -11,7 +12,10 @@ differ by the sets as well as by what changed (two sets of 2000 drawn alike have
 resample draws the same scenes for both runs. For each number of views it reports B - A in mIoU
 for every method both runs scored, and the contrasts the Table-2 target compares as a
 difference of differences: (B's code - B's multiplication) - (A's code - A's multiplication).
-Writes results/<name>.json (default compare_<A>_<B>) and prints the table.
+Writes results/<name>.json (default compare_<A>_<B>) and prints the table. Runs whose ground
+truth differs at a reference are refused; ``--drop-mismatched`` leaves those references out of
+both runs instead and lists them under ``dropped`` (two machines' renderers can flip a few
+boundary labels of a reference, and so its image).
 
 With ``--pool``, the runs are instead one model and setting on disjoint references (e.g. two
 sets of 2000, or one set scored in parts): they are joined into one set, and the run's own
@@ -47,9 +51,12 @@ def resolve(name: str) -> Path:
     return path if path.suffix == ".npz" else Path(common.RESULTS_DIR) / f"{name}{SUFFIX}"
 
 
-def check_same_references(path_a, seeds_a, stacks_a, path_b, seeds_b, stacks_b) -> None:
+def check_same_references(path_a, seeds_a, stacks_a, path_b, seeds_b, stacks_b,
+                          drop_mismatched: bool = False) -> np.ndarray:
     """DataError unless both runs scored the same references: the same scene seeds, and in
-    every reference the same number of ground-truth pixels of every class."""
+    every reference the same number of ground-truth pixels of every class. With
+    ``drop_mismatched``, references whose ground truth differs (another machine's renderer
+    can flip a few boundary labels) are left out instead: returns the mask of those kept."""
     if len(seeds_a) != len(seeds_b):
         raise DataError(f"{path_a} holds {len(seeds_a)} references and {path_b} "
                         f"{len(seeds_b)}: compare runs on the same references")
@@ -59,21 +66,34 @@ def check_same_references(path_a, seeds_a, stacks_a, path_b, seeds_b, stacks_b) 
         raise DataError(f"reference {k} is from scene seed {seeds_a[k]} in {path_a} and "
                         f"{seeds_b[k]} in {path_b}: compare runs on the same references")
     truth_a, truth_b = stacks_a[1, "single"].sum(2), stacks_b[1, "single"].sum(2)
-    differ = np.flatnonzero(np.any(truth_a != truth_b, axis=1))
-    if len(differ):
+    mismatched = np.any(truth_a != truth_b, axis=1)
+    differ = np.flatnonzero(mismatched)
+    if len(differ) and (not drop_mismatched or len(differ) == len(seeds_a)):
         k = differ[0]
+        hint = ("" if drop_mismatched else
+                "; --drop-mismatched leaves such references out of the comparison")
         raise DataError(f"reference {k} (scene seed {seeds_a[k]}) has different ground truth "
-                        f"in {path_a} and {path_b} (another resolution or renderer?)")
+                        f"in {path_a} and {path_b} (another resolution or renderer?)"
+                        f"{' at every reference' if len(differ) == len(seeds_a) else ''}{hint}")
+    return ~mismatched
 
 
-def compare(path_a, path_b, resamples: int = 2000) -> dict:
-    """The comparison of two per-image files (see the module's docstring), as a dict."""
+def compare(path_a, path_b, resamples: int = 2000, drop_mismatched: bool = False) -> dict:
+    """The comparison of two per-image files (see the module's docstring), as a dict.
+    ``drop_mismatched``: see ``check_same_references``; the references left out are listed
+    under ``dropped``."""
     meta_a, seeds_a, stacks_a = load_per_image(path_a)
     meta_b, seeds_b, stacks_b = load_per_image(path_b)
     for path, stacks in ((path_a, stacks_a), (path_b, stacks_b)):
         if (1, "single") not in stacks:
             raise DataError("has no single-view rows (every label_fusion run scores them)", path)
-    check_same_references(path_a, seeds_a, stacks_a, path_b, seeds_b, stacks_b)
+    kept = check_same_references(path_a, seeds_a, stacks_a, path_b, seeds_b, stacks_b,
+                                 drop_mismatched)
+    dropped = [{"reference": int(k), "scene_seed": int(seeds_a[k])}
+               for k in np.flatnonzero(~kept)]
+    seeds_a = seeds_a[kept]
+    stacks_a = {key: stack[kept] for key, stack in stacks_a.items()}
+    stacks_b = {key: stack[kept] for key, stack in stacks_b.items()}
 
     def boot(stacks, weights):
         r = paired_bootstrap_contrast(stacks, weights, seeds_a, resamples)
@@ -96,7 +116,7 @@ def compare(path_a, path_b, resamples: int = 2000) -> dict:
         views[str(n)] = {"methods": rows, "contrasts": contrasts}
     return {"a": {"file": str(path_a), **meta_a}, "b": {"file": str(path_b), **meta_b},
             "references": int(len(seeds_a)), "scenes": int(len(np.unique(seeds_a))),
-            "resamples": resamples, "views": views}
+            "dropped": dropped, "resamples": resamples, "views": views}
 
 
 def pool(paths, resamples: int = 2000) -> dict:
@@ -164,6 +184,9 @@ def main(argv=None):
     p.add_argument("--result-name", default=None,
                    help="results/<name>.json (default compare_<A>_<B>; needed with --pool)")
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--drop-mismatched", action="store_true",
+                   help="leave out, and list, the references whose ground truth differs "
+                        "between A and B (runs rendered on two machines), instead of refusing")
     args = p.parse_args(argv)
     if args.resamples < 1:
         p.error("--resamples must be at least 1")
@@ -182,12 +205,15 @@ def main(argv=None):
         p.error("compare two runs, A and B (or pool several with --pool)")
     path_a, path_b = (resolve(r) for r in args.runs)
     try:
-        result = compare(path_a, path_b, args.resamples)
+        result = compare(path_a, path_b, args.resamples, args.drop_mismatched)
     except DataError as exc:
         p.error(str(exc))
     name = args.result_name or f"compare_{_stem(path_a)}_{_stem(path_b)}"
     path = write_result(name, result)
     print(markdown_table(result))
+    if result["dropped"]:
+        print(f"left out {len(result['dropped'])} references whose ground truth differs: "
+              + ", ".join(f"{d['reference']} (seed {d['scene_seed']})" for d in result["dropped"]))
     print(f"wrote {path}")
     return result
 

@@ -160,9 +160,27 @@ def test_per_image_runs_compare_image_by_image(tmp_path, monkeypatch, untrained_
                    {n: {m: list(stacks[n, m]) for (k, m) in stacks if k == n} for n in range(1, 5)},
                    seeds, meta)
     with pytest.raises(DataError, match=r"reference 2 \(scene seed 500001\) has different "
-                                        r"ground truth"):
+                                        r"ground truth.*--drop-mismatched"):
         compare_label_fusion.compare(tmp_path / "loose_per_image.npz",
                                      tmp_path / "edited_per_image.npz")
+    # ... unless asked to leave such references out: the rest are compared as before
+    dropped = compare_label_fusion.main(["loose", "edited", "--drop-mismatched",
+                                         "--resamples", "200"])
+    assert dropped["dropped"] == [{"reference": 2, "scene_seed": 500001}]
+    assert dropped["references"] == 2 and dropped["scenes"] == 1
+    first_two = 100 * mean_iou(stacks[2, "code"][:2].sum(0))
+    assert dropped["views"]["2"]["methods"]["code"]["miou_a"] == pytest.approx(first_two)
+    assert dropped["views"]["2"]["methods"]["code"]["miou_difference"] == 0.0
+    assert result["dropped"] == []
+    # a pair of runs that agree nowhere is still refused
+    for stack in stacks.values():
+        stack[:, 0, 0] += 1
+    save_per_image(tmp_path / "everywhere_per_image.npz",
+                   {n: {m: list(stacks[n, m]) for (k, m) in stacks if k == n} for n in range(1, 5)},
+                   seeds, meta)
+    with pytest.raises(DataError, match="at every reference"):
+        compare_label_fusion.compare(tmp_path / "loose_per_image.npz",
+                                     tmp_path / "everywhere_per_image.npz", drop_mismatched=True)
 
 
 def test_compare_refuses_missing_or_foreign_files(tmp_path, capsys):
