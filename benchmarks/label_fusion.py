@@ -66,25 +66,37 @@ def parse_methods(text: str):
     return tuple(m for m in METHODS if m == "single" or m in names)
 
 
-def example_figure(path: Path, frames, fused_by_n, views):
-    """Paper Fig. 7/8 style: image, ground truth, zero code, fused (per method), entropies."""
+def example_figure(path: Path, frames, fused_by_n):
+    """Paper Figs. 7-8 style, one row per number of views (2, 3, 4: the two-view case of Fig. 7
+    and the multi-view one of Fig. 8): the reference image, its ground truth, the zero code, the
+    fused labels of each method, the entropies before and after, and the view the row adds."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scenecode_graph.classes import colourise
-    probs = fused_by_n[max(fused_by_n)]
-    cols = [("input", frames[0].rgb), ("ground truth", colourise(frames[0].labels))]
-    for m in FIGURE_METHODS:
-        cols.append((m if m != "single" else "zero code", colourise(probs[m].argmax(-1) + 1)))
-    cols.append(("entropy zero code", entropy(probs["single"])))
-    cols.append(("entropy code fusion", entropy(probs["code"])))
-    cols.append(("entropy code + label prior", entropy(probs["code_label_prior"])))
-    fig, axes = plt.subplots(1, len(cols), figsize=(2.2 * len(cols), 2.2))
-    for ax, (title, img) in zip(axes, cols):
-        ax.imshow(img, vmin=0, vmax=np.log(13) if img.ndim == 2 else None)
-        ax.set_title(title, fontsize=7)
-        ax.axis("off")
-    fig.suptitle(f"{len(frames)}-view label fusion", fontsize=8)
+    rows = []
+    for n in sorted(k for k in fused_by_n if k >= 2):
+        probs = fused_by_n[n]
+        cols = [("reference", frames[0].rgb), ("ground truth", colourise(frames[0].labels))]
+        for m in FIGURE_METHODS:
+            cols.append((m if m != "single" else "zero code",
+                         colourise(probs[m].argmax(-1) + 1)))
+        cols.append(("entropy zero code", entropy(probs["single"])))
+        cols.append(("entropy code fusion", entropy(probs["code"])))
+        cols.append(("entropy code + label prior", entropy(probs["code_label_prior"])))
+        cols.append((f"view {n - 1} (added)", frames[n - 1].rgb))
+        rows.append((n, cols))
+    fig, axes = plt.subplots(len(rows), len(rows[0][1]), squeeze=False,
+                             figsize=(2.2 * len(rows[0][1]), 2.0 * len(rows)))
+    for (n, cols), line in zip(rows, axes):
+        for ax, (title, img) in zip(line, cols):
+            ax.imshow(img, vmin=0, vmax=np.log(13) if img.ndim == 2 else None)
+            ax.set_title(title, fontsize=7)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        line[0].set_ylabel(f"{n} views", fontsize=8)
+    fig.suptitle("label fusion into the reference view (entropy in nats, 0 to ln 13)",
+                 fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -324,8 +336,7 @@ def score_scene(task: SceneTask, model):
                                 float(entropy(prob).mean()))
         records.append(record)
         if first_ref + r < figures:
-            example_figure(Path(fig_dir) / f"example_{first_ref + r:02d}.png", group, fused_by_n,
-                           views)
+            example_figure(Path(fig_dir) / f"example_{first_ref + r:02d}.png", group, fused_by_n)
     return s, [f.pose for f in frames], records
 
 

@@ -317,7 +317,12 @@ class DenseResidual:
         checked, or ``ResidualConfig.default(default or kind)`` when it is None."""
         self.name = self.factor_name(keys)
         if config is None:
-            return ResidualConfig.default(default or self.kind)
+            kind = default or self.kind
+            if kind not in DEFAULTS:
+                raise self.fail(f"no config given, and residual type {kind!r} has no defaults "
+                                f"(pass config=ResidualConfig(...), or begin(..., default=) "
+                                f"with one of {sorted(DEFAULTS)})")
+            return ResidualConfig.default(kind)
         if not isinstance(config, ResidualConfig):
             raise self.fail(f"config must be a ResidualConfig, got {type(config).__name__}")
         return config

@@ -370,6 +370,10 @@ class FrozenOccluder:
     depth_b = None
 
     def set_depth_b(self, depth_b: Optional[np.ndarray]):
+        """B's depth for the occlusion test (None: off); call it once ``self.camera`` is set."""
+        if depth_b is not None and getattr(self, "camera", None) is None:
+            raise self.fail("set_depth_b needs self.camera (set it first: the depth map is "
+                            "checked against the camera's image size)")
         self.depth_b = (None if depth_b is None
                         else self.check_array("depth_b", depth_b, self.camera.shape))
         self._cache = None  # the weights change: a cached linearisation is stale

@@ -35,3 +35,70 @@ def plot_history(history, path) -> None:
             fig.savefig(f, format="png", dpi=90)
     finally:
         plt.close(fig)
+
+
+def plot_predictions(model, frames, path, count: int = 4) -> None:
+    """Paper Fig. 5 style: for ``count`` frames spread over ``frames`` (Frames with depth and
+    labels), one row each: the image, then depth and labels as ground truth, encoded (the
+    recognition models' code for the ground truth) and zero-code predictions. Written
+    atomically as PNG; a code-size-0 model shows its discriminative prediction instead."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from scenecode_graph.classes import channels_to_ids, colourise
+
+    from .data import TensorData
+
+    module = getattr(model, "module", model)
+    cfg = module.config
+    picked = [frames[i] for i in np.linspace(0, len(frames) - 1, min(count, len(frames)),
+                                             dtype=int)]
+    data = TensorData.from_frames(picked, cfg.width, cfg.height, cfg.proximity_a)
+    rgb, prox, valid, labels = data.batch(torch.arange(len(picked)))
+    modes = (("discriminative", False),) if cfg.code_size == 0 else (("encoded", True),
+                                                                       ("zero code", False))
+    was_training = module.training
+    module.eval()
+    try:
+        with torch.no_grad():
+            fd, fs, _ = module.features(rgb)
+            predictions = []
+            for name, encoded in modes:
+                cd = cs = rgb.new_zeros(len(picked), cfg.code_size)
+                if encoded:
+                    cd, _, cs, _ = module.encode(prox, labels)
+                p, logits = module.decode(fd, fs, cd, cs, rgb.shape[-2:])
+                predictions.append((name, p.numpy(), logits.argmax(1).numpy()))
+    finally:
+        module.train(was_training)
+    truth_labels = labels.numpy() + 1  # unknown (-1) -> id 0
+    cols = 1 + 2 * (1 + len(predictions))
+    fig, axes = plt.subplots(len(picked), cols, squeeze=False,
+                             figsize=(2.0 * cols, 1.6 * len(picked)))
+    for i, line in enumerate(axes):
+        truth = np.where(valid[i].numpy(), prox[i].numpy(), np.nan)
+        # one colour scale per row, the truth's range: the rows' rooms differ in depth
+        low, high = (np.nanpercentile(truth, (1, 99)) if np.isfinite(truth).any()
+                     else (0.0, 1.0))
+        scale = {"vmin": low, "vmax": max(high, low + 1e-3)}
+        cells = [("input", rgb[i].numpy().transpose(1, 2, 0), {}),
+                 ("proximity, truth", truth, scale)]
+        cells += [(f"proximity, {n}", p[i], scale) for n, p, _ in predictions]
+        cells.append(("labels, truth", colourise(truth_labels[i]), {}))
+        cells += [(f"labels, {n}", colourise(channels_to_ids(s[i])), {})
+                  for n, _, s in predictions]
+        for ax, (title, img, kw) in zip(line, cells):
+            ax.imshow(img, **kw)
+            ax.set_title(title, fontsize=7)
+            ax.axis("off")
+    fig.suptitle("ground truth, encoded and zero-code predictions (proximity a/(a+d), each "
+                 "row scaled to its truth's range)", fontsize=8)
+    fig.tight_layout()
+    try:
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
+    finally:
+        plt.close(fig)

@@ -7,9 +7,11 @@
 For each model, the zero-code prediction (code 0: what every factor starts from) and the encoded
 one (the recognition models' code for the ground truth: what the code can hold), or the
 discriminative one for a code-size-0 model: proximity L1, depth abs-rel, pixel accuracy and mIoU
-(``networks.metrics.evaluate``). ``--model`` takes a ``model.pt``, a training run's folder (its
-``model.pt``) or a training checkpoint (``checkpoint.pt``, or a copy of it kept at an epoch's
-end), so the epochs of one run can be compared.
+(``networks.metrics.evaluate``). ``--figure F.png`` also draws the first model's predictions on a
+few of the frames (the paper's Fig. 5: ground truth, encoded, zero code). ``--model`` takes a
+``model.pt``, a training run's folder (its ``model.pt``) or a training checkpoint
+(``checkpoint.pt``, or a copy of it kept at an epoch's end), so the epochs of one run can be
+compared.
 
 The default frames are the model card's selection set: 40 held-out synthetic rooms (seeds
 1,000,100 to 1,000,139), 10-frame walks with the default baseline, rendered at each model's
@@ -108,6 +110,11 @@ def parse_args(argv: Sequence[str] = None):
     p.add_argument("--threads", type=int_at_least(0), default=0,
                    help="torch CPU threads (0: torch's default)")
     p.add_argument("--out", default=None, help="also write the results to this JSON file")
+    p.add_argument("--figure", default=None,
+                   help="also draw the first model's predictions (paper Fig. 5: ground truth, "
+                        "encoded, zero code) on --figure-frames frames into this PNG")
+    p.add_argument("--figure-frames", type=int_at_least(1), default=4,
+                   help="frames in --figure, spread over the evaluated ones (default 4)")
     return p.parse_args(argv)
 
 
@@ -128,15 +135,15 @@ def _synthetic_options(args) -> dict:
     return options
 
 
-def _check_out(out) -> None:
+def _check_out(out, flag: str = "--out") -> None:
     if out is None:
         return
     out = Path(out)  # its folder is made when the results are written, like other --out's
     if out.is_dir():
-        raise DataError("--out must be a file, not a folder", out)
+        raise DataError(f"{flag} must be a file, not a folder", out)
     folder = nearest_existing(out.parent)
     if not folder.is_dir():
-        raise DataError(f"--out: cannot make a folder for it ({folder} is a file)", out)
+        raise DataError(f"{flag}: cannot make a folder for it ({folder} is a file)", out)
 
 
 def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
@@ -151,6 +158,7 @@ def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
         torch.set_num_threads(args.threads)
     synthetic = _synthetic_options(args)
     _check_out(args.out)
+    _check_out(args.figure, "--figure")
     if synthetic:
         first = synthetic["first_seed"]
         first = first if first >= HOLD_OUT_SEED else held_out_seed(first)  # the rooms used
@@ -180,8 +188,20 @@ def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
         raise DataError(f"a model is listed twice: {' '.join(names)}")
     paths = {n: DEFAULT_MODEL if n == "shipped" else Path(n) for n in names}
     models = {n: load_model(p) for n, p in paths.items()}
-    results = evaluate_models(models, frames_for_size)
+    made = {}
+
+    def frames_once(w, h):  # the figure draws from the frames the metrics used
+        if (w, h) not in made:
+            made[w, h] = frames_for_size(w, h)
+        return made[w, h]
+    results = evaluate_models(models, frames_once)
     print(format_table(results))
+    if args.figure is not None:
+        from networks.plot import plot_predictions
+        first = models[names[0]]
+        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
+        plot_predictions(first, frames_once(first.config.width, first.config.height),
+                         args.figure, args.figure_frames)
     if args.out is not None:
         given = sys.argv[1:] if argv is None else list(argv)
         atomic_write_json(args.out, {

@@ -113,3 +113,35 @@ def test_bad_models_and_frames_are_named(tmp_path, untrained_model_path, capsys)
     assert "unknown --dataset 'kinect'; known: synthetic, folder" in capsys.readouterr().err
     assert evaluate_model.main(["--scenes", "1", "--out", str(tmp_path)]) == 2  # a folder
     assert "--out must be a file" in capsys.readouterr().err
+
+
+def test_the_figure_draws_the_first_model_on_the_evaluated_frames(tmp_path, monkeypatch):
+    import matplotlib.image
+    calls = []
+    real = evaluate_model.synthetic_frames
+
+    def counted(*a):
+        calls.append(a)
+        return real(*a)
+    monkeypatch.setattr(evaluate_model, "synthetic_frames", counted)
+    torch.manual_seed(1)
+    disc = tmp_path / "disc.pt"
+    save_checkpoint(disc, SceneCodeNet(dataclasses.replace(NetworkConfig(), code_size=0)).eval())
+    shapes = {}
+    for name, model, frames in (("coded", "shipped", 3), ("disc", str(disc), 2)):
+        figure = tmp_path / "figs" / f"{name}.png"  # its folder is made
+        evaluate_model.run(evaluate_model.parse_args(
+            ["--model", model, "--scenes", "2", "--sequence-length", "2", "--figure",
+             str(figure), "--figure-frames", str(frames)]))
+        shapes[name] = matplotlib.image.imread(figure).shape
+    assert len(calls) == 2  # once per run: the figure reuses the metrics' frames
+    # a row per frame; 7 panels with a code (truth, encoded, zero code), 5 without one
+    coded_h, coded_w = shapes["coded"][:2]
+    disc_h, disc_w = shapes["disc"][:2]
+    assert coded_h / disc_h == pytest.approx(3 / 2, rel=0.1)
+    assert coded_w / disc_w == pytest.approx(7 / 5, rel=0.1)
+
+
+def test_a_figure_folder_is_refused_before_any_work(tmp_path, capsys):
+    assert evaluate_model.main(["--scenes", "1", "--figure", str(tmp_path)]) == 2
+    assert "--figure must be a file, not a folder" in capsys.readouterr().err

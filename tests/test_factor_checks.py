@@ -6,7 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
+import factors.base
 import factors.geometric
+import factors.warp
 from factors import (CodePriorFactor, DenseFactor, DepthMeasurementFactor,
                      FixedAssociationSemanticFactor, GeometricFactor, ImageView, LabelPriorFactor,
                      PhotometricFactor, ResidualConfig, SemanticFactor, TrackingResidual)
@@ -306,3 +308,40 @@ def test_small_chunks_give_the_one_chunk_linearisation(monkeypatch):
             scale = np.abs(b).max()
             assert scale > 0, (kind, i)
             assert np.abs(a - b).max() <= 1e-12 * scale, (kind, i)
+
+
+def test_a_new_kind_without_defaults_or_config_is_named():
+    # ResidualConfig.default used to raise "ResidualConfig: no defaults for residual type
+    # 'mydepth'", naming no factor
+    class MyResidual(factors.base.DenseResidual):
+        kind = "mydepth"
+
+        def __init__(self, key, config=None):
+            config = self.begin([key], config)
+            super().__init__([key], [4], 10, 1, config)
+
+    with pytest.raises(FactorError, match=r"mydepth factor \(d3\): no config given, and "
+                                          r"residual type 'mydepth' has no defaults"):
+        MyResidual(D(3))
+    assert MyResidual(D(3), ResidualConfig(sigma=0.1)).config.sigma == 0.1
+
+
+def test_set_depth_b_before_the_camera_is_named(scene):
+    # following the factor guide's occlusion recipe in the wrong order used to raise
+    # "AttributeError: ... has no attribute 'camera'"
+    class Occluded(factors.warp.FrozenOccluder, factors.base.DenseResidual):
+        kind = "photometric"
+
+        def __init__(self, kf, depth_b, camera_first):
+            config = self.begin([D(0)], None)
+            super().__init__([D(0)], [4], 10, 1, config)
+            if camera_first:
+                self.camera = kf.camera
+            self.set_depth_b(depth_b)
+
+    depth = np.full(scene[0].camera.shape, 2.0)
+    with pytest.raises(FactorError, match=r"photometric factor \(d0\): set_depth_b needs "
+                                          r"self.camera"):
+        Occluded(scene[0], depth, camera_first=False)
+    assert Occluded(scene[0], None, camera_first=False).depth_b is None  # off: no camera needed
+    assert Occluded(scene[0], depth, camera_first=True).depth_b.shape == depth.shape
