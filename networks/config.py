@@ -6,6 +6,7 @@ config differs in a field that changes the architecture (see ``checkpoint.py``).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import MISSING, asdict, dataclass, fields
 
 from scenecode_graph.classes import NUM_CLASSES
@@ -115,6 +116,14 @@ class TrainConfig:
             raise ModelError(f"invalid lr {self.lr} or weight_decay {self.weight_decay}")
         if self.checkpoint_every < 1:
             raise ModelError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        # a negative KL or zero-code weight rewards what the loss should charge for
+        for name in ("kl_start_epoch", "kl_ramp_epochs", "kl_weight", "zero_code_weight",
+                     "jitter"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ModelError(f"TrainConfig: {name} must be finite and >= 0, got {value!r}")
+        if self.jitter >= 1:  # brightness / contrast scaled by 1 +- jitter: 1 would zero them
+            raise ModelError(f"TrainConfig: jitter must be below 1, got {self.jitter!r}")
 
     def kl_beta(self, epoch_progress: float) -> float:
         """KL weight at a (fractional) epoch: 0, then a linear ramp to ``kl_weight``."""

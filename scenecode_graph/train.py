@@ -8,6 +8,7 @@ model.pt + model.json (weights and config, what ``networks.load_model`` reads), 
 curves.png and train.log; with ``--keep-epochs`` also epochN.pt, the checkpoint at the end of
 epoch N, to choose an epoch with ``python -m scenecode_graph.evaluate_model``. ``--resume``
 continues from --out/checkpoint.pt exactly (with a larger --epochs: an ended run, further).
+``--overwrite`` starts afresh, keeping the old run's files aside until the new run starts.
 Under ``torchrun --nproc_per_node N`` it trains with DistributedDataParallel.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ import argparse
 import logging
 import os
 import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -36,15 +38,17 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", choices=("synthetic", "folder", "toy"), default="synthetic")
-    p.add_argument("--path", help="dataset root for --data folder")
+    p.add_argument("--path", help="dataset root for --data folder (only)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--num-frames", type=int_at_least(1), default=3000,
+    # None: not given (each --data refuses the others' options; the defaults are filled in)
+    p.add_argument("--num-frames", type=int_at_least(1), default=None,
                    help="synthetic/toy training frames (default 3000)")
-    p.add_argument("--val-frames", type=int_at_least(0), default=100,
+    p.add_argument("--val-frames", type=int_at_least(0), default=None,
                    help="synthetic/toy validation frames (default 100)")
-    p.add_argument("--sequence-length", type=int_at_least(1), default=20,
-                   help="synthetic frames per generated sequence (more sequences = more rooms)")
-    p.add_argument("--val-fraction", type=fraction, default=0.1,
+    p.add_argument("--sequence-length", type=int_at_least(1), default=None,
+                   help="synthetic frames per generated sequence (more sequences = more rooms; "
+                        "default 20)")
+    p.add_argument("--val-fraction", type=fraction, default=None,
                    help="share of a --data folder held out for validation, in [0, 1): its last "
                         "sequences (its last frames if it has one sequence); 0 holds out "
                         "nothing (default 0.1)")
@@ -76,12 +80,30 @@ def parse_args(argv=None):
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in an --out that holds a run (else refused: --resume "
                         "continues it)")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto (CUDA if there is one), cpu, cuda (refused without CUDA)")
+    p.add_argument("--threads", type=int_at_least(0), default=0,
+                   help="torch CPU threads (0: default)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--abort-after-step", type=int, default=None,
                    help="testing: SIGKILL itself after the first checkpoint at or past this step")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    folder = args.data == "folder"
+    others = ("num_frames", "val_frames", "sequence_length") if folder else ("path",
+                                                                           "val_fraction")
+    for name in others:  # silently ignored, one would train on other data than meant
+        if getattr(args, name) is not None:
+            p.error(f"--{name.replace('_', '-')} is not used with --data {args.data} (it is "
+                    f"for {'synthetic and toy data' if folder else '--data folder'})")
+    for name, value in DATA_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    return args
+
+
+# the data options' defaults (parse_args fills them in where not given)
+DATA_DEFAULTS = {"num_frames": 3000, "val_frames": 100, "sequence_length": 20,
+                 "val_fraction": 0.1}
 
 
 # what a training run writes into --out (--overwrite removes them first)
@@ -222,6 +244,10 @@ def main(argv=None) -> int:
 
 def run(args) -> Trainer:
     """Train as the options say; returns the Trainer (model, history)."""
+    if args.device == "cuda" and not torch.cuda.is_available():
+        from networks.training import TrainingError
+        raise TrainingError("--device cuda: this machine has no CUDA device (torch "
+                            f"{torch.__version__}); use --device cpu or auto")
     if args.threads:
         torch.set_num_threads(args.threads)
     device, rank = setup_distributed(args.device)
@@ -251,11 +277,9 @@ def run(args) -> Trainer:
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
                             "to continue it, --overwrite to start afresh, or another --out")
+    replaced = None
     if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays
-        for name in RUN_FILES:
-            (out / name).unlink(missing_ok=True)
-        for kept in kept_epoch_files(out):
-            kept.unlink()
+        replaced = set_aside_old_run(out)
     handlers = []
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -266,14 +290,54 @@ def run(args) -> Trainer:
             log.addHandler(h)
         log.setLevel(logging.INFO)
     try:
-        return _train(args, out, device, rank, net_cfg, train_cfg)
+        return _train(args, out, device, rank, net_cfg, train_cfg,
+                      started=lambda: discard_old_run(replaced))
     finally:
         for h in handlers:
             log.removeHandler(h)
             h.close()
+        if replaced is not None and replaced.exists():  # stopped before the new run began
+            restore_old_run(replaced, out)
 
 
-def _train(args, out, device, rank, net_cfg, train_cfg):
+# where --overwrite keeps the old run's files until the new run has its data and starts
+REPLACED_RUN = ".replaced_run"
+
+
+def set_aside_old_run(out: Path):
+    """Move the files of the run in ``out`` (RUN_FILES, epochN.pt) into ``out/.replaced_run``;
+    returns that folder, or None if there were none. A folder left there by a stop that could
+    not restore it (SIGKILL) is refused: it may hold the only copy of a run."""
+    from networks.training import TrainingError
+    aside = out / REPLACED_RUN
+    if aside.exists():
+        raise TrainingError(f"{aside} holds the files of a run that an earlier --overwrite set "
+                            f"aside and was stopped before it could put back: move them into "
+                            f"{out} (or delete the folder), then run again")
+    old = [out / name for name in RUN_FILES if (out / name).exists()] + kept_epoch_files(out)
+    if not old:
+        return None
+    aside.mkdir()
+    for path in old:
+        os.replace(path, aside / path.name)  # same folder tree: a rename, nothing copied
+    return aside
+
+
+def discard_old_run(aside) -> None:
+    """The new run has its data and starts writing: the old one's files go."""
+    if aside is not None and aside.exists():
+        shutil.rmtree(aside)
+        log.info("--overwrite: removed the previous run's files")
+
+
+def restore_old_run(aside: Path, out: Path) -> None:
+    """Put the old run's files back (over the stopped new run's train.log)."""
+    for path in aside.iterdir():
+        os.replace(path, out / path.name)
+    aside.rmdir()
+
+
+def _train(args, out, device, rank, net_cfg, train_cfg, started=lambda: None):
     if rank == 0:
         log.info("command: %s", " ".join(sys.argv))
         log.info("network %s", net_cfg.to_dict())
@@ -299,6 +363,8 @@ def _train(args, out, device, rank, net_cfg, train_cfg):
         log.info("%d training images (%d per process), %d validation, %d steps per epoch, "
                  "device %s", len(train), trainer.per_rank, 0 if val is None else len(val),
                  trainer.steps_per_epoch, device)
+
+    started()  # the data is loaded and the trainer built: nothing left to refuse
 
     def on_epoch(record):
         plot_history(trainer.history, out / "curves.png")

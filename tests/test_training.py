@@ -23,6 +23,9 @@ TINY = ["--data", "toy", "--width", str(W), "--height", str(H), "--decoder-width
         "--code-size", "4", "--num-frames", "24", "--val-frames", "4", "--batch-size", "4",
         "--epochs", "2", "--checkpoint-every", "2", "--kl-start-epoch", "0.5",
         "--kl-ramp-epochs", "1", "--no-progress", "--threads", "1"]
+# the network and batch of TINY, for --data folder (which refuses the frame counts of toy data)
+FOLDER_TINY = ["--width", str(W), "--height", str(H), "--decoder-width", "8", "--code-size", "4",
+               "--batch-size", "4"]
 
 
 def tiny_cfg(**kw):
@@ -246,9 +249,8 @@ def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
     writer = FolderWriter(tmp_path / "ds")
     for s in range(3):
         writer.write_sequence(f"seq_{s:03d}", toy_frames(4, 2 * W, 2 * H, seed=s))
-    args = TINY[TINY.index("--width"):]  # everything but --data toy
     assert main(["--data", "folder", "--path", str(tmp_path / "ds"), "--epochs", "1",
-                 "--out", str(tmp_path / "out"), *args[:args.index("--epochs")]]) == 0
+                 "--out", str(tmp_path / "out"), *FOLDER_TINY]) == 0
     log = (tmp_path / "out" / "train.log").read_text()
     assert "8 training images (8 per process), 4 validation" in log  # frames resized to 64x32
     assert "val zero_code(" in log
@@ -263,8 +265,7 @@ def test_val_fraction_zero_holds_out_nothing_and_a_bad_one_is_refused(tmp_path, 
     writer = FolderWriter(tmp_path / "ds")
     for s in range(3):
         writer.write_sequence(f"seq_{s:03d}", toy_frames(4, W, H, seed=s))
-    args = TINY[TINY.index("--width"):TINY.index("--epochs")]
-    folder = ["--data", "folder", "--path", str(tmp_path / "ds"), "--epochs", "1", *args]
+    folder = ["--data", "folder", "--path", str(tmp_path / "ds"), "--epochs", "1", *FOLDER_TINY]
     assert main(folder + ["--out", str(tmp_path / "out"), "--val-fraction", "0"]) == 0
     assert "12 training images (12 per process), 0 validation" in (
         tmp_path / "out" / "train.log").read_text()
@@ -303,3 +304,70 @@ def test_a_non_finite_gradient_stops_before_the_step_and_keeps_the_last_checkpoi
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())  # no step taken
     state = read_checkpoint(tmp_path / "checkpoint.pt")["train"]
     assert state["step"] == 1
+
+
+def test_overwrite_keeps_the_old_run_until_the_new_one_starts(tmp_path, capsys, monkeypatch):
+    import scenecode_graph.train as train_cli
+    out = tmp_path / "run"
+    assert main(TINY + ["--out", str(out), "--epochs", "1", "--keep-epochs"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"checkpoint.pt", "model.pt", "epoch1.pt", "train.log"} <= set(before)
+    # refused only once the data is there (batch larger than the frames): it used to remove
+    # the old run first and leave only the new train.log
+    assert main(TINY + ["--out", str(out), "--overwrite", "--batch-size", "100"]) == 2
+    assert "fewer than one batch of 100" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # a Ctrl-C while the new run's data is made: the old run is put back too
+    def interrupted(*a):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_cli, "load_data", interrupted)
+    with pytest.raises(KeyboardInterrupt):  # run, not main: main ends the process by SIGINT
+        train_cli.run(train_cli.parse_args(TINY + ["--out", str(out), "--overwrite"]))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    monkeypatch.undo()
+    # files set aside by a stop that could not put them back (SIGKILL) are never deleted
+    (out / train_cli.REPLACED_RUN).mkdir()
+    assert main(TINY + ["--out", str(out), "--overwrite"]) == 2
+    assert ".replaced_run holds the files of a run" in capsys.readouterr().err
+    (out / train_cli.REPLACED_RUN).rmdir()
+    assert main(TINY + ["--out", str(out), "--overwrite", "--epochs", "1", "--seed", "1"]) == 0
+    assert (out / "model.pt").read_bytes() != before["model.pt"]  # another seed's model
+    assert not (out / "epoch1.pt").exists() and not (out / train_cli.REPLACED_RUN).exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--data", "toy", "--path", "/nonexistent"], "--path is not used with --data toy"),
+    (["--val-fraction", "0.2"], "--val-fraction is not used with --data synthetic"),
+    (["--data", "folder", "--path", "x", "--num-frames", "10"],
+     "--num-frames is not used with --data folder"),
+    (["--data", "folder", "--path", "x", "--sequence-length", "5"],
+     "--sequence-length is not used with --data folder"),
+    (["--threads", "-1"], "--threads: invalid int>=0 value"),
+    (["--device", "tpu"], "--device: invalid choice"),
+])
+def test_options_for_other_data_or_out_of_range_are_refused(tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit):  # argparse: before any data is made
+        main(["--out", str(tmp_path / "r")] + extra)
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--kl-weight", "-1"], "kl_weight must be finite and >= 0, got -1.0"),
+    (["--zero-code-weight", "-3"], "zero_code_weight must be finite and >= 0"),
+    (["--kl-start-epoch", "-4"], "kl_start_epoch must be finite and >= 0"),
+    (["--jitter", "-5"], "jitter must be finite and >= 0"),
+    (["--jitter", "1"], "jitter must be below 1"),
+    (["--kl-weight", "nan"], "kl_weight must be finite"),
+])
+def test_training_weights_that_would_reward_the_loss_are_refused(tmp_path, capsys, extra,
+                                                                 message):
+    assert main(TINY + ["--out", str(tmp_path / "r")] + extra) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
+def test_device_cuda_without_cuda_is_refused(tmp_path, capsys):
+    assert main(TINY + ["--out", str(tmp_path / "r"), "--device", "cuda"]) == 2
+    assert "--device cuda: this machine has no CUDA device" in capsys.readouterr().err
