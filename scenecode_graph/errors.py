@@ -65,7 +65,8 @@ def _terminate(signum, frame):
 
 def run_cli(body, argv=None) -> int:
     """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
-    status 2 (a clear message naming the file or value, not a traceback).
+    status 2 (a clear message naming the file or value, not a traceback), an OSError (a full
+    disk, a folder removed under the run) as ``error: PATH: reason`` and exit status 1.
 
     Ctrl-C and SIGTERM unwind the body (its ``finally`` blocks and context managers run, so
     atomic writes stay whole and a recording is kept apart), print one line instead of a
@@ -87,6 +88,10 @@ def run_cli(body, argv=None) -> int:
     except SceneCodeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the machine, not the input: a full disk, a vanished folder
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:
         signum = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
         print("interrupted: stopped before the end; every file written so far is complete "

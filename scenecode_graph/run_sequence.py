@@ -11,7 +11,8 @@ into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 none). Every file is written atomically; the trajectory, keyframe list and PNGs are refreshed
 after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
 leaves complete files. A run first removes an earlier run's files from --out (its own names
-only); while it runs it holds ``.scenecode_graph.lock`` there, so that a second run into the
+only, and only in a folder a run marked with ``.run_sequence``: elsewhere such files are
+refused); while it runs it holds ``.scenecode_graph.lock`` there, so that a second run into the
 same folder, of this command or of fuse_labels / two_view (which take the same lock), is
 refused. After the last frame all keyframes
 are refined together once (``--no-final-refinement`` skips that).
@@ -134,6 +135,9 @@ TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", 
 RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING,
              partial_recording_path(Path(RECORDING)).name)
 KEYFRAME_DIR = "keyframes"
+# written into --out before a run's first output: only a folder holding it has its files
+# removed by the next run (files of those names without it are someone else's, and refused)
+RUN_MARKER = ".run_sequence"
 
 
 def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
@@ -161,18 +165,26 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
 def clear_previous_run(out: Path) -> int:
     """Remove what an earlier run wrote into ``out`` (this command's own file names only, and
     temp files a killed run left), so that the folder never mixes two runs: keyframe PNGs of
-    another run, or its metrics beside an interrupted run's trajectory. Returns the count."""
+    another run, or its metrics beside an interrupted run's trajectory; then mark ``out`` as
+    this command's (RUN_MARKER). Files of those names in a folder without the marker were not
+    written by a run: DataError, nothing removed. Returns the count removed."""
+    from .atomic import atomic_write_text
     old = [out / name for name in RUN_FILES]
     for name in RUN_FILES:
         old += out.glob(f".{name}.*.tmp")
     old += (out / KEYFRAME_DIR).glob("kf_[0-9]*_*.png")
     old += (out / KEYFRAME_DIR).glob(".kf_[0-9]*_*.png.*.tmp")
-    removed = 0
+    old = [path for path in old if path.is_file()]
+    if old and not (out / RUN_MARKER).is_file():
+        names = ", ".join(str(path.relative_to(out)) for path in old[:3])
+        raise DataError(f"holds {names}{' ...' if len(old) > 3 else ''}, which no "
+                        f"run_sequence run wrote there (no {RUN_MARKER} marker): choose another "
+                        f"--out, or move those files away", out)
     for path in old:
-        if path.is_file():
-            path.unlink()
-            removed += 1
-    return removed
+        path.unlink()
+    atomic_write_text(out / RUN_MARKER, "scenecode_graph.run_sequence writes this folder; "
+                                        "the next run into it replaces its files\n")
+    return len(old)
 
 
 def check_readable(source, indices, need: int = 2) -> None:
@@ -241,7 +253,8 @@ def run(args) -> dict:
         from .oracle import OracleDecoder
         decoder = OracleDecoder(levels=4)
     config = slam_config(args)
-    check_out_folder(args.out)  # before the rerun target, which lies inside it by default
+    # before the rerun target, which lies inside it by default
+    check_out_folder(args.out, subfolders=(KEYFRAME_DIR,))
     target = rerun_target(args)
     if target is not None:
         check_target(target)  # a bad target is refused before the old run is cleared

@@ -44,8 +44,9 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     for kind in ("photometric", "geometric", "code_prior"):  # and STAGE/KIND
         assert f"factor_errors/geometry/{kind}" in entities, sorted(entities)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
-    # nor where the atomic writers put theirs, beside their files; the lock file stays
-    assert [p.name for p in out.glob(".*")] == [".scenecode_graph.lock"]
+    # nor where the atomic writers put theirs, beside their files; the lock file and the
+    # run's marker stay
+    assert sorted(p.name for p in out.glob(".*")) == [".run_sequence", ".scenecode_graph.lock"]
     assert not list((out / "keyframes").glob(".*"))
 
 
@@ -374,6 +375,13 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
         path.write_text("from an earlier run")
     mine = out / "notes.txt"  # not this command's: kept
     mine.write_text("a user's file")
+    # files of a run's names in a folder that no run marked are someone else's: refused
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", "off", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and all(p.exists() for p in stale)
+    assert "which no run_sequence run wrote there (no .run_sequence marker)" in err
+    (out / run_sequence.RUN_MARKER).write_text("an earlier run's marker")
     # a malformed rerun target is refused before anything is removed
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "bogus", "--quiet"])
@@ -403,6 +411,7 @@ def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("the running run's")
+    (out / run_sequence.RUN_MARKER).write_text("the running run's marker")
     args = ["--oracle", "--frames", "6", "--model", str(untrained_model_path), "--out", str(out),
             "--rerun", "off", "--quiet", "--no-final-refinement"]
     with output_folder_lock(out, "run_sequence"):  # stands for a run still going
@@ -462,3 +471,25 @@ def test_a_signal_stops_a_run_with_one_line_and_its_files_whole(tmp_path, untrai
     assert rows and all(len(r) == 8 for r in rows)  # whole lines only
     assert (out / "run.partial.rrd").is_file() and not (out / "run.rrd").exists()
     assert not (out / "metrics.json").exists()
+
+
+def test_a_file_where_the_keyframes_folder_goes_is_refused_before_any_work(
+        tmp_path, untrained_model_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keyframes").write_text("a file")  # used to end in FileExistsError, after the run
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--rerun", "off", "--quiet"])
+    assert rc == 2
+    assert "o/keyframes: is a file where the outputs' folder keyframes/ goes" in \
+        capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keyframes"]
+
+
+def test_an_os_error_while_writing_is_one_line_naming_the_path(capsys):
+    from scenecode_graph.errors import run_cli
+
+    def body(_):
+        raise FileExistsError(17, "File exists", "o/keyframes")
+    assert run_cli(body) == 1
+    assert capsys.readouterr().err == "error: o/keyframes: File exists\n"

@@ -1,0 +1,225 @@
+"""The benchmarks' command lines: bad input is one ``error:`` line naming the option, file or
+value (exit status 2, no traceback), counts below their minimum are refused by name before
+anything is measured or written, and ``--result-name`` sends a trial run's files to a name of
+its own (figures beside the JSON, wherever the command runs from)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import gtsam
+import pytest
+
+import benchmarks.common
+from benchmarks import (code_capacity, factor_speed, label_fusion, precompute_speed,
+                        render_speed, slam, train_speed, two_view)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def results_dir(tmp_path, monkeypatch):
+    """RESULTS_DIR in a temporary folder, and the working directory in another one (so that a
+    file written relative to the working directory shows)."""
+    results = tmp_path / "results"
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", results)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    return results
+
+
+def _refused(main, argv, capsys) -> str:
+    """main(argv) must exit with status 2 and one error on stderr, not a traceback."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error:" in err
+    return err
+
+
+@pytest.mark.parametrize("module, extra", [
+    (two_view, ["--pairs", "1"]),
+    (slam, ["--sequences", "1", "--frames", "2", "--modes", "mono"]),
+    (label_fusion, ["--references", "1", "--figures", "0"]),
+    (precompute_speed, ["--frames", "1"]),
+])
+def test_a_missing_model_is_one_error_line_naming_it(module, extra, results_dir, tmp_path,
+                                                     capsys):
+    missing = tmp_path / "nonexistent.pt"
+    err = _refused(module.main, [*extra, "--model", str(missing)], capsys)
+    assert f"error: {missing}: model file not found" in err
+    assert not results_dir.exists() or not list(results_dir.glob("*.json"))
+
+
+def test_the_command_line_exits_with_status_2_and_no_traceback(tmp_path):
+    missing = tmp_path / "nonexistent.pt"
+    run = subprocess.run([sys.executable, "-m", "benchmarks.two_view", "--model", str(missing)],
+                         cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    assert run.stderr.strip() == f"error: {missing}: model file not found"
+
+
+@pytest.mark.parametrize("module, argv, named", [
+    (slam, ["--baseline", "bogus"], "argument --baseline: invalid choice: 'bogus'"),
+    (slam, ["--merge", "nope"], "nope.json: --merge: no such result"),
+    (slam, ["--merge", "a", "b", "--result-name", "a"], "--result-name a is one of the --merge"),
+    (slam, ["--photometric-occlusion", "-1"], "--photometric-occlusion -1.0"),
+    (precompute_speed, ["--threads", "0"], "argument --threads: must be >= 1, got 0"),
+    (precompute_speed, ["--frames", "1", "--batch-size", "2"], "--frames 1 is fewer than "
+                                                               "--batch-size 2"),
+    (train_speed, ["--configs", "resnet_tiny"], "argument --configs: 'resnet_tiny'"),
+    (train_speed, ["--configs", "resnet99:8"], "--configs resnet99:8"),
+    (train_speed, ["--width", "100"], "--width 100"),
+    (render_speed, ["--frames", "2", "--seeds", "3"], "--frames 2 is fewer than --seeds 3"),
+    (two_view, ["--result-name", "../two_view"], "argument --result-name: '../two_view'"),
+    (label_fusion, ["--result-name", "a/b"], "argument --result-name: 'a/b'"),
+])
+def test_bad_values_are_refused_by_name(module, argv, named, results_dir, capsys):
+    err = _refused(module.main, argv, capsys)
+    assert named in err
+    assert not results_dir.exists()  # refused before anything is written
+
+
+def test_merge_refuses_a_part_that_is_not_a_slam_result(results_dir, capsys):
+    results_dir.mkdir()
+    (results_dir / "broken.json").write_text("{not json")
+    (results_dir / "other.json").write_text(json.dumps({"command": "x", "pairs": 2}))
+    assert "broken.json: --merge: cannot read it" in _refused(
+        slam.main, ["--merge", "broken"], capsys)
+    assert "other.json: --merge: not a result of benchmarks.slam" in _refused(
+        slam.main, ["--merge", "other"], capsys)
+
+
+def test_an_output_path_of_the_wrong_kind_is_refused_before_the_work(results_dir, tmp_path,
+                                                                    capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    err = _refused(label_fusion.main, ["--references", "1", "--figures", "0", "--out",
+                                       str(afile)], capsys)
+    assert f"--out: {afile} is a file, not a folder" in err
+    assert f"error: {afile}: --runs: not a folder" in _refused(
+        code_capacity.main, ["--runs", str(afile)], capsys)
+    assert f"error: {tmp_path}: --out: a folder, not a file" in _refused(
+        factor_speed.main, ["--out", str(tmp_path)], capsys)
+    assert afile.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize("module, option, value", [
+    (render_speed, "--frames", "0"), (render_speed, "--seeds", "0"),
+    (render_speed, "--width", "0"),
+    (factor_speed, "--repeats", "0"),
+    (slam, "--sequences", "0"), (slam, "--frames", "1"),
+    (two_view, "--pairs", "0"), (two_view, "--gap", "0"),
+    (precompute_speed, "--frames", "0"), (precompute_speed, "--levels", "0"),
+    (precompute_speed, "--batch-size", "0"),
+    (train_speed, "--steps", "0"), (train_speed, "--batch-size", "0"),
+    (train_speed, "--threads", "0"),
+    (code_capacity, "--epochs", "0"), (code_capacity, "--num-frames", "0"),
+    (code_capacity, "--test-frames", "0"), (code_capacity, "--sizes", "-1"),
+    (code_capacity, "--kl-start-epoch", "-1"),
+    (label_fusion, "--references", "0"), (label_fusion, "--figures", "-1"),
+    (label_fusion, "--jobs", "0"),
+])
+def test_counts_below_their_minimum_are_refused_by_name(module, option, value, results_dir,
+                                                        capsys):
+    err = _refused(module.main, [option, value], capsys)
+    assert f"argument {option}:" in err
+    assert not results_dir.exists()  # nothing measured, nothing written
+
+
+def test_precompute_levels_beyond_the_models_pyramid_are_refused(results_dir,
+                                                                 untrained_model_path, capsys):
+    err = _refused(precompute_speed.main, ["--model", str(untrained_model_path), "--frames", "1",
+                                           "--levels", "7"], capsys)
+    assert "--levels 7: the model's 128x96 halves evenly into 6 pyramid levels at most" in err
+
+
+def _written(results_dir) -> set:
+    return {p.name for p in results_dir.iterdir()}
+
+
+def test_render_speed_result_name(results_dir):
+    render_speed.main(["--frames", "1", "--seeds", "1", "--width", "16", "--height", "12",
+                       "--result-name", "trial"])
+    assert _written(results_dir) == {"trial.json"}
+    data = json.loads((results_dir / "trial.json").read_text())
+    assert (data["frames"], data["resolution"]) == (1, "16x12")
+
+
+def test_precompute_speed_result_name(results_dir, untrained_model_path):
+    precompute_speed.main(["--model", str(untrained_model_path), "--frames", "1", "--levels", "1",
+                           "--threads", "1", "--result-name", "trial"])
+    assert _written(results_dir) == {"trial.json"}
+    data = json.loads((results_dir / "trial.json").read_text())
+    assert (data["keyframes"], data["levels"], data["model"]) == (1, 1, str(untrained_model_path))
+
+
+def test_train_speed_result_name(results_dir):
+    train_speed.main(["--configs", "resnet_tiny:8", "--width", "32", "--height", "32",
+                      "--batch-size", "2", "--steps", "1", "--threads", "1",
+                      "--result-name", "trial"])
+    assert _written(results_dir) == {"trial.json"}
+    data = json.loads((results_dir / "trial.json").read_text())
+    assert set(data["results"]) == {"resnet_tiny:8"} and data["batch_size"] == 2
+
+
+def test_two_view_result_name(results_dir, untrained_model_path, monkeypatch):
+    """The run's plumbing, with the two-view optimisation (seconds a pair) replaced by its
+    start: identity motion and the frames' own depth and labels."""
+    def start(model, a, b, config):
+        frames = (a, b)
+        kmap = SimpleNamespace(depth=lambda k, zero_code: frames[k].depth,
+                               labels=lambda k, zero_code: frames[k].labels)
+        return SimpleNamespace(T_ba=gtsam.Pose3(), kmap=kmap)
+
+    monkeypatch.setattr(two_view, "two_view_sfm", start)
+    two_view.main(["--pairs", "1", "--gap", "1", "--model", str(untrained_model_path),
+                   "--result-name", "trial"])
+    assert _written(results_dir) == {"trial.json"}
+    data = json.loads((results_dir / "trial.json").read_text())
+    assert data["pairs"] == 1 and data["depth_abs_rel"]["optimised"] == pytest.approx(0)
+
+
+def test_code_capacity_result_name_and_its_figure_beside_the_json(results_dir,
+                                                                   untrained_model_path,
+                                                                   monkeypatch):
+    """Training replaced by an untrained model's folder; the figure follows RESULTS_DIR and the
+    result's name, not the working directory."""
+    monkeypatch.setattr(code_capacity, "train", lambda size, args: untrained_model_path.parent)
+    code_capacity.main(["--sizes", "8", "--test-frames", "1", "--result-name", "trial"])
+    assert _written(results_dir) == {"trial.json", "trial.png"}
+    assert set(json.loads((results_dir / "trial.json").read_text())) >= {"8", "shipped_model"}
+    assert not any(Path.cwd().iterdir())
+
+
+@pytest.mark.parametrize("module, default", [
+    (two_view, "two_view"), (render_speed, "render_speed"), (slam, "slam"),
+    (precompute_speed, "precompute_speed"), (train_speed, "train_speed"),
+    (code_capacity, "code_capacity"),
+])
+def test_the_default_result_name_is_the_benchmarks_own(module, default, capsys):
+    with pytest.raises(SystemExit) as exc:
+        module.main(["--help"])
+    assert exc.value.code == 0
+    assert f"(default: {default};" in " ".join(capsys.readouterr().out.split())
+
+
+def test_label_fusion_figures_follow_the_results_folder(results_dir, tmp_path, capsys):
+    """Without --out the example figures' folder is made beside the JSON (RESULTS_DIR), not under
+    the working directory; it is made (and so checked) before the model is loaded."""
+    missing = tmp_path / "nonexistent.pt"
+    _refused(label_fusion.main, ["--references", "1", "--figures", "1", "--model", str(missing)],
+             capsys)
+    assert (results_dir / "label_fusion_figures").is_dir()
+    assert not any(Path.cwd().iterdir())
+    _refused(label_fusion.main, ["--references", "1", "--figures", "1", "--model", str(missing),
+                                 "--out", str(tmp_path / "figs")], capsys)
+    assert (tmp_path / "figs" / "label_fusion_figures").is_dir()
+
+
+def test_main_still_returns_its_result(results_dir):
+    """run_main hands the body's return value back (label_fusion's callers use its dict)."""
+    assert benchmarks.common.run_main(lambda argv: {"argv": argv}, ["x"]) == {"argv": ["x"]}
