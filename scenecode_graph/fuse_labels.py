@@ -22,6 +22,7 @@ from typing import List, Sequence
 import numpy as np
 
 from .data.frame import Frame
+from .data.sources import LOADERS
 from .errors import ConfigError, DataError, FactorError, run_cli
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
@@ -37,6 +38,11 @@ def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[F
     return [FusionView(d, f.depth.astype(np.float64), f.pose) for d, f in zip(decodings, frames)]
 
 
+# the sources whose frames carry no pose (NYUv2's labelled set: single images)
+POSELESS = ("nyuv2",)
+FUSION_DATASETS = tuple(k for k in LOADERS if k not in POSELESS)
+
+
 def main(argv=None) -> int:
     return run_cli(_main, argv)
 
@@ -50,7 +56,7 @@ def _main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", default="synthetic",
                    help="synthetic (the first held-out room) | folder | tum | 7scenes | "
-                        "scenenet | nyuv2")
+                        "scenenet (nyuv2 has no poses)")
     p.add_argument("--path", default=None,
                    help="one sequence's folder (not needed for synthetic)")
     p.add_argument("--frames", type=int, nargs="+", default=[0, 2, 4],
@@ -76,7 +82,11 @@ def _main(argv=None) -> int:
                               ).with_semantic_huber(args.semantic_huber)
     except (ConfigError, FactorError) as exc:
         p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
-    cli_synthetic_options(args.dataset, args.path, {}, {})  # a known kind; --path needs it
+    if args.dataset in POSELESS:  # would fail at the first view, after the model is loaded
+        p.error(f"--dataset {args.dataset}: its frames are single images without camera "
+                f"poses, and label fusion needs a pose and depth for every view: use "
+                f"{' | '.join(FUSION_DATASETS)}")
+    cli_synthetic_options(args.dataset, args.path, {}, {}, FUSION_DATASETS)  # --path needs it
     model = load_model(args.model)
     options = {}
     if args.dataset == "synthetic":  # a held-out room, as run_sequence's default

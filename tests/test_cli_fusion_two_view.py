@@ -207,3 +207,17 @@ def test_fuse_labels_refuses_a_repeated_frame(capsys):
     with pytest.raises(SystemExit):
         fuse_labels.main(["--frames", "0", "2", "0"])
     assert "--frames: index 0 is given more than once" in capsys.readouterr().err
+
+
+def test_fuse_labels_refuses_a_source_without_poses_before_loading_a_model(tmp_path, capsys):
+    # NYUv2's labelled set is single images: it used to fail at the first view, after the
+    # model had loaded, with "needs a depth image and a pose for every frame"
+    with pytest.raises(SystemExit) as exc:
+        fuse_labels.main(["--dataset", "nyuv2", "--path", str(tmp_path / "nyu.mat"),
+                          "--frames", "0", "1", "--model", str(tmp_path / "no_model.pt"),
+                          "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--dataset nyuv2: its frames are single images without camera poses" in err
+    assert "synthetic | folder | tum | 7scenes | scenenet" in err
+    assert not (tmp_path / "o").exists()
