@@ -131,7 +131,7 @@ def parse_target(target: str) -> Tuple[str, Optional[str]]:
     if target.startswith("save:"):
         if not target[5:]:
             raise DataError(f"rerun target {target!r}: give a file, e.g. save:run.rrd")
-        return "save", target[5:]
+        return "save", str(Path(target[5:]).expanduser())  # no shell expands '~' after 'save:'
     if target == "spawn":
         return "spawn", None
     if target == "connect" or target.startswith("connect:"):

@@ -386,7 +386,8 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
         metrics["final_refinement_seconds"] = refine_seconds
     write_outputs(out, slam, frames_by_index, metrics)
     logger.close()
-    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons))
+    lost = len(frames_by_index) - len(slam.trajectory)  # read, but not tracked
+    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons, lost))
     return metrics
 
 
@@ -400,11 +401,13 @@ def keyframes_moved_by(stages) -> List[int]:
     return sorted(touched - {i for a in stages for i in a.graph.held})
 
 
-def summary(m, frames, keyframes, skipped, out, reasons=None) -> str:
-    """The closing lines; ``reasons`` (metric -> why it is None) adds one line per metric."""
+def summary(m, frames, keyframes, skipped, out, reasons=None, lost: int = 0) -> str:
+    """The closing lines; ``reasons`` (metric -> why it is None) adds one line per metric;
+    ``lost``: frames read but rejected by tracking (not in the trajectory)."""
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
-    lines = [f"frames {frames} ({skipped} skipped on reading), keyframes {keyframes}, "
+    lines = [f"frames {frames} ({skipped} skipped on reading, {lost} lost by tracking), "
+             f"keyframes {keyframes}, "
              f"{f(m['frames_per_second'], '.1f')} frames/s"
              + (f", final refinement {m['final_refinement_seconds']:.1f} s"
                 if "final_refinement_seconds" in m else ""),

@@ -134,3 +134,15 @@ def test_synthetic_sequence_round_trips_through_the_folder_format(tmp_path):
         assert np.abs(a.depth - b.depth).max() <= 0.5 / 5000 + 1e-6
         np.testing.assert_array_equal(a.labels, b.labels)
         assert a.pose.equals(b.pose, 1e-6) and b.camera == a.camera
+
+
+def test_a_sequence_folder_gets_a_plain_folders_mode(tmp_path):
+    # mkdtemp's 0700 used to stay on the sequence folder: a shared dataset was unreadable
+    import os
+    import stat
+    umask = os.umask(0o022)
+    try:
+        FolderWriter(tmp_path).write_sequence("a", make_frames(1, 0))
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "a").stat().st_mode) == 0o755

@@ -195,3 +195,11 @@ def test_ground_truth_is_drawn_in_the_estimates_frame(tmp_path):
     np.testing.assert_allclose(drawn, tracked, atol=1e-6)
     np.testing.assert_allclose(tracked[-1], start.between(gt[-1]).translation(), atol=1e-6)
     assert np.linalg.norm(drawn[0]) < 1e-6  # not at the dataset's (4.0, 1.2, 1.3)
+
+
+def test_a_save_target_expands_the_home_folder(monkeypatch, tmp_path):
+    from scenecode_graph.rerun_log import parse_target
+    monkeypatch.setenv("HOME", str(tmp_path))
+    # after "save:" no shell expands "~": it used to make a folder named "~"
+    assert parse_target("save:~/runs/x.rrd") == ("save", str(tmp_path / "runs" / "x.rrd"))
+    assert parse_target("save:out/run.rrd") == ("save", "out/run.rrd")

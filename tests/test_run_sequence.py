@@ -493,3 +493,15 @@ def test_an_os_error_while_writing_is_one_line_naming_the_path(capsys):
         raise FileExistsError(17, "File exists", "o/keyframes")
     assert run_cli(body) == 1
     assert capsys.readouterr().err == "error: o/keyframes: File exists\n"
+
+
+def test_the_summary_counts_frames_lost_by_tracking():
+    # a run whose tracker rejected 2 of 3 frames used to say "frames 3 (0 skipped on reading)"
+    metrics = dict.fromkeys(["frames_per_second", "ate_rmse_m", "ate_rmse_sim3_m",
+                             "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
+                             "miou_zero_code", "miou_fused"])
+    text = run_sequence.summary(metrics, 3, 1, 0, "out", {"ate_rmse_m": "one frame tracked"},
+                                lost=2)
+    assert text.splitlines()[0].startswith("frames 3 (0 skipped on reading, 2 lost by "
+                                           "tracking), keyframes 1")
+    assert "ate_rmse_m n/a: one frame tracked" in text

@@ -287,6 +287,10 @@ class FolderWriter:
         self._index()
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=str(self.root)))
         try:
+            # mkdtemp makes it 0700: give the sequence a plain folder's mode (umask applied)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)
             self._write_frames(tmp, name, frames, camera)
             if overwrite and final.exists():
                 trash = self.root / f".{name}.{uuid.uuid4().hex}.old"
