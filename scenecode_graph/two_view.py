@@ -27,6 +27,7 @@ import numpy as np
 
 from .data.frame import Frame
 from .errors import DataError, run_cli
+from .geometry import PinholeCamera
 from .graph_builder import overlap
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
@@ -107,7 +108,6 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.image_io import read_rgb
-    from .geometry import PinholeCamera
     from .outputs import output_folder_lock
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
@@ -132,7 +132,7 @@ def _main(argv=None) -> int:
         if sizes[0] != (w, h):  # one camera: the factors need the two views' intrinsics equal
             raise DataError(f"is {w}x{h}, {args.image_a} is {sizes[0][0]}x{sizes[0][1]}: "
                             "two_view needs two images of the same camera and size", path)
-        cam = (PinholeCamera(*args.intrinsics, w, h) if args.intrinsics
+        cam = (intrinsics_camera(args.intrinsics, w, h, path) if args.intrinsics
                else PinholeCamera.from_fov(w, h, args.hfov))
         frames.append(Frame(rgb, cam, source=str(path)).validate()
                       .resized(model.config.width, model.config.height))
@@ -143,6 +143,20 @@ def _main(argv=None) -> int:
         result = two_view_sfm(model, frames[0], frames[1], config)
         write_two_view_outputs(out, result)
     return 0
+
+
+def intrinsics_camera(intrinsics, w: int, h: int, path) -> PinholeCamera:
+    """The camera of ``--intrinsics FX FY CX CY`` for a w x h image: a bad value or a
+    principal point outside the image (intrinsics of another resolution) is a DataError
+    naming the option and the image."""
+    try:
+        cam = PinholeCamera(*intrinsics, w, h)
+    except DataError as exc:
+        raise DataError(f"--intrinsics: {exc}", path) from None
+    if not (0 <= cam.cx <= w and 0 <= cam.cy <= h):
+        raise DataError(f"--intrinsics: principal point ({cam.cx:g}, {cam.cy:g}) lies outside "
+                        f"the {w}x{h} image (intrinsics of another resolution?)", path)
+    return cam
 
 
 def write_two_view_outputs(out: Path, result) -> None:

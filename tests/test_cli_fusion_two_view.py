@@ -221,3 +221,20 @@ def test_fuse_labels_refuses_a_source_without_poses_before_loading_a_model(tmp_p
     assert "--dataset nyuv2: its frames are single images without camera poses" in err
     assert "synthetic | folder | tum | 7scenes | scenenet" in err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("intrinsics, message", [
+    (["525", "525", "319.5", "239.5"], "principal point (319.5, 239.5) lies outside the 128x96"),
+    (["-1", "1", "1", "1"], "--intrinsics: invalid camera intrinsics fx=-1.0"),
+])
+def test_two_view_refuses_intrinsics_that_do_not_fit_the_image(
+        tmp_path, untrained_model_path, capsys, intrinsics, message):
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    for path in (a, b):
+        cv2.imwrite(str(path), np.zeros((96, 128, 3), np.uint8))
+    rc = two_view.main([str(a), str(b), "--intrinsics", *intrinsics, "--model",
+                        str(untrained_model_path), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err and str(a) in err
+    assert not (tmp_path / "o").exists()
