@@ -604,3 +604,26 @@ def test_a_users_own_variables_of_other_types_are_solved_and_anchored(method):
     np.testing.assert_allclose(result.values.atPoint3(p), 1.0, atol=0.02)
     assert result.errors[-1] < 0.05 * result.errors[0]
     assert any("indeterminate" in f for f in result.faults)
+
+
+def test_elementwise_fusion_warps_the_other_view_where_it_really_lands():
+    from scenecode_graph.label_fusion import FusionView, warped_probabilities
+    from scenecode_graph.linear_decoding import softmax
+    from scenecode_graph.oracle import oracle_decoding
+    frames = list(SyntheticSequence(seed=5, num_frames=3, width=64, height=48, baseline="small"))
+    rng = np.random.default_rng(0)
+    views = [FusionView(oracle_decoding(f, rng, np.zeros(4), np.zeros(6)), f.depth.astype(float),
+                        f.pose) for f in (frames[0], frames[2])]  # zero code = the truth
+    probs = [softmax(v.levels[0].logits0) for v in views]
+    (warped, seen), = warped_probabilities(views, probs, 0.05)
+    gt = frames[0].labels
+    ok = seen & (gt > 0)
+    assert ok.mean() > 0.3
+    assert ((warped.argmax(-1) + 1) == gt)[ok].mean() > 0.9
+
+
+def test_a_one_sided_overlap_is_no_link(monkeypatch):
+    from scenecode_graph import graph_builder
+    kmap = type("K", (), {"indices": [0, 1]})()
+    monkeypatch.setattr(graph_builder, "overlap", lambda k, a, b: 0.9 if a < b else 0.1)
+    assert graph_builder.overlapping_pairs(kmap, min_overlap=0.25) == []

@@ -3,6 +3,7 @@ quality)."""
 import json
 
 import cv2
+import gtsam
 import numpy as np
 import pytest
 
@@ -25,6 +26,15 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     for m in METHODS:
         assert (out / f"labels_{m}.png").is_file() and (out / f"entropy_{m}.png").is_file()
         assert 0 <= summary["methods"][m]["miou"] <= 1
+    # the scores are those of the written labels against the reference view's ground truth
+    from scenecode_graph.data.image_io import read_labels
+    from scenecode_graph.data.synthetic import held_out_seed
+    from scenecode_graph.metrics import SemanticAccumulator
+    reference = SyntheticSequence(seed=held_out_seed(0), num_frames=50)[0].resized(128, 96)
+    for m in METHODS:
+        acc = SemanticAccumulator()
+        acc.update(reference.labels, read_labels(out / f"labels_{m}.png"))
+        assert summary["methods"][m]["miou"] == pytest.approx(acc.scores()["miou"], abs=1e-12)
     # (without the prior an untrained model's system can be near undetermined: a fault may
     # appear, and is recorded; the test below checks that plumbing)
     assert set(summary["faults"]) <= set(METHODS)
@@ -238,3 +248,26 @@ def test_two_view_refuses_intrinsics_that_do_not_fit_the_image(
     err = capsys.readouterr().err
     assert message in err and str(a) in err
     assert not (tmp_path / "o").exists()
+
+
+def test_two_view_starts_from_the_given_motion_and_writes_it(monkeypatch, tmp_path):
+    import networks
+    from scenecode_graph import two_view
+    from scenecode_graph.oracle import OracleDecoder
+    seq = SyntheticSequence(seed=4, num_frames=2, width=64, height=48, baseline="small")
+    monkeypatch.setattr(networks, "precompute",
+                        lambda model, frames, levels: [OracleDecoder(levels=levels)(f)
+                                                       for f in frames])
+    monkeypatch.setattr(two_view, "optimise_map", lambda *a, **k: [])
+    T_ba = gtsam.Pose3(gtsam.Rot3.Rz(0.2), np.array([0.1, -0.05, 0.02]))
+    result = two_view.two_view_sfm(None, seq[0], seq[1], initial_T_ba=T_ba, align=False)
+    assert result.T_ba.equals(T_ba, 1e-9)
+    # two_view.json holds that motion (not its inverse) and the map's codes
+    two_view.write_two_view_outputs(tmp_path, result)
+    summary = json.loads((tmp_path / "two_view.json").read_text())
+    np.testing.assert_allclose(summary["T_ba_matrix"], T_ba.matrix(), atol=1e-12)
+    np.testing.assert_allclose(summary["T_ba_translation_m"], [0.1, -0.05, 0.02], atol=1e-12)
+    assert summary["T_ba_rotation_deg"] == pytest.approx(np.rad2deg(0.2))
+    for i, view in enumerate("ab"):
+        assert summary["codes"][view]["depth"] == result.kmap.depth_code(i).tolist()
+        assert summary["codes"][view]["semantic"] == result.kmap.semantic_code(i).tolist()

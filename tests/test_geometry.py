@@ -135,3 +135,10 @@ def test_block_median_depth_leaves_no_hole_at_an_edge():
                                rtol=1e-12)
     with pytest.raises(DataError, match="4x4 blocks of a depth image of size 6x4"):
         median_downsample_depth(np.ones((4, 6)), 2)
+
+
+def test_tum_pose_order_is_tx_ty_tz_qx_qy_qz_qw():
+    T = gtsam.Pose3(gtsam.Rot3.Rz(0.5), np.array([1.0, 2.0, 3.0]))
+    row = [1.0, 2.0, 3.0, 0.0, 0.0, np.sin(0.25), np.cos(0.25)]
+    assert pose_from_tum(row).equals(T, 1e-12)
+    np.testing.assert_allclose(pose_to_tum(T), row, atol=1e-12)

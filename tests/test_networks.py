@@ -333,3 +333,48 @@ def test_data_fingerprints_tell_data_sets_apart_and_forgive_the_last_bits():
     nudged = dict(fa, rgb_sum=fa["rgb_sum"] * (1 + 1e-12))  # another machine's rounding
     assert TensorData.same_fingerprint(fa, nudged)
     assert not TensorData.same_fingerprint(fa, dict(fa, rgb_sum=fa["rgb_sum"] * (1 + 1e-6)))
+
+
+def test_network_evaluation_miou_is_the_pooled_confusion_miou():
+    from types import SimpleNamespace
+    from networks.data import TensorData
+    from networks.metrics import evaluate
+    from scenecode_graph import metrics as M
+    g = torch.Generator().manual_seed(0)
+    n, h, w, c = 2, 4, 5, 13
+    labels = torch.randint(-1, 4, (n, h, w), generator=g)
+    logits = torch.randn(n, c, h, w, generator=g)
+    logits[:, 4:] -= 10  # predictions in classes 0..3 only
+
+    class Fake(torch.nn.Module):
+        config = SimpleNamespace(width=w, height=h, code_size=0, num_classes=c, proximity_a=2.0)
+
+        def __init__(self):
+            super().__init__()
+            self.p = torch.nn.Parameter(torch.zeros(1))
+
+        def features(self, rgb):
+            return None, None, None
+
+        def decode(self, fd, fs, cd, cs, size):
+            return torch.full((n, h, w), 0.5), logits
+    data = TensorData(torch.zeros(n, 3, h, w), torch.full((n, h, w), 0.5),
+                      torch.ones(n, h, w, dtype=torch.bool), labels.to(torch.int8))
+    got = evaluate(Fake(), data)["discriminative"]
+    cm = M.confusion_matrix((labels + 1).numpy(), (logits.argmax(1) + 1).numpy())
+    assert got["miou"] == pytest.approx(M.mean_iou(cm), rel=1e-12)
+    assert got["pixel_acc"] == pytest.approx(M.pixel_accuracy(cm), rel=1e-12)
+
+
+def test_flip_moves_targets_with_the_image():
+    from networks.data import augment
+    b, h, w = 8, 3, 6
+    u = torch.arange(w, dtype=torch.float32).expand(b, h, w)
+    rgb = (u / w)[:, None].repeat(1, 3, 1, 1)
+    prox, valid, labels = u / w, u < 3, u.long()
+    out = augment(rgb, prox, valid, labels, torch.Generator().manual_seed(1), True, 0.0)
+    r, p, v, lab = out
+    flipped = r[:, 0, 0, 0] > 0
+    assert 0 < flipped.sum() < b
+    np.testing.assert_allclose(r[:, 0], p)
+    assert torch.equal(lab.float() / w, p) and torch.equal(v, lab < 3)
