@@ -1,6 +1,7 @@
 """Paper Figure 4: reconstruction and zero-code accuracy against code size.
 
     python -m benchmarks.code_capacity [--sizes 0 8 16 32 64] [--epochs 4] [--num-frames 1500]
+                                       [--result-name code_capacity]
 
 For each code size, trains a model with the project's own training command and the paper's
 losses (a reduced budget: see --epochs / --num-frames, recorded in the JSON) into
@@ -8,7 +9,8 @@ losses (a reduced budget: see --epochs / --num-frames, recorded in the JSON) int
 held-out synthetic scenes (and the shipped model on the same frames, for reference): depth error
 (proximity L1, depth abs-rel) and semantic pixel accuracy and mIoU for the discriminative
 baseline (code size 0), zero-code predictions and encoded predictions (code from the
-recognition models given the ground truth).
+recognition models given the ground truth). Writes benchmarks/results/code_capacity.json and
+code_capacity.png beside it (<result-name>.json and .png).
 """
 from __future__ import annotations
 
@@ -18,7 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-from .common import save_figure, write_result
+from scenecode_graph.errors import int_at_least
+
+from . import common
+from .common import BenchmarkError, add_result_name, run_main, save_figure, write_result
 
 TEST_SCENE_OFFSET = 900_000  # held-out scenes 900000.. (not used by other benchmarks)
 
@@ -45,21 +50,42 @@ def train(size: int, args) -> Path:
     if (out / "checkpoint.pt").is_file():
         cmd.append("--resume")
     print(" ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    status = subprocess.run(cmd).returncode
+    if status != 0:  # its own error is above; this names the step that stopped
+        raise BenchmarkError(f"training code size {size} failed (exit status {status}): "
+                             f"{' '.join(cmd)}")
     (out / "done").write_text("trained\n")
     return out
 
 
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite float >= 0."""
+    value = float(text)
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite value >= 0, got {text}")
+    return value
+
+
+non_negative_float.__name__ = "float>=0"
+
+
 def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks.code_capacity", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", type=int, nargs="+", default=[0, 8, 16, 32, 64])
-    p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--num-frames", type=int, default=1500)
-    p.add_argument("--kl-start-epoch", type=float, default=1.0)
-    p.add_argument("--test-frames", type=int, default=300)
+    p.add_argument("--sizes", type=int_at_least(0), nargs="+", default=[0, 8, 16, 32, 64],
+                   help="code sizes (0: the discriminative baseline)")
+    p.add_argument("--epochs", type=int_at_least(1), default=4)
+    p.add_argument("--num-frames", type=int_at_least(1), default=1500)
+    p.add_argument("--kl-start-epoch", type=non_negative_float, default=1.0)
+    p.add_argument("--test-frames", type=int_at_least(1), default=300)
     p.add_argument("--runs", default="runs/code_capacity")
+    add_result_name(p, "code_capacity", " and results/NAME.png")
     args = p.parse_args(argv)
+    common.output_folder(args.runs, "--runs", create=False)
     from networks import load_model
     from networks.metrics import evaluate
     t0 = time.time()
@@ -75,9 +101,9 @@ def main(argv=None):
               "zero_code_weight": 0.0}
     # the shipped model (full budget, zero-code loss) on the same test frames, for reference
     shipped = evaluate(load_model(), data)
-    path = write_result("code_capacity", {**results, "shipped_model": shipped, "budget": budget,
-                                          "seconds": time.time() - t0})
-    plot(results, Path("benchmarks/results/code_capacity.png"))
+    path = write_result(args.result_name, {**results, "shipped_model": shipped,
+                                           "budget": budget, "seconds": time.time() - t0})
+    plot(results, Path(common.RESULTS_DIR) / f"{args.result_name}.png")
     print(markdown_table(results))
     print(f"wrote {path}")
 

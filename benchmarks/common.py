@@ -1,14 +1,88 @@
-"""Shared helpers of the benchmark scripts: machine description and atomic JSON results."""
+"""Shared helpers of the benchmark scripts: machine description, atomic JSON results, and the
+command-line plumbing every benchmark's main() shares (errors, --result-name, output paths)."""
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import sys
 from pathlib import Path
 
 from scenecode_graph.atomic import atomic_open, atomic_write_json
+from scenecode_graph.errors import DataError, SceneCodeError, run_cli
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+class BenchmarkError(SceneCodeError):
+    """A benchmark that cannot go on (a step it runs failed); the message says which."""
+
+
+def run_main(body, argv=None):
+    """Run a benchmark's ``body(argv)`` and return what it returns (a result for callers that
+    use it). Bad input reaches the user as one ``error: ...`` line on stderr and exit status 2
+    (``SystemExit(2)``, as argparse's own refusals): every SceneCodeError (a missing model, an
+    out-of-range value, an unreadable result...) names its file or value. Ctrl-C and SIGTERM
+    unwind as in the project's CLIs (``scenecode_graph.errors.run_cli``)."""
+    returned = []
+
+    def call(args):
+        returned.append(body(args))
+        return 0
+
+    status = run_cli(call, argv)
+    if status != 0:
+        raise SystemExit(status)
+    return returned[0]
+
+
+def result_name(text: str) -> str:
+    """An argparse type: the name of a result, results/<name>.json (a plain file name: no
+    folder, so that a run never writes outside the results folder)."""
+    if not text or text in (".", "..") or any(c in text for c in "/\\"):
+        raise argparse.ArgumentTypeError(f"{text!r}: a plain name is needed (no folder), "
+                                         "written as results/<name>.json")
+    return text
+
+
+result_name.__name__ = "result name"  # argparse: "invalid result name value"
+
+
+def add_result_name(parser: argparse.ArgumentParser, default: str, extra: str = "") -> None:
+    """``--result-name NAME`` (default ``default``): where the run writes results/NAME.json."""
+    parser.add_argument("--result-name", type=result_name, default=default, metavar="NAME",
+                        help=f"write results/NAME.json{extra} (default: {default}; give trial "
+                             "runs another name, so that they leave the committed results alone)")
+
+
+def output_folder(path, option: str, create: bool = True) -> Path:
+    """``path`` as a folder for a run's files, made now (with ``create``), so that a bad
+    ``option`` is refused before the work, not after: DataError naming the option and the
+    path where it, or a folder above it, is a file, or it cannot be made."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise DataError(f"{option}: not a folder" if p == path else
+                                f"{option}: {p} is a file, not a folder", path)
+            break
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DataError(f"{option}: cannot make the folder ({exc.strerror or exc})",
+                            path) from None
+    return path
+
+
+def output_file(path, option: str) -> Path:
+    """``path`` as a file a run will write: DataError naming the option where it is a folder or
+    its folder cannot be made (checked before the work)."""
+    path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{option}: a folder, not a file", path)
+    output_folder(path.parent, option)
+    return path
 
 
 def machine_description() -> str:

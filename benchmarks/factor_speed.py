@@ -23,7 +23,10 @@ import numpy as np
 
 from factors import GeometricFactor, PhotometricFactor, SemanticFactor
 from factors.scene import two_views
+from scenecode_graph.errors import int_at_least
 from scenecode_graph.keys import D, S, X
+
+from .common import output_file, run_main
 
 RESOLUTIONS = ((256, 192), (128, 96))
 CODE, CLASSES = 32, 13
@@ -93,10 +96,17 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "factor_speed.json"
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    return run_main(_main, argv)
+
+
+def _main(argv):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.factor_speed",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int_at_least(1), default=7,
+                    help="timed linearisations per factor and resolution (after one warm-up)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="the JSON file to write")
     args = ap.parse_args(argv)
+    output_file(args.out, "--out")  # refused now, not after the measurements
     data = {}
     for kind in ("photometric", "geometric", "semantic"):
         data[kind] = {}

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
-from scenecode_graph.errors import ConfigError, FactorError
+from scenecode_graph.errors import ConfigError, FactorError, int_at_least
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (ASSOCIATION_DEPTHS, FusionConfig, METHODS, fit_code,
@@ -40,7 +40,7 @@ from scenecode_graph.metrics import (SemanticAccumulator, confusion_matrix, entr
                                      motion_statistics, paired_bootstrap_miou)
 
 from . import common
-from .common import save_figure, write_result
+from .common import output_folder, result_name, run_main, save_figure, write_result
 from .per_image import save_per_image
 
 BASELINES = ("small", "default", "large")
@@ -102,16 +102,22 @@ def example_figure(path: Path, frames, fused_by_n):
 
 
 def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks.label_fusion", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--references", type=int, default=500)
+    p.add_argument("--references", type=int_at_least(1), default=500)
     p.add_argument("--model", default=None)
-    p.add_argument("--figures", type=int, default=4, help="example figures to save")
-    p.add_argument("--out", default="benchmarks/results", help="folder of the example figures")
-    p.add_argument("--first-seed", type=int, default=held_out_seed(SCENE_OFFSET),
+    p.add_argument("--figures", type=int_at_least(0), default=4, help="example figures to save")
+    p.add_argument("--out", default=None,
+                   help="folder of the example figures, in its label_fusion_figures/ (default: "
+                        "the results folder, beside the JSON: benchmarks/results)")
+    p.add_argument("--first-seed", type=int_at_least(0), default=held_out_seed(SCENE_OFFSET),
                    help="seed of the first scene (default: held-out scenes; seeds below "
                         "1000000 are the training range, e.g. 500000 for tuning)")
-    p.add_argument("--result-name", default=None,
+    p.add_argument("--result-name", type=result_name, default=None,
                    help="results/<name>.json (default label_fusion; label_fusion_motion with "
                         "--motion-only)")
     p.add_argument("--bounds", action="store_true",
@@ -139,12 +145,10 @@ def main(argv=None):
                    help="only the motion statistics of the references' sequences (Table 1, and "
                         "from each reference to its later views), from the trajectories alone: "
                         "nothing is rendered or fused")
-    p.add_argument("--jobs", type=int, default=1,
+    p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
     args = p.parse_args(argv)
-    if args.jobs < 1 or args.references < 1:
-        p.error("--jobs and --references must be at least 1")
     if args.motion_only:
         if args.per_image or args.bounds:
             p.error("--motion-only renders and scores nothing: drop --per-image and --bounds")
@@ -169,6 +173,9 @@ def main(argv=None):
                          association_depth=args.association_depth)
     except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma)")
+    # the figures' folder: refused now if --out is a file, not after the model and the scenes
+    fig_dir = Path(common.RESULTS_DIR if args.out is None else args.out) / "label_fusion_figures"
+    output_folder(fig_dir, "--out")
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
@@ -181,8 +188,6 @@ def main(argv=None):
     per_image = {n: {m: [] for m in methods_all} for n in range(1, 5)}  # confusion matrices
     scene_of_image = []
     poses_all = []
-    fig_dir = Path(args.out) / "label_fusion_figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
     n_seq = -(-args.references // REFS_PER_SEQUENCE)
     tasks = [SceneTask(s, args.first_seed + s,
                        min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),

@@ -1,12 +1,12 @@
 """Per-keyframe precompute time: P0, Jp, S0, Js, b at every pyramid level, float64.
 
     python -m benchmarks.precompute_speed [--model PATH] [--frames 20] [--levels 3]
-                                          [--batch-size 1] [--threads 2]
+                                          [--batch-size 1] [--threads 2] [--result-name NAME]
 
 Keyframes arrive one at a time in SLAM, so the default batch is 1. Uses the shipped model
 (scenecode_graph/models/default.pt) when it exists, else an untrained model of the default
 config (the same architecture, so the same time); the result says which. Writes
-benchmarks/results/precompute_speed.json and prints a markdown table row.
+benchmarks/results/precompute_speed.json (<result-name>.json) and prints a markdown table row.
 """
 from __future__ import annotations
 
@@ -18,8 +18,9 @@ import torch
 
 from networks import DEFAULT_MODEL, NetworkConfig, SceneCodeNet, load_model, precompute
 from networks.toy_data import toy_frames
+from scenecode_graph.errors import int_at_least
 
-from .common import machine_description, write_result
+from .common import add_result_name, machine_description, run_main, write_result
 
 
 def measure(model, frames: int, levels: int, batch_size: int) -> dict:
@@ -44,26 +45,46 @@ def measure(model, frames: int, levels: int, batch_size: int) -> dict:
             "keyframes": len(total)}
 
 
+def max_levels(width: int, height: int) -> int:
+    """Pyramid levels an image of this size has (each level halves an even size)."""
+    levels = 1
+    while width % 2 == 0 and height % 2 == 0 and width > 1 and height > 1:
+        width, height, levels = width // 2, height // 2, levels + 1
+    return levels
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__,
+    return run_main(_main, argv)
+
+
+def _main(argv):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.precompute_speed", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    p.add_argument("--frames", type=int, default=20)
-    p.add_argument("--levels", type=int, default=3)
-    p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--frames", type=int_at_least(1), default=20, help="keyframes timed")
+    p.add_argument("--levels", type=int_at_least(1), default=3, help="pyramid levels")
+    p.add_argument("--batch-size", type=int_at_least(1), default=1)
+    p.add_argument("--threads", type=int_at_least(1), default=2, help="torch threads")
+    add_result_name(p, "precompute_speed")
     args = p.parse_args(argv)
+    if args.frames < args.batch_size:  # measure() would time no batch at all
+        p.error(f"--frames {args.frames} is fewer than --batch-size {args.batch_size}: not one "
+                "batch to time")
     torch.set_num_threads(args.threads)
     if args.model or DEFAULT_MODEL.is_file():
         model, which = load_model(args.model), str(args.model or DEFAULT_MODEL)
     else:
         torch.manual_seed(0)
         model, which = SceneCodeNet(NetworkConfig()).eval(), "untrained default config"
+    most = max_levels(model.config.width, model.config.height)
+    if args.levels > most:
+        p.error(f"--levels {args.levels}: the model's {model.config.width}x"
+                f"{model.config.height} halves evenly into {most} pyramid levels at most")
     res = measure(model, args.frames, args.levels, args.batch_size)
     cfg = model.config
     res.update(model=which, config=cfg.to_dict(), levels=args.levels,
                batch_size=args.batch_size, threads=args.threads)
-    path = write_result("precompute_speed", res)
+    path = write_result(args.result_name, res)
     print(f"wrote {path}")
     print("| model | size | code | levels | batch | ms/keyframe (median, p90) | network only "
           "| machine |")

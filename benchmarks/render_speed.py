@@ -1,10 +1,12 @@
 """Render speed of the synthetic world: time per frame at the paper's 256x192.
 
     python -m benchmarks.render_speed [--frames 60] [--width 256] [--height 192] [--seeds 3]
+                                      [--result-name render_speed]
 
-Renders ``frames`` views (spread over ``seeds`` rooms, after one warm-up frame per room) and
-writes median/p90 milliseconds per frame to benchmarks/results/render_speed.json, then prints a
-markdown table row for benchmarks/README.md. Target: median <= 50 ms on a 2-core machine.
+Renders ``frames`` views (spread over ``seeds`` rooms, frames // seeds each, after one warm-up
+frame per room) and writes median/p90 milliseconds per frame to
+benchmarks/results/render_speed.json (<result-name>.json), then prints a markdown table row for
+benchmarks/README.md. Target: median <= 50 ms on a 2-core machine.
 """
 from __future__ import annotations
 
@@ -14,8 +16,9 @@ import time
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.errors import int_at_least
 
-from .common import machine_description, write_result
+from .common import add_result_name, machine_description, run_main, write_result
 
 
 def measure(frames: int = 60, width: int = 256, height: int = 192, seeds: int = 3) -> dict:
@@ -36,14 +39,24 @@ def measure(frames: int = 60, width: int = 256, height: int = 192, seeds: int = 
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--width", type=int, default=256)
-    ap.add_argument("--height", type=int, default=192)
-    ap.add_argument("--seeds", type=int, default=3)
+    return run_main(_main, argv)
+
+
+def _main(argv):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.render_speed",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int_at_least(1), default=60,
+                    help="frames timed, spread over --seeds rooms (at least one per room)")
+    ap.add_argument("--width", type=int_at_least(1), default=256)
+    ap.add_argument("--height", type=int_at_least(1), default=192)
+    ap.add_argument("--seeds", type=int_at_least(1), default=3, help="rooms")
+    add_result_name(ap, "render_speed")
     args = ap.parse_args(argv)
+    if args.frames < args.seeds:  # measure() would time one frame per room, not --frames
+        ap.error(f"--frames {args.frames} is fewer than --seeds {args.seeds}: each room needs "
+                 "at least one timed frame")
     result = measure(args.frames, args.width, args.height, args.seeds)
-    path = write_result("render_speed", result)
+    path = write_result(args.result_name, result)
     print("| resolution | frames | median ms | p90 ms | machine |")
     print("|---|---|---|---|---|")
     print(f"| {result['resolution']} | {result['frames']} | {result['median_ms']} | "

@@ -22,12 +22,14 @@ from typing import Optional
 
 import numpy as np
 
-from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
+from scenecode_graph.errors import DataError, SceneCodeError, int_at_least
 from scenecode_graph.evaluation import evaluate_run
 from scenecode_graph.metrics import DepthAccumulator, median_scaled, trajectory_length
 from scenecode_graph.slam import SemanticSlam, SlamConfig
 
-from .common import save_figure, write_result
+from .common import (add_result_name, result_name, run_main, save_figure,
+                     write_result)
 
 SCENE_OFFSET = 800_000  # held-out scenes 800000.. (not used by other benchmarks)
 KEYS = ("ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_abs_rel_optimised",
@@ -175,12 +177,27 @@ MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "
               "photometric_occlusion": None, "model": "shipped"}
 
 
+def read_part(path: Path) -> dict:
+    """One run's results/<NAME>.json for --merge: DataError naming the file where it is missing,
+    unreadable or not a run of this benchmark."""
+    import json
+    if not path.is_file():
+        raise DataError("--merge: no such result (a run's --result-name, written first)", path)
+    try:
+        part = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise DataError(f"--merge: cannot read it ({exc})", path) from None
+    if not isinstance(part, dict) or not isinstance(part.get("modes"), dict) or \
+            "command" not in part:
+        raise DataError("--merge: not a result of benchmarks.slam (no modes or command)", path)
+    return part
+
+
 def merge(names, result_name="slam"):
     """One results/<result_name>.json from runs of single modes, or of one mode on different
     seeds (their sequences are joined); each run's command is kept."""
-    import json
     from .common import RESULTS_DIR
-    parts = [json.loads((RESULTS_DIR / f"{n}.json").read_text()) for n in names]
+    parts = [read_part(RESULTS_DIR / f"{n}.json") for n in names]
     out = {"modes": {}, "runs": {n: p["command"] for n, p in zip(names, parts)}}
     runs_of_mode = {}
     for name, p in zip(names, parts):
@@ -215,18 +232,22 @@ def merge(names, result_name="slam"):
 
 
 def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks.slam", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sequences", type=int, default=10)
-    p.add_argument("--frames", type=int, default=100)
-    p.add_argument("--baseline", default="small")
-    p.add_argument("--first-seed", type=int, default=held_out_seed(SCENE_OFFSET),
+    p.add_argument("--sequences", type=int_at_least(1), default=10)
+    p.add_argument("--frames", type=int_at_least(2), default=100, help="frames per sequence")
+    p.add_argument("--baseline", choices=sorted(BASELINES), default="small")
+    p.add_argument("--first-seed", type=int_at_least(0), default=held_out_seed(SCENE_OFFSET),
                    help="seed of the first sequence (default: the held-out benchmark scenes; "
                         "seeds below 1000000 are the training range, for decisions)")
     p.add_argument("--modes", nargs="+", default=["mono", "rgbd"], choices=["mono", "rgbd"])
     p.add_argument("--model", default=None)
-    p.add_argument("--result-name", default="slam",
-                   help="results/<name>.json (run modes in parallel processes, then --merge)")
+    add_result_name(p, "slam", " and results/NAME_mapping.png (run modes in parallel "
+                    "processes, then --merge)")
     p.add_argument("--final-refinement", action="store_true",
                    help="also evaluate each run after one global refinement of all keyframes "
                         "(SemanticSlam.refine), under 'refined'; the online figures are unchanged")
@@ -236,12 +257,20 @@ def main(argv=None):
     p.add_argument("--backend", choices=("window", "isam2"), default="window",
                    help="mapping backend (SlamConfig.backend): the sliding window (default) or "
                         "one incremental iSAM2 over the whole map")
-    p.add_argument("--merge", nargs="+", metavar="NAME",
+    p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
     args = p.parse_args(argv)
     if args.merge:
+        if args.result_name in args.merge:
+            p.error(f"--result-name {args.result_name} is one of the --merge runs: the merge "
+                    "would overwrite it; name the merged result otherwise")
         return merge(args.merge, args.result_name)
+    try:  # the mapping config of every mode, checked before the model is loaded
+        for mode in args.modes:
+            slam_config(mode == "rgbd", args.photometric_occlusion, args.backend)
+    except SceneCodeError as exc:
+        p.error(f"--photometric-occlusion {args.photometric_occlusion}: {exc}")
     from networks import load_model
     model = load_model(args.model)
     t0 = time.time()

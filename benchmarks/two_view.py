@@ -1,6 +1,6 @@
 """Two-view dense semantic structure from motion on held-out synthetic pairs (paper Fig. 9).
 
-    python -m benchmarks.two_view [--pairs 40] [--gap 2] [--model PATH]
+    python -m benchmarks.two_view [--pairs 40] [--gap 2] [--model PATH] [--result-name NAME]
 
 For each pair (frames i and i + gap of a held-out sequence), estimates the relative pose, both
 depth codes and both semantic codes from the two images alone (zero codes, identity motion),
@@ -23,18 +23,23 @@ from scenecode_graph.mapping import MappingConfig
 from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator, median_scaled
 from scenecode_graph.two_view import two_view_sfm
 
-from .common import write_result
+from .common import add_result_name, run_main, write_result
 
 SCENE_OFFSET = 700_000  # held-out scenes 700000.. (not used by other benchmarks)
 
 
 def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pairs", type=int_at_least(1), default=40)
     p.add_argument("--gap", type=int_at_least(1), default=2, help="frames between the two views")
     p.add_argument("--baseline", choices=sorted(BASELINES), default="small")
     p.add_argument("--model", default=None)
+    add_result_name(p, "two_view")
     args = p.parse_args(argv)
     from networks import load_model
     model = load_model(args.model)
@@ -76,7 +81,7 @@ def main(argv=None):
         "miou": {k: v.scores()["miou"] for k, v in sem.items()},
         "seconds": time.time() - t0,
     }
-    path = write_result("two_view", out)
+    path = write_result(args.result_name, out)
     print(out)
     print(f"wrote {path}")
 
