@@ -9,6 +9,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import gtsam
+import numpy as np
 import pytest
 
 import benchmarks.common
@@ -223,3 +224,24 @@ def test_label_fusion_figures_follow_the_results_folder(results_dir, tmp_path, c
 def test_main_still_returns_its_result(results_dir):
     """run_main hands the body's return value back (label_fusion's callers use its dict)."""
     assert benchmarks.common.run_main(lambda argv: {"argv": argv}, ["x"]) == {"argv": ["x"]}
+
+
+def test_two_view_errors_are_against_the_pairs_true_motion(results_dir, untrained_model_path,
+                                                           monkeypatch):
+    """The error rows, with the optimisation replaced by an answer off the truth by a known
+    motion: the benchmark must report that motion's size (the truth's inverse, which has the
+    same rotation and translation sizes as the truth, used to pass unnoticed)."""
+    off = gtsam.Pose3(gtsam.Rot3.Rx(np.deg2rad(3.0)), np.array([0.02, 0.0, 0.0]))
+
+    def answer(model, a, b, config):
+        frames = (a, b)
+        kmap = SimpleNamespace(depth=lambda k, zero_code: frames[k].depth,
+                               labels=lambda k, zero_code: frames[k].labels)
+        return SimpleNamespace(T_ba=b.pose.between(a.pose).compose(off), kmap=kmap)
+
+    monkeypatch.setattr(two_view, "two_view_sfm", answer)
+    two_view.main(["--pairs", "2", "--gap", "2", "--model", str(untrained_model_path),
+                   "--result-name", "trial"])
+    data = json.loads((results_dir / "trial.json").read_text())
+    assert data["rotation_error_deg"]["mean"] == pytest.approx(3.0, abs=1e-6)
+    assert data["translation_error_m"]["median"] == pytest.approx(0.02, abs=1e-9)
