@@ -60,7 +60,8 @@ class FusionConfig:
     # zero-code prior: tuned for the shipped model on training-range references (seeds
     # 500400+ and 500030+, 2 views; session 6): 0.05 / 0.1 / 0.15 / 0.2 / 0.3 / 0.5 gave
     # mean mIoU gains +0.40 / +0.67 / +0.65 / +0.59 / +0.20 / -0.74 (0.5 had been tuned
-    # for an earlier model in session 2)
+    # for an earlier model in session 2); on training-range set D (2000 references, 2-4 views,
+    # session 16) 0.15 trailed 0.1 by 0.15 / 0.08 / 0.13 mIoU
     prior_sigma: float = 0.1
     # the semantic factors' weights: the shared defaults (Huber at 2 sigma). Huber 1 looked
     # better on the tuning sets (500400+ / 500030+, mean gain over 2-4 views +0.805 against
