@@ -138,6 +138,19 @@ KEYFRAME_DIR = "keyframes"
 # written into --out before a run's first output: only a folder holding it has its files
 # removed by the next run (files of those names without it are someone else's, and refused)
 RUN_MARKER = ".run_sequence"
+KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
+
+
+def written_by_a_run(out: Path) -> bool:
+    """Whether ``out`` holds a run of this command: its marker, or (a run from before the
+    marker) a keyframes.txt that starts with this command's header."""
+    if (out / RUN_MARKER).is_file():
+        return True
+    try:
+        with open(out / KEYFRAMES, encoding="utf-8") as f:
+            return f.readline().rstrip("\n") == KEYFRAMES_HEADER
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
@@ -147,7 +160,7 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
                           write_tum_trajectory)
     traj = [(frames_by_index[i].timestamp, p) for i, _, p in slam.trajectory]
     write_tum_trajectory(out / TRAJECTORY, [t for t, _ in traj], [p for _, p in traj])
-    lines = ["# keyframe frame timestamp tx ty tz qx qy qz qw"]
+    lines = [KEYFRAMES_HEADER]
     for kf in slam.kmap:
         v = pose_to_tum(slam.kmap.pose(kf.index))
         lines.append(f"{kf.index} {slam.keyframe_frames[kf.index]} {kf.frame.timestamp:.6f} "
@@ -175,11 +188,12 @@ def clear_previous_run(out: Path) -> int:
     old += (out / KEYFRAME_DIR).glob("kf_[0-9]*_*.png")
     old += (out / KEYFRAME_DIR).glob(".kf_[0-9]*_*.png.*.tmp")
     old = [path for path in old if path.is_file()]
-    if old and not (out / RUN_MARKER).is_file():
+    if old and not written_by_a_run(out):
         names = ", ".join(str(path.relative_to(out)) for path in old[:3])
         raise DataError(f"holds {names}{' ...' if len(old) > 3 else ''}, which no "
-                        f"run_sequence run wrote there (no {RUN_MARKER} marker): choose another "
-                        f"--out, or move those files away", out)
+                        f"run_sequence run wrote there (no {RUN_MARKER} marker, no "
+                        f"{KEYFRAMES} of a run): choose another --out, or move those files "
+                        f"away", out)
     for path in old:
         path.unlink()
     atomic_write_text(out / RUN_MARKER, "scenecode_graph.run_sequence writes this folder; "

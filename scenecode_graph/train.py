@@ -88,25 +88,25 @@ def parse_args(argv=None):
     p.add_argument("--abort-after-step", type=int, default=None,
                    help="testing: SIGKILL itself after the first checkpoint at or past this step")
     args = p.parse_args(argv)
-    folder = args.data == "folder"
-    others = ("num_frames", "val_frames", "sequence_length") if folder else ("path",
-                                                                           "val_fraction")
-    for name in others:  # silently ignored, one would train on other data than meant
-        if getattr(args, name) is not None:
+    for name, kinds in DATA_OPTIONS.items():  # ignored, one would train on other data than meant
+        if getattr(args, name) is not None and args.data not in kinds:
             p.error(f"--{name.replace('_', '-')} is not used with --data {args.data} (it is "
-                    f"for {'synthetic and toy data' if folder else '--data folder'})")
+                    f"for --data {' and '.join(kinds)})")
     for name, value in DATA_DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
     return args
 
 
-# the data options' defaults (parse_args fills them in where not given)
+# the data options' defaults (parse_args fills them in where not given), and the --data kinds
+# that use each (the others refuse it)
 DATA_DEFAULTS = {"num_frames": 3000, "val_frames": 100, "sequence_length": 20,
                  "val_fraction": 0.1}
+DATA_OPTIONS = {"path": ("folder",), "val_fraction": ("folder",),
+                "num_frames": ("synthetic", "toy"), "val_frames": ("synthetic", "toy"),
+                "sequence_length": ("synthetic",)}
 
 
-# what a training run writes into --out (--overwrite removes them first)
 # synthetic training rooms of --seed s: s x ROOM_SEED_STRIDE onwards, one room per walk
 ROOM_SEED_STRIDE = 100_000
 # its validation rooms: held-out rooms s x VALIDATION_STRIDE onwards, at most
@@ -115,6 +115,7 @@ ROOM_SEED_STRIDE = 100_000
 # (600,000 onwards)
 VALIDATION_STRIDE = 1_000
 MAX_VALIDATION_ROOMS = 100
+# what a training run writes into --out (--overwrite sets them aside, then removes them)
 RUN_FILES = ("checkpoint.pt", "model.pt", "model.json", "history.json", "curves.png",
              "train.log")
 
@@ -268,6 +269,10 @@ def run(args) -> Trainer:
     from networks.training import TrainingError
     from .outputs import check_out_folder
     check_out_folder(out)  # a file there (or above it) is refused by name
+    if (out / REPLACED_RUN).exists():  # in every mode: it may hold the only copy of a run
+        raise TrainingError(f"{out / REPLACED_RUN} holds the files of a run that an earlier "
+                            f"--overwrite set aside and was stopped before it could put back: "
+                            f"move them into {out} (or delete the folder), then run again")
     if args.resume and args.overwrite:
         raise TrainingError("--resume continues the run in --out and --overwrite starts it "
                             "afresh: pass one of them")
@@ -277,55 +282,49 @@ def run(args) -> Trainer:
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
                             "to continue it, --overwrite to start afresh, or another --out")
-    replaced = None
-    if args.overwrite and not args.resume and rank == 0:  # afresh: no file of the old run stays
-        replaced = set_aside_old_run(out)
+    aside = out / REPLACED_RUN
     handlers = []
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        fmt = logging.Formatter("%(asctime)s %(message)s")
-        handlers = [logging.FileHandler(out / "train.log"), logging.StreamHandler(sys.stderr)]
-        for h in handlers:
-            h.setFormatter(fmt)
-            log.addHandler(h)
-        log.setLevel(logging.INFO)
     try:
+        if args.overwrite and not args.resume and rank == 0:  # afresh: no old file stays
+            set_aside_old_run(out, aside)
+        if rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            fmt = logging.Formatter("%(asctime)s %(message)s")
+            handlers.append(logging.StreamHandler(sys.stderr))
+            handlers.append(logging.FileHandler(out / "train.log"))
+            for h in handlers:
+                h.setFormatter(fmt)
+                log.addHandler(h)
+            log.setLevel(logging.INFO)
         return _train(args, out, device, rank, net_cfg, train_cfg,
-                      started=lambda: discard_old_run(replaced))
+                      started=lambda: discard_old_run(aside))
     finally:
         for h in handlers:
             log.removeHandler(h)
             h.close()
-        if replaced is not None and replaced.exists():  # stopped before the new run began
-            restore_old_run(replaced, out)
+        if rank == 0 and aside.exists():  # stopped before the new run began (or mid-move)
+            restore_old_run(aside, out)
 
 
 # where --overwrite keeps the old run's files until the new run has its data and starts
 REPLACED_RUN = ".replaced_run"
 
 
-def set_aside_old_run(out: Path):
-    """Move the files of the run in ``out`` (RUN_FILES, epochN.pt) into ``out/.replaced_run``;
-    returns that folder, or None if there were none. A folder left there by a stop that could
-    not restore it (SIGKILL) is refused: it may hold the only copy of a run."""
-    from networks.training import TrainingError
-    aside = out / REPLACED_RUN
-    if aside.exists():
-        raise TrainingError(f"{aside} holds the files of a run that an earlier --overwrite set "
-                            f"aside and was stopped before it could put back: move them into "
-                            f"{out} (or delete the folder), then run again")
+def set_aside_old_run(out: Path, aside: Path) -> None:
+    """Move the files of the run in ``out`` (RUN_FILES, epochN.pt) into ``aside``
+    (``out/.replaced_run``, which ``run`` has checked is not there), if there are any. A stop
+    part-way leaves each file in one of the two places: ``restore_old_run`` puts back both."""
     old = [out / name for name in RUN_FILES if (out / name).exists()] + kept_epoch_files(out)
     if not old:
-        return None
+        return
     aside.mkdir()
     for path in old:
         os.replace(path, aside / path.name)  # same folder tree: a rename, nothing copied
-    return aside
 
 
-def discard_old_run(aside) -> None:
+def discard_old_run(aside: Path) -> None:
     """The new run has its data and starts writing: the old one's files go."""
-    if aside is not None and aside.exists():
+    if aside.exists():
         shutil.rmtree(aside)
         log.info("--overwrite: removed the previous run's files")
 

@@ -380,8 +380,10 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
                             "--out", str(out), "--rerun", "off", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and all(p.exists() for p in stale)
-    assert "which no run_sequence run wrote there (no .run_sequence marker)" in err
-    (out / run_sequence.RUN_MARKER).write_text("an earlier run's marker")
+    assert "which no run_sequence run wrote there (no .run_sequence marker" in err
+    # a run from before the marker is known by its keyframes.txt
+    (out / "keyframes.txt").write_text("# keyframe frame timestamp tx ty tz qx qy qz qw\n")
+    stale.append(out / "keyframes.txt")
     # a malformed rerun target is refused before anything is removed
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "bogus", "--quiet"])
@@ -395,7 +397,7 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
                             "--out", str(out), "--rerun", "off", "--quiet",
                             "--no-final-refinement"])
     assert rc == 0 and "replacing the previous run" in capsys.readouterr().out
-    assert not any(p.exists() for p in stale[:1] + stale[2:])
+    assert not any(p.exists() for p in stale[:1] + stale[2:4])  # metrics, keyframes: new
     assert json.loads((out / "metrics.json").read_text())["ate_rmse_m"] is not None
     assert mine.read_text() == "a user's file"
     listed = {line.split()[0] for line in (out / "keyframes.txt").read_text().splitlines()

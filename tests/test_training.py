@@ -327,8 +327,19 @@ def test_overwrite_keeps_the_old_run_until_the_new_one_starts(tmp_path, capsys, 
     monkeypatch.undo()
     # files set aside by a stop that could not put them back (SIGKILL) are never deleted
     (out / train_cli.REPLACED_RUN).mkdir()
-    assert main(TINY + ["--out", str(out), "--overwrite"]) == 2
-    assert ".replaced_run holds the files of a run" in capsys.readouterr().err
+    for mode in (["--overwrite"], ["--resume"], []):  # whatever the mode
+        assert main(TINY + ["--out", str(out)] + mode) == 2
+        assert ".replaced_run holds the files of a run" in capsys.readouterr().err
+    # a stop while the log is opened, after the old files were set aside: put back too
+    def no_log(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_cli.logging, "FileHandler", no_log)
+    (out / train_cli.REPLACED_RUN).rmdir()
+    with pytest.raises(KeyboardInterrupt):
+        train_cli.run(train_cli.parse_args(TINY + ["--out", str(out), "--overwrite"]))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    monkeypatch.undo()
+    (out / train_cli.REPLACED_RUN).mkdir()
     (out / train_cli.REPLACED_RUN).rmdir()
     assert main(TINY + ["--out", str(out), "--overwrite", "--epochs", "1", "--seed", "1"]) == 0
     assert (out / "model.pt").read_bytes() != before["model.pt"]  # another seed's model
@@ -342,7 +353,9 @@ def test_overwrite_keeps_the_old_run_until_the_new_one_starts(tmp_path, capsys, 
      "--num-frames is not used with --data folder"),
     (["--data", "folder", "--path", "x", "--sequence-length", "5"],
      "--sequence-length is not used with --data folder"),
-    (["--threads", "-1"], "--threads: invalid int>=0 value"),
+    (["--threads", "-1"], "argument --threads: must be >= 0, got -1"),
+    (["--data", "toy", "--sequence-length", "5"],
+     "--sequence-length is not used with --data toy"),
     (["--device", "tpu"], "--device: invalid choice"),
 ])
 def test_options_for_other_data_or_out_of_range_are_refused(tmp_path, capsys, extra, message):
