@@ -35,7 +35,7 @@ from scenecode_graph.errors import DataError
 from scenecode_graph.metrics import mean_iou, paired_bootstrap_contrast
 
 from . import common
-from .common import write_result
+from .common import result_name, run_main, write_result
 from .label_fusion import bootstrap_table, paired_differences
 from .per_image import load_per_image
 
@@ -172,6 +172,10 @@ def _stem(path: Path) -> str:
 
 
 def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks.compare_label_fusion",
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -181,7 +185,7 @@ def main(argv=None):
     p.add_argument("--pool", action="store_true",
                    help="join runs of one model and setting on disjoint references into one "
                         "set and bootstrap its own comparisons")
-    p.add_argument("--result-name", default=None,
+    p.add_argument("--result-name", type=result_name, default=None,
                    help="results/<name>.json (default compare_<A>_<B>; needed with --pool)")
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--drop-mismatched", action="store_true",
@@ -191,6 +195,9 @@ def main(argv=None):
     if args.resamples < 1:
         p.error("--resamples must be at least 1")
     if args.pool:
+        if args.drop_mismatched:
+            p.error("--drop-mismatched is for comparing two runs on the same references; "
+                    "--pool joins runs on disjoint ones")
         if len(args.runs) < 2 or not args.result_name:
             p.error("--pool joins two or more runs into results/<--result-name>.json")
         try:

@@ -112,8 +112,8 @@ def _main(argv):
     p.add_argument("--model", default=None)
     p.add_argument("--figures", type=int_at_least(0), default=4, help="example figures to save")
     p.add_argument("--out", default=None,
-                   help="folder of the example figures, in its label_fusion_figures/ (default: "
-                        "the results folder, beside the JSON: benchmarks/results)")
+                   help="folder of the example figures, in its <result name>_figures/ "
+                        "(default: the results folder, beside the JSON: benchmarks/results)")
     p.add_argument("--first-seed", type=int_at_least(0), default=held_out_seed(SCENE_OFFSET),
                    help="seed of the first scene (default: held-out scenes; seeds below "
                         "1000000 are the training range, e.g. 500000 for tuning)")
@@ -174,8 +174,11 @@ def _main(argv):
     except ConfigError as exc:
         p.error(f"{exc} (--prior-sigma)")
     # the figures' folder: refused now if --out is a file, not after the model and the scenes
-    fig_dir = Path(common.RESULTS_DIR if args.out is None else args.out) / "label_fusion_figures"
-    output_folder(fig_dir, "--out")
+    # (named after the result: a trial run under another name leaves the committed ones alone)
+    fig_dir = (Path(common.RESULTS_DIR if args.out is None else args.out)
+               / f"{args.result_name}_figures")
+    if args.figures:
+        output_folder(fig_dir, "--out")
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height

@@ -156,6 +156,12 @@ def intrinsics_camera(intrinsics, w: int, h: int, path) -> PinholeCamera:
     if not (0 <= cam.cx <= w and 0 <= cam.cy <= h):
         raise DataError(f"--intrinsics: principal point ({cam.cx:g}, {cam.cy:g}) lies outside "
                         f"the {w}x{h} image (intrinsics of another resolution?)", path)
+    if not (0.15 * w <= cam.cx <= 0.85 * w and 0.15 * h <= cam.cy <= 0.85 * h):
+        # real lenses put it near the centre; far off it, as at a corner, the intrinsics are
+        # most likely of another resolution (e.g. twice the image's)
+        warnings.warn(f"{path}: --intrinsics' principal point ({cam.cx:g}, {cam.cy:g}) is far "
+                      f"from the centre of the {w}x{h} image: intrinsics of another "
+                      f"resolution?")
     return cam
 
 

@@ -41,7 +41,7 @@ def test_jobs_give_the_same_table(tmp_path, monkeypatch, untrained_model_path):
                                                               abs=1e-9)
         assert one[n]["single"]["miou_overlap"] != one[n]["single"]["miou_outside"]
     for name in ("one", "two"):  # the example figure, written by whichever process scored it
-        assert (tmp_path / name / "label_fusion_figures" / "example_00.png").is_file()
+        assert (tmp_path / name / f"{name}_figures" / "example_00.png").is_file()
 
 
 def test_bad_jobs_or_huber_is_refused(capsys):
@@ -267,3 +267,14 @@ def test_association_depth_reaches_code_fusion(tmp_path, monkeypatch, untrained_
     data = json.loads((tmp_path / "median.json").read_text())
     assert data["config"]["association_depth"] == "block_median"
     assert seen and set(seen) == {"block_median"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--pool", "a", "b", "--result-name", "p", "--drop-mismatched"],
+     "--drop-mismatched is for comparing two runs on the same references"),
+    (["a", "b", "--result-name", "../elsewhere"], "argument --result-name: '../elsewhere'"),
+])
+def test_compare_refuses_options_that_do_not_apply(capsys, argv, message):
+    with pytest.raises(SystemExit) as exc:
+        compare_label_fusion.main(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -219,6 +219,14 @@ def test_label_fusion_figures_follow_the_results_folder(results_dir, tmp_path, c
     _refused(label_fusion.main, ["--references", "1", "--figures", "1", "--model", str(missing),
                                  "--out", str(tmp_path / "figs")], capsys)
     assert (tmp_path / "figs" / "label_fusion_figures").is_dir()
+    # a trial run under another name draws into its own folder, not the committed figures'
+    _refused(label_fusion.main, ["--references", "1", "--figures", "1", "--model", str(missing),
+                                 "--result-name", "trial"], capsys)
+    assert (results_dir / "trial_figures").is_dir()
+    # and a run that draws nothing makes no folder
+    _refused(label_fusion.main, ["--references", "1", "--figures", "0", "--model", str(missing),
+                                 "--result-name", "none"], capsys)
+    assert not (results_dir / "none_figures").exists()
 
 
 def test_main_still_returns_its_result(results_dir):

@@ -271,3 +271,15 @@ def test_two_view_starts_from_the_given_motion_and_writes_it(monkeypatch, tmp_pa
     for i, view in enumerate("ab"):
         assert summary["codes"][view]["depth"] == result.kmap.depth_code(i).tolist()
         assert summary["codes"][view]["semantic"] == result.kmap.semantic_code(i).tolist()
+
+
+def test_two_view_warns_of_a_principal_point_far_from_the_centre():
+    # intrinsics for twice the image's size put it at the corner: inside, but suspicious
+    with pytest.warns(UserWarning, match=r"principal point \(319.5, 239.5\) is far from the "
+                                         r"centre of the 320x240 image"):
+        cam = two_view.intrinsics_camera([525, 525, 319.5, 239.5], 320, 240, "a.png")
+    assert cam.cx == 319.5
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a central one: no warning
+        two_view.intrinsics_camera([262.5, 262.5, 159.5, 119.5], 320, 240, "a.png")
