@@ -4,6 +4,17 @@ from __future__ import annotations
 from scenecode_graph.outputs import atomic_open
 
 
+def _save(fig, path) -> None:
+    """Lay out, write atomically as PNG and close ``fig`` (closed even if the write fails)."""
+    import matplotlib.pyplot as plt
+    try:
+        fig.tight_layout()
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
+    finally:
+        plt.close(fig)
+
+
 def plot_history(history, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -29,12 +40,7 @@ def plot_history(history, path) -> None:
         if ax.get_legend_handles_labels()[0]:  # a run without validation has no val lines
             ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=90)
-    finally:
-        plt.close(fig)
+    _save(fig, path)
 
 
 def plot_predictions(model, frames, path, count: int = 4) -> None:
@@ -96,9 +102,4 @@ def plot_predictions(model, frames, path, count: int = 4) -> None:
             ax.axis("off")
     fig.suptitle("ground truth, encoded and zero-code predictions (proximity a/(a+d), each "
                  "row scaled to its truth's range)", fontsize=8)
-    fig.tight_layout()
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=90)
-    finally:
-        plt.close(fig)
+    _save(fig, path)
