@@ -296,8 +296,8 @@ def run(args) -> Trainer:
                 h.setFormatter(fmt)
                 log.addHandler(h)
             log.setLevel(logging.INFO)
-        return _train(args, out, device, rank, net_cfg, train_cfg,
-                      started=lambda: discard_old_run(aside))
+        return _train(args, out, device, rank, net_cfg, train_cfg,  # rank 0 owns the files
+                      started=lambda: discard_old_run(aside) if rank == 0 else None)
     finally:
         for h in handlers:
             log.removeHandler(h)
