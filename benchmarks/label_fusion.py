@@ -177,8 +177,7 @@ def _main(argv):
     # (named after the result: a trial run under another name leaves the committed ones alone)
     fig_dir = (Path(common.RESULTS_DIR if args.out is None else args.out)
                / f"{args.result_name}_figures")
-    if args.figures:
-        output_folder(fig_dir, "--out")
+    output_folder(fig_dir, "--out", create=args.figures > 0)  # a bad --out is refused anyway
     from networks import load_model
     model = load_model(args.model)
     W, H = model.config.width, model.config.height
