@@ -10,6 +10,7 @@ from pathlib import Path
 
 from scenecode_graph.atomic import atomic_open, atomic_write_json
 from scenecode_graph.errors import DataError, SceneCodeError, run_cli
+from scenecode_graph.outputs import check_out_folder
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -59,13 +60,7 @@ def output_folder(path, option: str, create: bool = True) -> Path:
     """``path`` as a folder for a run's files, made now (with ``create``), so that a bad
     ``option`` is refused before the work, not after: DataError naming the option and the
     path where it, or a folder above it, is a file, or it cannot be made."""
-    path = Path(path)
-    for p in (path, *path.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise DataError(f"{option}: not a folder" if p == path else
-                                f"{option}: {p} is a file, not a folder", path)
-            break
+    path = check_out_folder(path, option=option)
     if create:
         try:
             path.mkdir(parents=True, exist_ok=True)

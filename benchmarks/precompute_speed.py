@@ -18,7 +18,8 @@ import torch
 
 from networks import DEFAULT_MODEL, NetworkConfig, SceneCodeNet, load_model, precompute
 from networks.toy_data import toy_frames
-from scenecode_graph.errors import int_at_least
+from scenecode_graph.errors import DataError, int_at_least
+from scenecode_graph.geometry import PinholeCamera
 
 from .common import add_result_name, machine_description, run_main, write_result
 
@@ -45,14 +46,6 @@ def measure(model, frames: int, levels: int, batch_size: int) -> dict:
             "keyframes": len(total)}
 
 
-def max_levels(width: int, height: int) -> int:
-    """Pyramid levels an image of this size has (each level halves an even size)."""
-    levels = 1
-    while width % 2 == 0 and height % 2 == 0 and width > 1 and height > 1:
-        width, height, levels = width // 2, height // 2, levels + 1
-    return levels
-
-
 def main(argv=None):
     return run_main(_main, argv)
 
@@ -76,10 +69,12 @@ def _main(argv):
     else:
         torch.manual_seed(0)
         model, which = SceneCodeNet(NetworkConfig()).eval(), "untrained default config"
-    most = max_levels(model.config.width, model.config.height)
-    if args.levels > most:
+    try:  # the pyramid's own check: every level but the last must halve evenly
+        PinholeCamera.from_fov(model.config.width, model.config.height, 60.0).level(
+            args.levels - 1)
+    except DataError as exc:
         p.error(f"--levels {args.levels}: the model's {model.config.width}x"
-                f"{model.config.height} halves evenly into {most} pyramid levels at most")
+                f"{model.config.height} input has no such pyramid ({exc})")
     res = measure(model, args.frames, args.levels, args.batch_size)
     cfg = model.config
     res.update(model=which, config=cfg.to_dict(), levels=args.levels,

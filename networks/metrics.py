@@ -24,6 +24,27 @@ def default_modes(model):
 
 
 @torch.no_grad()
+def predict(module, rgb, prox, labels, modes: Sequence[str]) -> Dict[str, tuple]:
+    """{mode: (proximity BxHxW, logits BxCxHxW)} of one batch, in eval mode (batch norm's
+    running statistics): the image features once, then the zero code (``zero_code``,
+    ``discriminative``) or the recognition models' code for the ground truth ``prox`` /
+    ``labels`` (``encoded``)."""
+    was_training = module.training
+    module.eval()
+    try:
+        fd, fs, _ = module.features(rgb)
+        out = {}
+        for m in modes:
+            cd = cs = rgb.new_zeros(rgb.shape[0], module.config.code_size)
+            if m == "encoded":
+                cd, _, cs, _ = module.encode(prox, labels)
+            out[m] = module.decode(fd, fs, cd, cs, rgb.shape[-2:])
+        return out
+    finally:
+        module.train(was_training)
+
+
+@torch.no_grad()
 def evaluate(model, data, modes: Optional[Sequence[str]] = None,
              batch_size: int = 8) -> Dict[str, Dict[str, float]]:
     """{mode: {proximity_l1, depth_abs_rel, pixel_acc, miou}} on ``data`` (a list of Frames
@@ -39,26 +60,15 @@ def evaluate(model, data, modes: Optional[Sequence[str]] = None,
         if (m == "discriminative") != (cfg.code_size == 0):
             raise ModelError(f"mode {m!r} does not apply to a model of code size {cfg.code_size}")
     device = next(module.parameters()).device
-    was_training = module.training
-    module.eval()
     c = cfg.num_classes
     acc = {m: dict(l1=0.0, absrel=0.0, nd=0, correct=0, ns=0,
                    inter=torch.zeros(c, dtype=torch.float64),
                    union=torch.zeros(c, dtype=torch.float64)) for m in modes}
-    try:
-        for i in range(0, len(data), batch_size):
-            rgb, prox, valid, labels = (t.to(device) for t in data.batch(
-                torch.arange(i, min(i + batch_size, len(data)))))
-            fd, fs, _ = module.features(rgb)
-            for m in modes:
-                zero = rgb.new_zeros(rgb.shape[0], cfg.code_size)
-                cd = cs = zero
-                if m == "encoded":
-                    cd, _, cs, _ = module.encode(prox, labels)
-                p, logits = module.decode(fd, fs, cd, cs, rgb.shape[-2:])
-                _accumulate(acc[m], p, logits, prox, valid, labels, cfg.proximity_a, c)
-    finally:
-        module.train(was_training)
+    for i in range(0, len(data), batch_size):
+        rgb, prox, valid, labels = (t.to(device) for t in data.batch(
+            torch.arange(i, min(i + batch_size, len(data)))))
+        for m, (p, logits) in predict(module, rgb, prox, labels, modes).items():
+            _accumulate(acc[m], p, logits, prox, valid, labels, cfg.proximity_a, c)
     out = {}
     for m, a in acc.items():
         present = a["union"] > 0

@@ -57,6 +57,7 @@ def plot_predictions(model, frames, path, count: int = 4) -> None:
     from scenecode_graph.classes import channels_to_ids, colourise
 
     from .data import TensorData
+    from .metrics import default_modes, predict
 
     module = getattr(model, "module", model)
     cfg = module.config
@@ -64,22 +65,9 @@ def plot_predictions(model, frames, path, count: int = 4) -> None:
                                              dtype=int)]
     data = TensorData.from_frames(picked, cfg.width, cfg.height, cfg.proximity_a)
     rgb, prox, valid, labels = data.batch(torch.arange(len(picked)))
-    modes = (("discriminative", False),) if cfg.code_size == 0 else (("encoded", True),
-                                                                       ("zero code", False))
-    was_training = module.training
-    module.eval()
-    try:
-        with torch.no_grad():
-            fd, fs, _ = module.features(rgb)
-            predictions = []
-            for name, encoded in modes:
-                cd = cs = rgb.new_zeros(len(picked), cfg.code_size)
-                if encoded:
-                    cd, _, cs, _ = module.encode(prox, labels)
-                p, logits = module.decode(fd, fs, cd, cs, rgb.shape[-2:])
-                predictions.append((name, p.numpy(), logits.argmax(1).numpy()))
-    finally:
-        module.train(was_training)
+    predictions = [(mode.replace("_", " "), p.numpy(), logits.argmax(1).numpy())
+                   for mode, (p, logits) in predict(module, rgb, prox, labels,
+                                                    default_modes(module)[::-1]).items()]
     truth_labels = labels.numpy() + 1  # unknown (-1) -> id 0
     cols = 1 + 2 * (1 + len(predictions))
     fig, axes = plt.subplots(len(picked), cols, squeeze=False,

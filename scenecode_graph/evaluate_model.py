@@ -61,17 +61,23 @@ def source_frames(source, width: int, height: int, max_frames: int = 0) -> List:
     return [checked(source[i]).resized(width, height) for i in range(n)]
 
 
+def once_per_size(frames_for_size):
+    """``frames_for_size(width, height)``, each size's frames made once and kept."""
+    made = {}
+
+    def frames(width, height):
+        if (width, height) not in made:
+            made[width, height] = frames_for_size(width, height)
+        return made[width, height]
+    return frames
+
+
 def evaluate_models(models: Dict[str, object], frames_for_size) -> Dict[str, dict]:
-    """{name: {mode: metrics}}; ``frames_for_size(width, height)`` gives the frames, made once
-    per input size."""
+    """{name: {mode: metrics}}; ``frames_for_size(width, height)`` gives the frames (pass it
+    through ``once_per_size`` to make each size's once)."""
     from networks import evaluate
-    cache, out = {}, {}
-    for name, model in models.items():
-        size = (model.config.width, model.config.height)
-        if size not in cache:
-            cache[size] = frames_for_size(*size)
-        out[name] = evaluate(model, cache[size])
-    return out
+    return {name: evaluate(model, frames_for_size(model.config.width, model.config.height))
+            for name, model in models.items()}
 
 
 def format_table(results: Dict[str, dict]) -> str:
@@ -188,12 +194,7 @@ def run(args, argv: Sequence[str] = None) -> Dict[str, dict]:
         raise DataError(f"a model is listed twice: {' '.join(names)}")
     paths = {n: DEFAULT_MODEL if n == "shipped" else Path(n) for n in names}
     models = {n: load_model(p) for n, p in paths.items()}
-    made = {}
-
-    def frames_once(w, h):  # the figure draws from the frames the metrics used
-        if (w, h) not in made:
-            made[w, h] = frames_for_size(w, h)
-        return made[w, h]
+    frames_once = once_per_size(frames_for_size)  # the figure draws from the same frames
     results = evaluate_models(models, frames_once)
     print(format_table(results))
     if args.figure is not None:

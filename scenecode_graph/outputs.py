@@ -184,15 +184,16 @@ def partial_recording_path(final: Path) -> Path:
     return final.with_name(final.stem + ".partial.rrd")
 
 
-def check_out_folder(out: PathLike, subfolders: Sequence[str] = ()) -> Path:
-    """``--out`` as a folder: one that exists, or can be made (a DataError when it, or a
-    folder above it, is a file), checked before a command does any work; likewise each of
-    ``subfolders`` the command writes into."""
+def check_out_folder(out: PathLike, subfolders: Sequence[str] = (),
+                     option: str = "--out") -> Path:
+    """``option`` (``--out``) as a folder: one that exists, or can be made (a DataError when
+    it, or a folder above it, is a file), checked before a command does any work; likewise
+    each of ``subfolders`` the command writes into."""
     out = Path(out)
     folder = nearest_existing(out)
     if not folder.is_dir():
         what = "is a file" if folder == out else f"cannot be made: {folder} is a file"
-        raise DataError(f"--out {what}, not a folder for the outputs", out)
+        raise DataError(f"{option} {what}, not a folder for the outputs", out)
     for name in subfolders:
         if (out / name).exists() and not (out / name).is_dir():
             raise DataError(f"is a file where the outputs' folder {name}/ goes", out / name)

@@ -100,8 +100,8 @@ def test_an_output_path_of_the_wrong_kind_is_refused_before_the_work(results_dir
     afile.write_text("not a folder")
     err = _refused(label_fusion.main, ["--references", "1", "--figures", "0", "--out",
                                        str(afile)], capsys)
-    assert f"--out: {afile} is a file, not a folder" in err
-    assert f"error: {afile}: --runs: not a folder" in _refused(
+    assert f"--out cannot be made: {afile} is a file, not a folder for the outputs" in err
+    assert f"error: {afile}: --runs is a file, not a folder for the outputs" in _refused(
         code_capacity.main, ["--runs", str(afile)], capsys)
     assert f"error: {tmp_path}: --out: a folder, not a file" in _refused(
         factor_speed.main, ["--out", str(tmp_path)], capsys)
@@ -135,7 +135,7 @@ def test_precompute_levels_beyond_the_models_pyramid_are_refused(results_dir,
                                                                  untrained_model_path, capsys):
     err = _refused(precompute_speed.main, ["--model", str(untrained_model_path), "--frames", "1",
                                            "--levels", "7"], capsys)
-    assert "--levels 7: the model's 128x96 halves evenly into 6 pyramid levels at most" in err
+    assert "--levels 7: the model's 128x96 input has no such pyramid" in err
 
 
 def _written(results_dir) -> set:
