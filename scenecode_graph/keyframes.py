@@ -83,6 +83,13 @@ class KeyframeMap:
             self.values.insert(kf.semantic_key, np.zeros(kf.semantic_code_size))
         return kf
 
+    def remove(self, i: int) -> None:
+        """Remove keyframe ``i`` and its variables from the map (the others are unchanged)."""
+        kf = self.keyframes.pop(i)
+        for key in (kf.pose_key, kf.depth_key, kf.semantic_key):
+            if self.values.exists(key):
+                self.values.erase(key)
+
     def __len__(self) -> int:
         return len(self.keyframes)
 

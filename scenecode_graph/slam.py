@@ -222,10 +222,8 @@ class SemanticSlam:
                 return report
             pose = tracked = _orthonormal(result.pose)
             # per frame, also when frames were skipped since the last tracked one
-            self._velocity_span = 1 + self._skipped
-            self._velocity = _orthonormal(
-                _power(self._last_pose.between(pose), 1.0 / self._velocity_span))
-            self._skipped = 0
+            span = 1 + self._skipped
+            velocity = _orthonormal(_power(self._last_pose.between(pose), 1.0 / span))
             report = FrameReport(frame.index, pose, False, result, 0.0)
             if self._needs_keyframe(kf, pose, result):
                 report.is_keyframe = True
@@ -233,6 +231,8 @@ class SemanticSlam:
                 report.mapping, report.window_size = self._add_keyframe(frame, pose)
                 report.mapping_seconds = time.perf_counter() - tm
                 report.pose = self.kmap.pose(self._last_keyframe().index)
+            # the motion model moves on only now: a keyframe step that raised left it as it was
+            self._velocity_span, self._velocity, self._skipped = span, velocity, 0
         self._last_pose = report.pose
         anchor = self._last_keyframe().index
         self._frames.append((frame.index, frame.timestamp, tracked, anchor,
@@ -281,10 +281,28 @@ class SemanticSlam:
         return float(valid.mean()) < cfg.keyframe_min_overlap
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
+        """Add ``frame`` as a keyframe at ``pose`` and map it. If decoding or mapping raises
+        (a frame the decoder refuses, a raising callback, Ctrl-C), the map is put back as it
+        was: the keyframe is removed and every estimate restored, so that the caller may go on
+        with the next frame (``skip_frame`` for this one) as if it had never come."""
+        before = gtsam.Values(self.kmap.values)
+        reference = self._reference_inliers
         self._reference_inliers = None
-        kf = self.kmap.add(frame, self.decoder(frame), pose)
-        self.keyframe_frames[kf.index] = frame.index
-        return self._map(kf.index)
+        kf = None
+        try:
+            kf = self.kmap.add(frame, self.decoder(frame), pose)
+            self.keyframe_frames[kf.index] = frame.index
+            return self._map(kf.index)
+        except BaseException:
+            self._reference_inliers = reference
+            if kf is not None:
+                self.kmap.remove(kf.index)
+                self.kmap.update(before)
+                self.keyframe_frames.pop(kf.index, None)
+                if self.incremental is not None:
+                    # it forgets a keyframe whose add() raised; rebuilt at the restored map
+                    self.incremental.stale = True
+            raise
 
     def refine(self) -> List[List[StageReport]]:
         """Optimise all keyframes together, once, with the mapping schedule: a global

@@ -159,6 +159,94 @@ def test_refine_makes_the_next_frame_the_inlier_rules_reference():
     assert slam._reference_inliers == report.tracking.inlier_ratio
 
 
+class _Refused(Exception):
+    pass
+
+
+def _failing_slam(where, bad, backend):
+    """SLAM whose keyframe step at frame ``bad`` raises ``_Refused`` in the decoder or in
+    mapping (a stage callback). Returns it and the function that feeds it one frame, going on
+    with ``skip_frame`` after the failure, as run_sequence does for an unreadable frame."""
+    decoder, current = OracleDecoder(), [None]
+
+    def decode(frame):
+        if where == "decoder" and frame.index == bad:
+            raise _Refused
+        return decoder(frame)
+
+    def stage_callback(stage, iteration, values, error, graph):
+        if where == "mapping" and current[0] == bad:
+            raise _Refused
+
+    slam = SemanticSlam(decode, SlamConfig(backend=backend), stage_callback=stage_callback)
+
+    def feed(frame):
+        current[0] = frame.index
+        try:
+            run(slam, [frame])
+        except _Refused:
+            assert frame.index == bad
+            slam.skip_frame()
+    return slam, feed
+
+
+def _motion_model(slam):
+    return (slam._last_pose, slam._velocity, slam._velocity_span, slam._skipped,
+            slam._reference_inliers)
+
+
+@pytest.mark.parametrize("where", ["decoder", "mapping"])
+def test_a_keyframe_step_that_raises_leaves_the_slam_state_as_it_was(where):
+    """A keyframe whose decoding or mapping raises is undone whole: the map, the motion model
+    and the keyframe rule are as before the frame came, so going on with ``skip_frame`` gives
+    exactly the run in which the frame never reached ``process``, frame by frame. (The motion
+    model used to move on before mapping, and the keyframe stayed in the map, unmapped.)"""
+    frames = list(SyntheticSequence(seed=held_out_seed(2), num_frames=12, width=128, height=96,
+                                    baseline="small"))
+    plain = SemanticSlam(OracleDecoder(), SlamConfig())
+    run(plain, frames)
+    bad = sorted(plain.keyframe_frames.values())[2]  # the third keyframe
+    failed, feed = _failing_slam(where, bad, "window")
+    skipped = SemanticSlam(OracleDecoder(), SlamConfig())
+    for frame in frames:
+        feed(frame)
+        if frame.index == bad:
+            skipped.skip_frame()
+        else:
+            run(skipped, [frame])
+        a, b = _motion_model(failed), _motion_model(skipped)
+        assert a[0].equals(b[0], 1e-12) and a[1].equals(b[1], 1e-12), frame.index
+        assert a[2:] == b[2:], frame.index
+        assert failed.keyframe_frames == skipped.keyframe_frames, frame.index
+        assert failed.kmap.values.equals(skipped.kmap.values, 1e-12), frame.index
+    assert bad not in failed.keyframe_frames.values()
+    assert len(failed.kmap) >= 3
+    assert [i for i, _, _ in failed.trajectory] == [i for i, _, _ in skipped.trajectory]
+    for (_, _, a), (_, _, b) in zip(failed.trajectory, skipped.trajectory):
+        assert a.equals(b, 1e-12)
+
+
+def test_a_keyframe_whose_incremental_mapping_raises_leaves_no_trace():
+    """The incremental backend: the failed keyframe is forgotten by the map and by iSAM2,
+    which is rebuilt at the restored estimate, and the run goes on linking the next keyframes
+    to the ones before it."""
+    frames = list(SyntheticSequence(seed=held_out_seed(2), num_frames=12, width=128, height=96,
+                                    baseline="small"))
+    plain = SemanticSlam(OracleDecoder(), SlamConfig(backend="isam2"))
+    run(plain, frames)
+    bad = sorted(plain.keyframe_frames.values())[1]  # the second keyframe
+    failed, feed = _failing_slam("mapping", bad, "isam2")
+    for frame in frames:
+        feed(frame)
+    assert bad not in failed.keyframe_frames.values()
+    assert sorted(failed.keyframe_frames) == failed.kmap.indices
+    assert set(failed.incremental.keyframes) == set(failed.kmap.indices)
+    assert max(failed.keyframe_frames.values()) > bad  # later keyframes were added ...
+    held = {gtsam.Symbol(k).index() for i in range(failed.incremental.factors.size())
+            for k in failed.incremental.factors.at(i).keys()}
+    assert held == set(failed.kmap.indices)  # ... and linked
+
+
 # -- the keyframe rules, one at a time -----------------------------------------------------
 def test_the_translation_rule_alone_makes_a_keyframe_where_the_motion_passes_it():
     """The camera slides sideways 4 cm a frame; the threshold is 2.5 steps of the first
