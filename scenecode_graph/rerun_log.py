@@ -140,10 +140,26 @@ def parse_target(target: str) -> Tuple[str, Optional[str]]:
                     f"connect or connect:URL")
 
 
+def viewer_executable() -> Optional[str]:
+    """The rerun viewer that ``spawn`` starts: the one rerun-sdk installed beside this Python
+    (found also when the virtual environment is not activated, e.g. ``.venv/bin/python -m
+    ...``), else ``rerun`` on the PATH; None if there is none."""
+    import shutil
+    import sys
+    beside = Path(sys.executable).parent / "rerun"
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    return shutil.which("rerun")
+
+
 def check_target(target: str) -> None:
-    """``parse_target``, and for save: a folder that exists or can be made, and no folder in
-    the way of the file: a DataError before the caller starts any work or removes anything."""
+    """``parse_target``; for spawn a viewer to start; for save a folder that exists or can be
+    made, and no folder in the way of the file: a DataError before the caller starts any work
+    or removes anything."""
     kind, where = parse_target(target)
+    if kind == "spawn" and viewer_executable() is None:
+        raise DataError(f"rerun target {target!r}: no rerun viewer found (neither beside "
+                        f"this Python nor on the PATH); use save:FILE.rrd and open it later")
     if kind != "save":
         return
     final = Path(where)
@@ -207,7 +223,15 @@ class RerunLogger:
             self._final = final
             rec.save(self._tmp)
         elif kind == "spawn":
-            rec.spawn()
+            viewer = viewer_executable()
+            if viewer is None:
+                raise DataError(f"rerun target {target!r}: no rerun viewer found (neither "
+                                f"beside this Python nor on the PATH)")
+            try:
+                rr.spawn(executable_path=viewer, recording=rec)
+            except RuntimeError as exc:
+                raise DataError(f"rerun target {target!r}: could not start the viewer "
+                                f"{viewer} ({exc})") from None
         else:
             if not viewer_reachable(where):
                 warnings.warn(f"rerun target {target!r}: no viewer answers at "
@@ -224,6 +248,11 @@ class RerunLogger:
     @property
     def enabled(self) -> bool:
         return self.rec is not None
+
+    @property
+    def temp_file(self) -> Optional[str]:
+        """A save target's recording while it is written (moved into place by ``close``)."""
+        return self._tmp
 
     # -- time --------------------------------------------------------------------------------
     def set_frame(self, index: int) -> None:
@@ -425,15 +454,18 @@ class RerunLogger:
         """Flush and finish; for save: targets, move the complete .rrd into place."""
         if self.rec is None:
             return None
-        rec, self.rec = self.rec, None
-        atexit.unregister(self._close_unfinished)
+        rec = self.rec
         try:
             rec.flush()
         except RuntimeError as err:  # spawn / connect: no viewer reachable
             if self._tmp is not None:
+                # still open: the caller's exit (``__exit__``, atexit) keeps what was written
+                # as FILE.partial.rrd and says so
                 raise
             warnings.warn(f"rerun target {self.target!r}: the recording could not be delivered "
                           f"({err}); everything else is unaffected")
+        self.rec = None
+        atexit.unregister(self._close_unfinished)
         rec.disconnect()
         if self._tmp is not None:
             replace_durably(self._tmp, self._final)

@@ -25,7 +25,7 @@ import time
 import warnings
 from dataclasses import replace
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 
 from .errors import DataError, int_at_least, run_cli
@@ -175,19 +175,21 @@ def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None
         write_metrics_json(out / METRICS, metrics)
 
 
-def clear_previous_run(out: Path) -> int:
+def clear_previous_run(out: Path, keep: Optional[str] = None) -> int:
     """Remove what an earlier run wrote into ``out`` (this command's own file names only, and
     temp files a killed run left), so that the folder never mixes two runs: keyframe PNGs of
     another run, or its metrics beside an interrupted run's trajectory; then mark ``out`` as
     this command's (RUN_MARKER). Files of those names in a folder without the marker were not
-    written by a run: DataError, nothing removed. Returns the count removed."""
+    written by a run: DataError, nothing removed. ``keep``: this run's own temp file (its
+    recording's), not removed. Returns the count removed."""
     from .atomic import atomic_write_text
     old = [out / name for name in RUN_FILES]
     for name in RUN_FILES:
         old += out.glob(f".{name}.*.tmp")
     old += (out / KEYFRAME_DIR).glob("kf_[0-9]*_*.png")
     old += (out / KEYFRAME_DIR).glob(".kf_[0-9]*_*.png.*.tmp")
-    old = [path for path in old if path.is_file()]
+    kept = Path(keep).resolve() if keep is not None else None
+    old = [path for path in old if path.is_file() and path.resolve() != kept]
     if old and not written_by_a_run(out):
         names = ", ".join(str(path.relative_to(out)) for path in old[:3])
         raise DataError(f"holds {names}{' ...' if len(old) > 3 else ''}, which no "
@@ -281,12 +283,14 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
     """The run proper, once the inputs are checked and ``out`` (created) is this run's alone."""
     from .rerun_log import RerunLogger
 
-    cleared = clear_previous_run(out)  # only now: bad input above must not cost the old run
-    if cleared:
-        print(f"replacing the previous run in {out} ({cleared} files)")
     # the recording is closed complete when the run ends; on an exception (an error, Ctrl-C)
-    # it is kept at once as run.partial.rrd
+    # it is kept at once as run.partial.rrd. It is opened first: a viewer that cannot be
+    # started must not cost the old run either
     with RerunLogger(target) as logger:
+        # only now: bad input above must not cost the old run
+        cleared = clear_previous_run(out, keep=logger.temp_file)
+        if cleared:
+            print(f"replacing the previous run in {out} ({cleared} files)")
         return _run_logged(out, args, model, decoder, config, source, indices, logger)
 
 

@@ -133,6 +133,47 @@ def test_an_unfinished_recording_is_kept_apart_and_the_last_one_stays(tmp_path):
     assert final.read_bytes() != b"the last complete recording"
 
 
+def test_a_recording_that_fails_to_flush_at_the_end_is_kept_apart(tmp_path, monkeypatch):
+    """A flush that fails in ``close`` (a full disk) leaves the logger open, so the exit keeps
+    what was written as run.partial.rrd and says so (it used to drop it silently, leaving a
+    hidden temp file)."""
+    final = tmp_path / "run.rrd"
+    with pytest.warns(UserWarning, match="kept as .*run.partial.rrd"):
+        with pytest.raises(RuntimeError, match="disk full"):
+            with RerunLogger(f"save:{final}") as log:
+                _tiny_scene(log)
+                flush, calls = log.rec.flush, []
+
+                def fails_once(*args, **kwargs):
+                    calls.append(1)
+                    if len(calls) == 1:
+                        raise RuntimeError("disk full")
+                    return flush(*args, **kwargs)
+                monkeypatch.setattr(log.rec, "flush", fails_once)
+                log.close()
+    assert not final.exists()
+    assert "/maps/kf_0/entropy" in read_rrd_entities(tmp_path / "run.partial.rrd")
+    assert not list(tmp_path.glob(".run.rrd.*.tmp"))
+
+
+def test_the_viewer_is_found_beside_this_python_even_off_the_path(tmp_path, monkeypatch):
+    """``.venv/bin/python -m ...`` without an activated environment: the viewer rerun-sdk
+    installed beside that Python is the one spawn starts; with none, spawn is refused."""
+    import sys
+    from scenecode_graph import rerun_log
+    viewer = tmp_path / "rerun"
+    viewer.write_text("#!/bin/sh\n")
+    viewer.chmod(0o755)
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "python"))
+    monkeypatch.setenv("PATH", "")
+    assert rerun_log.viewer_executable() == str(viewer)
+    rerun_log.check_target("spawn")
+    viewer.unlink()
+    assert rerun_log.viewer_executable() is None
+    with pytest.raises(DataError, match="no rerun viewer found"):
+        rerun_log.check_target("spawn")
+
+
 def test_an_unreachable_viewer_warns_instead_of_failing_the_run():
     with pytest.warns(UserWarning, match="no viewer answers at rerun\\+http://127.0.0.1:1/"):
         logger = RerunLogger("connect:rerun+http://127.0.0.1:1/proxy")

@@ -366,7 +366,7 @@ def test_a_seed_past_the_held_out_rooms_is_refused_by_name(untrained_model_path,
 
 
 def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrained_model_path,
-                                                                  capsys):
+                                                                  capsys, monkeypatch):
     out = tmp_path / "out"
     (out / "keyframes").mkdir(parents=True)
     stale = [out / "keyframes" / "kf_000099_depth.png", out / "metrics.json", out / "run.rrd",
@@ -393,6 +393,21 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
                             "--out", str(out), "--rerun", f"save:{mine}/run.rrd", "--quiet"])
     assert rc == 2 and all(p.exists() for p in stale)
     assert "not a folder" in capsys.readouterr().err
+    # ... and so is a viewer to spawn that is not there, or one that cannot start (it used to
+    # fail only after the old run had been removed)
+    from scenecode_graph import rerun_log
+    spawn = ["--oracle", "--frames", "6", "--model", str(untrained_model_path), "--out",
+             str(out), "--rerun", "spawn", "--quiet"]
+    monkeypatch.setattr(rerun_log, "viewer_executable", lambda: None)
+    assert run_sequence.main(spawn) == 2 and all(p.exists() for p in stale)
+    assert "no rerun viewer found" in capsys.readouterr().err
+
+    def cannot_start(**kwargs):
+        raise RuntimeError("Failed to find Rerun Viewer executable in PATH")
+    monkeypatch.setattr(rerun_log, "viewer_executable", lambda: "/nowhere/rerun")
+    monkeypatch.setattr(rerun_log.rr, "spawn", cannot_start)
+    assert run_sequence.main(spawn) == 2 and all(p.exists() for p in stale)
+    assert "could not start the viewer /nowhere/rerun" in capsys.readouterr().err
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "off", "--quiet",
                             "--no-final-refinement"])
