@@ -14,6 +14,7 @@ Under ``torchrun --nproc_per_node N`` it trains with DistributedDataParallel.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import re
@@ -266,9 +267,21 @@ def run(args) -> Trainer:
         check_training_rooms(args)
     elif args.data == "folder":
         open_folder_dataset(args)
-    from networks.training import TrainingError
-    from .outputs import check_out_folder
+    from .outputs import check_out_folder, output_folder_lock
     check_out_folder(out)  # a file there (or above it) is refused by name
+    check_run_folder(out, args)
+    # one run at a time per folder (rank 0 holds it for all ranks): two runs into one --out
+    # would interleave their logs and checkpoints. The folder is checked again under the lock,
+    # since a run that held it may have changed it
+    with output_folder_lock(out, "train") if rank == 0 else contextlib.nullcontext(out):
+        check_run_folder(out, args)
+        return _run_in(args, out, device, rank, net_cfg, train_cfg)
+
+
+def check_run_folder(out: Path, args) -> None:
+    """What --out holds against --resume / --overwrite: a TrainingError before anything is
+    written or an old run removed."""
+    from networks.training import TrainingError
     if (out / REPLACED_RUN).exists():  # in every mode: it may hold the only copy of a run
         raise TrainingError(f"{out / REPLACED_RUN} holds the files of a run that an earlier "
                             f"--overwrite set aside and was stopped before it could put back: "
@@ -282,6 +295,10 @@ def run(args) -> Trainer:
     if (out / "checkpoint.pt").exists() and not (args.resume or args.overwrite):
         raise TrainingError(f"{out} already holds a training run (checkpoint.pt): pass --resume "
                             "to continue it, --overwrite to start afresh, or another --out")
+
+
+def _run_in(args, out: Path, device, rank, net_cfg, train_cfg) -> Trainer:
+    """``run``'s work, once ``out`` is checked (and locked)."""
     aside = out / REPLACED_RUN
     handlers = []
     try:

@@ -372,6 +372,27 @@ def test_overwrite_keeps_the_old_run_until_the_new_one_starts(tmp_path, capsys, 
     assert not (out / "epoch1.pt").exists() and not (out / train_cli.REPLACED_RUN).exists()
 
 
+def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(tmp_path, capsys):
+    """Two trainings into one --out used to both run, interleaving train.log and leaving one
+    seed's checkpoint; --overwrite would set aside a live run's files. The folder is locked
+    for the whole run, as the other commands lock theirs."""
+    from scenecode_graph.outputs import LOCK_NAME, output_folder_lock
+    out = tmp_path / "run"
+    assert main(TINY + ["--out", str(out), "--epochs", "1"]) == 0
+
+    def files():
+        return {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_NAME}
+    before = files()
+    with output_folder_lock(out, "train"):  # stands for a run still going
+        for mode in (["--overwrite"], ["--resume", "--epochs", "2"]):
+            assert main(TINY + ["--out", str(out)] + mode) == 2
+            err = capsys.readouterr().err
+            assert f"another run (train, pid {os.getpid()})" in err and str(out) in err
+            assert files() == before
+    assert main(TINY + ["--out", str(out), "--resume", "--epochs", "2"]) == 0  # released
+    assert read_checkpoint(out / "checkpoint.pt")["train"]["epoch"] == 2
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--data", "toy", "--path", "/nonexistent"], "--path is not used with --data toy"),
     (["--val-fraction", "0.2"], "--val-fraction is not used with --data synthetic"),
