@@ -40,12 +40,23 @@ def test_frames(n: int, width: int, height: int, per_scene: int = 10):
 
 
 def train(size: int, args) -> Path:
+    """Train code size ``size`` into ``--runs``/cs<size>, or reuse the model a finished run
+    there made with the same options (its ``done`` file records them); a finished run with
+    other options is refused, not silently reported under the new ones."""
+    from scenecode_graph.atomic import atomic_write_text
     out = Path(args.runs) / f"cs{size}"
-    if (out / "model.pt").is_file() and (out / "done").is_file():
+    recipe = ["--code-size", str(size), "--epochs", str(args.epochs), "--num-frames",
+              str(args.num_frames), "--kl-start-epoch", str(args.kl_start_epoch),
+              "--kl-ramp-epochs", "1"]
+    done = out / "done"
+    if (out / "model.pt").is_file() and done.is_file():
+        made_with = done.read_text().strip()
+        if made_with != " ".join(recipe):
+            raise BenchmarkError(f"{out} holds a model trained with other options "
+                                 f"({made_with!r}, not {' '.join(recipe)!r}): give another "
+                                 f"--runs, or remove {out} to train it again")
         return out
-    cmd = [sys.executable, "-m", "scenecode_graph.train", "--out", str(out), "--code-size",
-           str(size), "--epochs", str(args.epochs), "--num-frames", str(args.num_frames),
-           "--kl-start-epoch", str(args.kl_start_epoch), "--kl-ramp-epochs", "1",
+    cmd = [sys.executable, "-m", "scenecode_graph.train", "--out", str(out), *recipe,
            "--no-progress"]
     if (out / "checkpoint.pt").is_file():
         cmd.append("--resume")
@@ -54,7 +65,7 @@ def train(size: int, args) -> Path:
     if status != 0:  # its own error is above; this names the step that stopped
         raise BenchmarkError(f"training code size {size} failed (exit status {status}): "
                              f"{' '.join(cmd)}")
-    (out / "done").write_text("trained\n")
+    atomic_write_text(done, " ".join(recipe) + "\n")
     return out
 
 
@@ -82,7 +93,9 @@ def _main(argv):
     p.add_argument("--num-frames", type=int_at_least(1), default=1500)
     p.add_argument("--kl-start-epoch", type=non_negative_float, default=1.0)
     p.add_argument("--test-frames", type=int_at_least(1), default=300)
-    p.add_argument("--runs", default="runs/code_capacity")
+    p.add_argument("--runs", default="runs/code_capacity",
+                   help="training runs, one folder per code size; a size trained there before "
+                        "with the same options is reused, one trained otherwise is refused")
     add_result_name(p, "code_capacity", " and results/NAME.png")
     args = p.parse_args(argv)
     common.output_folder(args.runs, "--runs", create=False)

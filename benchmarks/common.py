@@ -98,11 +98,18 @@ def machine_description() -> str:
 def write_result(name: str, data: dict, results_dir: Path = None) -> Path:
     """Write ``data`` (plus "machine" and "command") to results/<name>.json atomically."""
     out_dir = Path(results_dir) if results_dir is not None else RESULTS_DIR
-    out_dir.mkdir(parents=True, exist_ok=True)
+    return write_result_file(out_dir / f"{name}.json", data)
+
+
+def write_result_file(path, data: dict) -> Path:
+    """Write ``data`` (plus "machine" and "command") to the JSON file ``path`` atomically
+    (strict JSON: a NaN is written as null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     payload = dict(data)
     payload.setdefault("machine", machine_description())
     payload.setdefault("command", " ".join(["python -m", _module_name()] + sys.argv[1:]))
-    return atomic_write_json(out_dir / f"{name}.json", payload)
+    return atomic_write_json(path, payload)
 
 
 def save_figure(fig, path) -> Path:

@@ -11,10 +11,8 @@ cleared (the whole path GTSAM takes: warp, Jacobians, chunked reduction, compres
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +24,7 @@ from factors.scene import two_views
 from scenecode_graph.errors import int_at_least
 from scenecode_graph.keys import D, S, X
 
-from .common import output_file, run_main
+from .common import output_file, run_main, write_result_file
 
 RESOLUTIONS = ((256, 192), (128, 96))
 CODE, CLASSES = 32, 13
@@ -77,21 +75,6 @@ def measure(kind, width, height, repeats):
             "dof": int(Jr.shape[1] - 1)}
 
 
-def write_json(path: Path, data):
-    try:
-        from benchmarks.common import write_result  # shared atomic writer, where present
-    except ImportError:
-        write_result = None
-    if write_result is not None and path == DEFAULT_OUT:
-        return write_result("factor_speed", data)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2)
-    os.replace(tmp, path)
-    return path
-
-
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "factor_speed.json"
 
 
@@ -119,7 +102,7 @@ def _main(argv):
                        "processor": platform.processor() or platform.machine(),
                        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
                        "load_average_1min": round(os.getloadavg()[0], 2)}
-    print("wrote", write_json(args.out, data))
+    print("wrote", write_result_file(args.out, data))
 
 
 if __name__ == "__main__":

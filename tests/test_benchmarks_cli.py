@@ -253,3 +253,36 @@ def test_two_view_errors_are_against_the_pairs_true_motion(results_dir, untraine
     data = json.loads((results_dir / "trial.json").read_text())
     assert data["rotation_error_deg"]["mean"] == pytest.approx(3.0, abs=1e-6)
     assert data["translation_error_m"]["median"] == pytest.approx(0.02, abs=1e-9)
+
+
+def test_a_result_written_to_any_path_is_strict_json_with_machine_and_command(tmp_path,
+                                                                             monkeypatch):
+    """factor_speed --out: the shared writer, wherever the file goes (its own writer had let
+    NaN through, failed on numpy scalars with a temp file left, and dropped the command)."""
+    from benchmarks.common import write_result_file
+    monkeypatch.chdir(tmp_path)
+    path = write_result_file(Path("sub") / "r.json", {"x": float("nan"), "y": np.float32(1.5)})
+    data = json.loads(path.read_text())  # strict: json.loads would take NaN, so check it
+    assert data["x"] is None and data["y"] == 1.5
+    assert data["command"].startswith("python -m") and data["machine"]
+    assert [p.name for p in (tmp_path / "sub").iterdir()] == ["r.json"]
+
+
+def test_code_capacity_reuses_a_trained_size_only_if_its_options_were_these(tmp_path,
+                                                                          monkeypatch):
+    """A finished cs<size> run is reused only when it was trained with the options asked for
+    now; one trained otherwise is refused by name (it used to be reported as if it were)."""
+    from benchmarks.common import BenchmarkError
+
+    def trains(cmd):
+        (tmp_path / "cs8" / "model.pt").write_text("a model")
+        return SimpleNamespace(returncode=0)
+    args = SimpleNamespace(runs=str(tmp_path), epochs=2, num_frames=40, kl_start_epoch=1.0)
+    (tmp_path / "cs8").mkdir()
+    monkeypatch.setattr(code_capacity.subprocess, "run", trains)
+    assert code_capacity.train(8, args) == tmp_path / "cs8"
+    monkeypatch.setattr(code_capacity.subprocess, "run", lambda cmd: pytest.fail("retrained"))
+    assert code_capacity.train(8, args) == tmp_path / "cs8"  # the same options: reused
+    args.epochs = 3
+    with pytest.raises(BenchmarkError, match="trained with other options .*--epochs 2"):
+        code_capacity.train(8, args)

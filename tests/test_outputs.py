@@ -45,6 +45,44 @@ def test_failing_writer_keeps_old_png_and_json(tmp_path, monkeypatch):
     assert _no_temp_files(tmp_path)
 
 
+@pytest.mark.parametrize("writer", ["checkpoint", "per_image", "figure"])
+def test_a_writer_that_fails_half_way_keeps_the_old_file_whole(writer, tmp_path, monkeypatch):
+    """Checkpoints, per-image result files and figures: a write that stops half way (a full
+    disk) leaves the last complete file byte for byte and no temp file. Each writer is
+    stopped inside its own serialiser, after it has written part of the new file."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from benchmarks import common as bench_common
+    from benchmarks import per_image
+    from networks import checkpoint
+    from networks.config import NetworkConfig
+    from networks.cvae import SceneCodeNet
+
+    model = SceneCodeNet(NetworkConfig(width=64, height=32, code_size=4, decoder_width=8,
+                                       recognition_width=4))
+    seeds, cms = [3], {2: {"single": [np.zeros((14, 14), np.int64)]}}
+    write, module, name = {
+        "checkpoint": (lambda p: checkpoint.save_checkpoint(p, model), checkpoint.torch, "save"),
+        "per_image": (lambda p: per_image.save_per_image(p, cms, seeds, {}), per_image.np,
+                      "savez_compressed"),
+        "figure": (lambda p: bench_common.save_figure(plt.figure(), p), plt.Figure, "savefig"),
+    }[writer]
+    path = tmp_path / "file.png"
+    write(path)
+    before = path.read_bytes()
+
+    def half_then_fail(*args, **kwargs):
+        handle = next(a for a in args if hasattr(a, "write"))  # the open temp file
+        handle.write(b"half of a new file")
+        raise OSError("disk full")
+    monkeypatch.setattr(module, name, half_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        write(path)
+    assert path.read_bytes() == before
+    assert _no_temp_files(tmp_path)
+
+
 def test_tum_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     poses = [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3) * 3)
