@@ -50,7 +50,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.sources import cli_synthetic_options, open_sequence
-    from .outputs import output_folder_lock
+    from .outputs import clear_previous_outputs, output_folder_lock, previous_outputs
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -100,9 +100,17 @@ def _main(argv=None) -> int:
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)  # refuses frames without depth or pose
     with output_folder_lock(args.out, "fuse_labels") as out:  # one run at a time per folder
+        previous_outputs(out, "fuse_labels", OUTPUTS)  # someone else's files: refused now
         fused = fuse_all(views, config)
+        # the last run's files go only now, and all of them: its fusion.json beside this run's
+        # PNGs would look complete if the writing stopped part way
+        clear_previous_outputs(out, "fuse_labels", OUTPUTS)
         write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
     return 0
+
+
+# what a run writes into --out (and the next run into it removes first)
+OUTPUTS = ("fusion.json", "labels_*.png", "entropy_*.png")
 
 
 def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, gt) -> None:

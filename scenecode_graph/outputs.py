@@ -200,6 +200,48 @@ def check_out_folder(out: PathLike, subfolders: Sequence[str] = (),
     return out
 
 
+def marker_name(command: str) -> str:
+    """The file that marks a folder as ``command``'s outputs (``clear_previous_outputs``)."""
+    return f".{command}"
+
+
+def previous_outputs(out: Path, command: str, patterns: Sequence[str],
+                     keep: Optional[PathLike] = None, ours=None, ours_hint: str = "") -> List[Path]:
+    """The files an earlier run of ``command`` left in ``out``: those matching ``patterns``
+    (globs relative to ``out``) and the temp files a killed run left of them. A folder holding
+    such files but not ``command``'s marker (``.<command>``, written by
+    ``clear_previous_outputs``; or ``ours(out)``, a run from before the markers, described by
+    ``ours_hint``) did not get them from ``command``: DataError naming them, nothing touched.
+    ``keep``: this run's own temp file, not listed."""
+    from pathlib import PurePath
+    found: List[Path] = []
+    for pattern in patterns:
+        where = PurePath(pattern)
+        found += out.glob(pattern)
+        found += (out / where.parent).glob(f".{where.name}.*.tmp")
+    kept = Path(keep).resolve() if keep is not None else None
+    found = [path for path in found if path.is_file() and path.resolve() != kept]
+    marker = out / marker_name(command)
+    if found and not marker.is_file() and not (ours is not None and ours(out)):
+        names = ", ".join(str(path.relative_to(out)) for path in found[:3])
+        raise DataError(f"holds {names}{' ...' if len(found) > 3 else ''}, which no {command} "
+                        f"run wrote there (no {marker.name} marker{ours_hint}): choose another "
+                        f"--out, or move those files away", out)
+    return found
+
+
+def clear_previous_outputs(out: Path, command: str, patterns: Sequence[str], **kwargs) -> int:
+    """Remove what ``previous_outputs`` finds, so that the folder never mixes two runs (new
+    PNGs beside the last run's summary, which would look complete), then mark ``out`` as
+    ``command``'s. Returns the count removed."""
+    found = previous_outputs(out, command, patterns, **kwargs)
+    for path in found:
+        path.unlink()
+    atomic_write_text(out / marker_name(command), f"scenecode_graph.{command} writes this folder; "
+                                            f"the next run into it replaces its files\n")
+    return len(found)
+
+
 LOCK_NAME = ".scenecode_graph.lock"  # one per output folder, whichever command holds it
 
 

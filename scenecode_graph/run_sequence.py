@@ -29,7 +29,7 @@ from typing import List, Optional
 
 
 from .errors import DataError, int_at_least, run_cli
-from .outputs import partial_recording_path
+from .outputs import marker_name, partial_recording_path
 
 _positive = int_at_least(1)
 
@@ -137,7 +137,8 @@ RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING,
 KEYFRAME_DIR = "keyframes"
 # written into --out before a run's first output: only a folder holding it has its files
 # removed by the next run (files of those names without it are someone else's, and refused)
-RUN_MARKER = ".run_sequence"
+RUN_MARKER = marker_name("run_sequence")
+RUN_PATTERNS = RUN_FILES + (f"{KEYFRAME_DIR}/kf_[0-9]*_*.png",)
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -182,25 +183,9 @@ def clear_previous_run(out: Path, keep: Optional[str] = None) -> int:
     this command's (RUN_MARKER). Files of those names in a folder without the marker were not
     written by a run: DataError, nothing removed. ``keep``: this run's own temp file (its
     recording's), not removed. Returns the count removed."""
-    from .atomic import atomic_write_text
-    old = [out / name for name in RUN_FILES]
-    for name in RUN_FILES:
-        old += out.glob(f".{name}.*.tmp")
-    old += (out / KEYFRAME_DIR).glob("kf_[0-9]*_*.png")
-    old += (out / KEYFRAME_DIR).glob(".kf_[0-9]*_*.png.*.tmp")
-    kept = Path(keep).resolve() if keep is not None else None
-    old = [path for path in old if path.is_file() and path.resolve() != kept]
-    if old and not written_by_a_run(out):
-        names = ", ".join(str(path.relative_to(out)) for path in old[:3])
-        raise DataError(f"holds {names}{' ...' if len(old) > 3 else ''}, which no "
-                        f"run_sequence run wrote there (no {RUN_MARKER} marker, no "
-                        f"{KEYFRAMES} of a run): choose another --out, or move those files "
-                        f"away", out)
-    for path in old:
-        path.unlink()
-    atomic_write_text(out / RUN_MARKER, "scenecode_graph.run_sequence writes this folder; "
-                                        "the next run into it replaces its files\n")
-    return len(old)
+    from .outputs import clear_previous_outputs
+    return clear_previous_outputs(out, "run_sequence", RUN_PATTERNS, keep=keep,
+                                  ours=written_by_a_run, ours_hint=f", no {KEYFRAMES} of a run")
 
 
 def check_readable(source, indices, need: int = 2) -> None:

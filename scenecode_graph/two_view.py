@@ -108,7 +108,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.image_io import read_rgb
-    from .outputs import output_folder_lock
+    from .outputs import clear_previous_outputs, output_folder_lock, previous_outputs
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -140,9 +140,17 @@ def _main(argv=None) -> int:
     config.solver.method = args.solver
     # the folder is checked (and held) before the work: a bad --out costs no optimisation
     with output_folder_lock(args.out, "two_view") as out:
+        previous_outputs(out, "two_view", OUTPUTS)  # someone else's files: refused now
         result = two_view_sfm(model, frames[0], frames[1], config)
+        # the last run's files go only now, and all of them: its two_view.json beside this
+        # run's PNGs would look complete if the writing stopped part way
+        clear_previous_outputs(out, "two_view", OUTPUTS)
         write_two_view_outputs(out, result)
     return 0
+
+
+# what a run writes into --out (and the next run into it removes first)
+OUTPUTS = ("two_view.json", "depth_[ab].png", "labels_[ab].png", "labels_[ab]_colour.png")
 
 
 def intrinsics_camera(intrinsics, w: int, h: int, path) -> PinholeCamera:

@@ -77,6 +77,38 @@ def test_fuse_labels_into_a_folder_in_use_is_refused(tmp_path, untrained_model_p
     assert rc == 2 and "another run (run_sequence, pid" in capsys.readouterr().err
 
 
+def test_fuse_labels_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
+        tmp_path, untrained_model_path, capsys, monkeypatch):
+    """A folder holding a fusion.json that no fuse_labels run wrote is refused, untouched (it
+    used to be overwritten without a word). A rerun removes the last run's files before it
+    writes, so a run that stops part way never leaves the last run's fusion.json beside its
+    own PNGs, looking complete."""
+    from scenecode_graph import outputs
+    args = ["--frames", "0", "1", "--model", str(untrained_model_path)]
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "fusion.json").write_text('{"my": "own results"}')
+    assert fuse_labels.main(args + ["--out", str(out)]) == 2
+    assert "which no fuse_labels run wrote there" in capsys.readouterr().err
+    assert (out / "fusion.json").read_text() == '{"my": "own results"}'
+    out = tmp_path / "fusion"
+    assert fuse_labels.main(args + ["--out", str(out)]) == 0
+    assert (out / "fusion.json").is_file()
+    written = []
+
+    def stops_after_one(path, *a, **k):
+        if written:
+            raise OSError("disk full")
+        written.append(path)
+    monkeypatch.setattr(outputs, "write_entropy_png", stops_after_one)
+    with pytest.raises(OSError, match="disk full"):
+        fuse_labels._main(args + ["--out", str(out)])
+    assert not (out / "fusion.json").exists()  # incomplete, and it shows
+    monkeypatch.undo()
+    assert fuse_labels.main(args + ["--out", str(out)]) == 0
+    assert json.loads((out / "fusion.json").read_text())["frames"] == [0, 1]
+
+
 def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_model_path, capsys):
     frames = [Frame(f.rgb, f.camera, labels=f.labels) for f in
               SyntheticSequence(seed=2, num_frames=2, width=128, height=96)]
@@ -135,6 +167,30 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     assert any(v != 0 for v in summary["codes"]["a"]["depth"])  # optimised from zero
     for name in ("depth_a.png", "depth_b.png", "labels_a.png", "labels_b.png"):
         assert (out / name).is_file()
+
+
+def test_two_view_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
+        tmp_path, untrained_model_path, capsys):
+    seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
+    paths = []
+    for i in (0, 2):
+        p = tmp_path / f"im{i}.png"
+        cv2.imwrite(str(p), (seq[i].rgb[..., ::-1] * 255).astype(np.uint8))
+        paths.append(str(p))
+    out = tmp_path / "tv"
+    out.mkdir()
+    (out / "depth_a.png").write_bytes(b"a user's own depth image")
+    args = paths + ["--model", str(untrained_model_path), "--out", str(out)]
+    assert two_view.main(args) == 2
+    assert "which no two_view run wrote there" in capsys.readouterr().err
+    assert (out / "depth_a.png").read_bytes() == b"a user's own depth image"
+    (out / "depth_a.png").unlink()
+    assert two_view.main(args) == 0
+    first = (out / "two_view.json").read_bytes()
+    (out / ".two_view.json.abc.tmp").write_text("a killed run's")
+    assert two_view.main(args) == 0  # its own files: replaced, its temp files removed
+    assert (out / "two_view.json").read_bytes() == first  # (deterministic)
+    assert not (out / ".two_view.json.abc.tmp").exists()
 
 
 def test_two_view_reports_a_failed_alignment_and_views_that_do_not_overlap(
