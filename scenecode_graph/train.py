@@ -30,7 +30,7 @@ from networks.data import TensorData
 from networks.plot import plot_history
 from networks.training import Trainer
 
-from .errors import int_at_least, run_cli
+from .errors import ModelError, int_at_least, run_cli
 
 log = logging.getLogger("scenecode_graph.train")
 
@@ -368,7 +368,14 @@ def _train(args, out, device, rank, net_cfg, train_cfg, started=lambda: None):
                       progress=not args.no_progress)
     ckpt = out / "checkpoint.pt"
     if args.resume:
-        trainer.resume(ckpt)
+        try:
+            trainer.resume(ckpt)
+        except ModelError as exc:
+            epochs = sorted(kept_epoch_files(out), key=lambda p: int(p.stem[5:]))
+            if "corrupt" not in str(exc) or not epochs:
+                raise
+            raise ModelError(f"{exc}; the run kept {epochs[-1].name} (--keep-epochs): copy it "
+                             f"over checkpoint.pt to resume from the end of that epoch") from None
         if rank == 0:
             log.info("resumed from %s at epoch %d, step %d", ckpt, trainer.epoch, trainer.step)
             kept = out / f"epoch{trainer.epoch}.pt"

@@ -393,6 +393,20 @@ def test_a_second_run_into_a_folder_in_use_is_refused_and_touches_nothing(tmp_pa
     assert read_checkpoint(out / "checkpoint.pt")["train"]["epoch"] == 2
 
 
+def test_a_corrupt_checkpoint_names_the_kept_epoch_to_resume_from(tmp_path, capsys):
+    import shutil
+    out = tmp_path / "run"
+    assert main(TINY + ["--out", str(out), "--epochs", "1", "--keep-epochs"]) == 0
+    data = (out / "checkpoint.pt").read_bytes()
+    (out / "checkpoint.pt").write_bytes(data[:len(data) // 2])  # a disk that filled up
+    assert main(TINY + ["--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "corrupt or truncated checkpoint" in err and "the run kept epoch1.pt" in err
+    shutil.copyfile(out / "epoch1.pt", out / "checkpoint.pt")  # as the message says
+    assert main(TINY + ["--out", str(out), "--resume"]) == 0
+    assert read_checkpoint(out / "checkpoint.pt")["train"]["epoch"] == 2
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--data", "toy", "--path", "/nonexistent"], "--path is not used with --data toy"),
     (["--val-fraction", "0.2"], "--val-fraction is not used with --data synthetic"),
