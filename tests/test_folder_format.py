@@ -101,6 +101,29 @@ def test_two_writers_of_one_new_name_keep_the_first_and_say_so(tmp_path):
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".s.")] == []
 
 
+def test_a_writer_cleans_up_what_killed_writers_left(tmp_path):
+    """SIGKILL leaves a staging folder, or (an overwrite stopped between its two renames) the
+    old sequence set aside: the next writer removes the staging folders of writers that are
+    gone (not those of one still writing), puts back an old copy whose sequence is missing
+    and removes one whose sequence is in place."""
+    import os
+    FolderWriter(tmp_path).write_sequence("a", make_frames(2))
+    FolderWriter(tmp_path).write_sequence("b", make_frames(2))
+    dead = tmp_path / ".c.pid999999999.x1.partial"  # no such process
+    alive = tmp_path / f".c.pid{os.getpid()}.x2.partial"  # a writer still at work
+    legacy = tmp_path / ".c.x3.partial"  # from a writer that did not name its process
+    for folder in (dead, alive, legacy):
+        (folder / "rgb").mkdir(parents=True)
+    os.replace(tmp_path / "a", tmp_path / ".a.0123abcd.old")  # killed between the renames
+    (tmp_path / ".b.4567ef.old").mkdir()  # killed after them, before the old copy went
+    with pytest.warns(UserWarning, match="a: an overwrite of this sequence was stopped"):
+        FolderWriter(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")
+                  and p.is_dir()) == [alive.name]
+    assert len(FolderDataset(tmp_path).sequence("a")) == 2  # put back whole
+    assert len(FolderDataset(tmp_path).sequence("b")) == 2
+
+
 def test_existing_sequence_is_kept_unless_overwrite(tmp_path):
     w = FolderWriter(tmp_path)
     w.write_sequence("s", make_frames(3))

@@ -22,7 +22,9 @@ Layout (format ``scenecode-folder``, version 1)::
   file missing); a partial one is an error, not a silent gap.
 * All frames of a sequence have the camera of ``camera.json`` (one size per sequence).
 * Only sequences listed in ``dataset.json`` exist; folders starting with ``.`` are writes in
-  progress (or interrupted ones) and are ignored.
+  progress (or interrupted ones) and are ignored. The next ``FolderWriter`` on the root
+  removes those whose writer is gone, and puts back a sequence that an overwrite killed
+  between its two renames left set aside.
 
 ``FolderWriter(root).write_sequence(name, frames, camera=None)`` writes a sequence into a hidden
 temp folder inside ``root``, renames it into place when complete and then adds it to
@@ -227,6 +229,17 @@ class FolderDataset:
             yield from self.sequence(s)
 
 
+def _process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this machine (one of another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
 class FolderWriter:
     """Writes sequences into a dataset root (created if missing)."""
 
@@ -238,6 +251,32 @@ class FolderWriter:
             raise DataError(f"cannot create the dataset folder ({exc.strerror or exc})",
                             self.root) from None
         self.depth_factor = float(depth_factor)
+        if any(self.root.glob(".*.partial")) or any(self.root.glob(".*.old")):
+            with self._locked():
+                self._clean_up_stopped_writers()
+
+    def _clean_up_stopped_writers(self) -> None:
+        """(Under the dataset lock.) A writer killed outright (SIGKILL, a power cut) leaves
+        its staging folder ``.NAME.pidP.*.partial``: removed here once process P is gone. An
+        overwrite killed between its two renames leaves the old sequence as ``.NAME.*.old``:
+        put back if NAME is missing (with a warning), removed if NAME is in place. (Both
+        renames run under the same lock, so a live writer is never caught between them.)"""
+        import re
+        import warnings
+        for staging in self.root.glob(".*.partial"):
+            match = re.search(r"\.pid([0-9]+)\.[^.]*\.partial$", staging.name)
+            if staging.is_dir() and not (match and _process_alive(int(match.group(1)))):
+                shutil.rmtree(staging, ignore_errors=True)
+        for old in self.root.glob(".*.old"):
+            name = old.name[1:].rsplit(".", 2)[0]
+            if not old.is_dir() or not name:
+                continue
+            if (self.root / name).exists():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(old, self.root / name)
+                warnings.warn(f"{self.root / name}: an overwrite of this sequence was stopped "
+                              f"before its new copy was in place; the old copy is put back")
 
     @contextmanager
     def _locked(self):
@@ -285,25 +324,28 @@ class FolderWriter:
         if final.exists() and not overwrite:
             raise DataError("sequence already exists (pass overwrite=True to replace it)", final)
         self._index()
-        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=str(self.root)))
+        # the pid in its name tells a later writer whether this one still runs
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.pid{os.getpid()}.", suffix=".partial",
+                                    dir=str(self.root)))
         try:
             # mkdtemp makes it 0700: give the sequence a plain folder's mode (umask applied)
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o777 & ~umask)
             self._write_frames(tmp, name, frames, camera)
-            if overwrite and final.exists():
-                trash = self.root / f".{name}.{uuid.uuid4().hex}.old"
-                os.replace(final, trash)
-                os.replace(tmp, final)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                try:
+            with self._locked():  # never between the two renames: see _clean_up_stopped_writers
+                if overwrite and final.exists():
+                    trash = self.root / f".{name}.{uuid.uuid4().hex}.old"
+                    os.replace(final, trash)
                     os.replace(tmp, final)
-                except OSError as exc:  # a folder there now: another writer of the same name
-                    raise DataError(f"sequence was put in place by another writer while this "
-                                    f"one wrote it ({exc.strerror or exc}); kept theirs",
-                                    final) from None
+                    shutil.rmtree(trash, ignore_errors=True)
+                else:
+                    try:
+                        os.replace(tmp, final)
+                    except OSError as exc:  # a folder there now: another writer of that name
+                        raise DataError(f"sequence was put in place by another writer while "
+                                        f"this one wrote it ({exc.strerror or exc}); kept "
+                                        f"theirs", final) from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
