@@ -184,8 +184,11 @@ class FixedAssociationResidual(_SemanticBase):
             self.weight *= occlusion_weight(w.z, db, thr, 0.0)
         h, wd = cam.shape
         self.corners, self.corner_w = bilinear_corners(w.uv, h, wd)
-        self.js_b_flat = self.js_b.reshape(h * wd, c, -1)
         self.l0_b_w = gather_corners(self.l0_b.reshape(h * wd, c), self.corners, self.corner_w)
+        # the association is fixed, so is B's Jacobian at it: gathered once, not at every
+        # evaluation (a sixth of label fusion's time; row by row, so the same numbers)
+        self.js_b_w = gather_corners(self.js_b.reshape(h * wd, c, -1), self.corners,
+                                     self.corner_w)
 
     def prepare(self, variables, jacobians):
         code_a, code_b = variables
@@ -195,8 +198,7 @@ class FixedAssociationResidual(_SemanticBase):
         for s in range(0, self.num_points, step):
             sl = slice(s, s + step)
             logits_a[sl] += self.js_a_at(sl) @ code_a
-            logits_b[sl] += gather_corners(self.js_b_flat, self.corners[sl],
-                                           self.corner_w[sl]) @ code_b
+            logits_b[sl] += self.js_b_w[sl] @ code_b
         return logits_a, logits_b
 
     def rows(self, state, sl, jacobians):
@@ -206,8 +208,7 @@ class FixedAssociationResidual(_SemanticBase):
         if not jacobians:
             return Rows(p_a - p_b, None, weight)
         j_sa = softmax_jvp(p_a, self.js_a_at(sl))
-        j_sb = -softmax_jvp(p_b, gather_corners(self.js_b_flat, self.corners[sl],
-                                                self.corner_w[sl]))
+        j_sb = -softmax_jvp(p_b, self.js_b_w[sl])
         return Rows(p_a - p_b, [j_sa, j_sb], weight)
 
 

@@ -190,7 +190,10 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
         graph.add(FixedAssociationSemanticFactor(
             views[a].levels[L], views[b].levels[L], S(a), S(b), depths[a], views[a].pose,
             views[b].pose, depth_b=depths[b], config=config.semantic))
-    result = solve(graph, values, config.solver)
+    # with a zero-code prior on every code no direction can be undetermined: the check (one
+    # more linearisation and elimination, 8 % of the benchmark's time) could not find one
+    solver = config.solver if not use_prior else replace(config.solver, check_determinacy=False)
+    result = solve(graph, values, solver)
     codes = [result.values.atVector(S(i)) for i in range(len(views))]
     return views[0].levels[0].logits(codes[0]), codes, result
 
