@@ -140,6 +140,15 @@ def parse_target(target: str) -> Tuple[str, Optional[str]]:
                     f"connect or connect:URL")
 
 
+def is_recording(path: Path) -> bool:
+    """Whether ``path`` starts as a rerun .rrd file does (its "RRF" magic)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(3) == b"RRF"
+    except OSError:
+        return False
+
+
 def viewer_executable() -> Optional[str]:
     """The rerun viewer that ``spawn`` starts: the one rerun-sdk installed beside this Python
     (found also when the virtual environment is not activated, e.g. ``.venv/bin/python -m
@@ -165,6 +174,9 @@ def check_target(target: str) -> None:
     final = Path(where)
     if final.is_dir():
         raise DataError(f"rerun target {target!r}: {final} is a folder, not a file")
+    if final.is_file() and final.stat().st_size and not is_recording(final):
+        raise DataError(f"rerun target {target!r}: {final} exists and is not a rerun "
+                        f"recording; it would be replaced: choose another file, or move it")
     folder = nearest_existing(final.parent)
     if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
         raise DataError(f"rerun target {target!r}: cannot write into {final.parent} "

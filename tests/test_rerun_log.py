@@ -115,6 +115,13 @@ def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_pat
             check_target(target)
     check_target(f"save:{tmp_path / 'new' / 'deeper' / 'run.rrd'}")  # folders it can make
     assert not (tmp_path / "new").exists()  # a check writes nothing
+    # an existing file is replaced only if it is a recording (a typo must not cost a PNG)
+    (tmp_path / "photo.png").write_bytes(b"\x89PNG\r\n\x1a\n a user's picture")
+    with pytest.raises(DataError, match="photo.png exists and is not a rerun recording"):
+        check_target(f"save:{tmp_path / 'photo.png'}")
+    with RerunLogger(f"save:{tmp_path / 'old.rrd'}") as log:
+        _tiny_scene(log)
+    check_target(f"save:{tmp_path / 'old.rrd'}")  # the last run's recording: replaced
 
 
 def test_an_unfinished_recording_is_kept_apart_and_the_last_one_stays(tmp_path):
