@@ -78,7 +78,12 @@ def run_cli(body, argv=None) -> int:
     import signal
     import sys
     import threading
+    import warnings
     previous = None
+    # the commands' own warnings (UserWarning) read as one line, like their errors, not as
+    # a source location and the line of code that warned; other categories keep theirs
+    default_format = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning(default_format)
     if threading.current_thread() is threading.main_thread() and \
             int(os.environ.get("WORLD_SIZE", "1")) <= 1 and \
             signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
@@ -101,6 +106,15 @@ def run_cli(body, argv=None) -> int:
         signal.raise_signal(signum)  # ends the process here, by that signal
         raise  # (only where the signal is blocked)
     finally:
+        warnings.formatwarning = default_format
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return status if isinstance(status, int) else 0
+
+
+def _one_line_warning(default_format):
+    def format_warning(message, category, filename, lineno, line=None):
+        if issubclass(category, UserWarning):
+            return f"warning: {message}\n"
+        return default_format(message, category, filename, lineno, line)
+    return format_warning

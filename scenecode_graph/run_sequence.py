@@ -408,15 +408,15 @@ def keyframes_moved_by(stages) -> List[int]:
 def summary(m, frames, keyframes, skipped, out, reasons=None, lost: int = 0) -> str:
     """The closing lines; ``reasons`` (metric -> why it is None) adds one line per metric;
     ``lost``: frames read but rejected by tracking (not in the trajectory)."""
-    def f(v, fmt):
-        return "n/a" if v is None else format(v, fmt)
+    def f(v, fmt, unit=""):
+        return "n/a" if v is None else format(v, fmt) + unit
     lines = [f"frames {frames} ({skipped} skipped on reading, {lost} lost by tracking), "
              f"keyframes {keyframes}, "
              f"{f(m['frames_per_second'], '.1f')} frames/s"
              + (f", final refinement {m['final_refinement_seconds']:.1f} s"
                 if "final_refinement_seconds" in m else ""),
-             f"ATE RMSE {f(m['ate_rmse_m'], '.3f')} m (SE3), "
-             f"{f(m['ate_rmse_sim3_m'], '.3f')} m (Sim3)",
+             f"ATE RMSE {f(m['ate_rmse_m'], '.3f', ' m')} (SE3), "
+             f"{f(m['ate_rmse_sim3_m'], '.3f', ' m')} (Sim3)",
              f"depth abs-rel: zero code {f(m['depth_abs_rel_zero_code'], '.3f')}, optimised "
              f"{f(m['depth_abs_rel_optimised'], '.3f')}",
              f"mIoU: zero code {f(m['miou_zero_code'], '.3f')}, fused {f(m['miou_fused'], '.3f')}"]

@@ -243,3 +243,40 @@ def test_a_depth_map_given_as_a_colour_image_is_questioned(tmp_path):
     with pytest.warns(UserWarning, match="depth.png: a 16-bit single-channel image, read as a "
                                          "grey colour image: is it a depth map"):
         assert read_rgb(path).shape == (6, 8, 3)
+
+
+def test_a_commands_own_warnings_read_as_one_line():
+    """Inside a CLI (run_cli) a UserWarning prints as ``warning: message``, without the
+    source file and the line of code that warned; other categories keep Python's format, and
+    the format is put back when the command ends."""
+    import warnings
+    from scenecode_graph.errors import run_cli
+    before, seen = warnings.formatwarning, []
+
+    def body(argv):
+        seen.append(warnings.formatwarning("frame 3 skipped", UserWarning, "/x/run.py", 7))
+        seen.append(warnings.formatwarning("overflow", RuntimeWarning, "/x/run.py", 7))
+        return 0
+    assert run_cli(body, []) == 0
+    assert seen[0] == "warning: frame 3 skipped\n"
+    assert "/x/run.py:7: RuntimeWarning: overflow" in seen[1]
+    assert warnings.formatwarning is before
+
+
+def test_a_folder_source_says_whether_the_path_is_missing_a_file_or_not_a_dataset(tmp_path):
+    from scenecode_graph.data.sources import open_source
+    (tmp_path / "afile").write_text("x")
+    for path, message in ((tmp_path / "nothing", "no such folder"),
+                          (tmp_path / "afile", "is a file, not a dataset root"),
+                          (tmp_path, "neither a dataset root")):
+        with pytest.raises(DataError, match=message) as err:
+            open_source("folder", str(path))
+        assert str(path) in str(err.value)
+
+
+def test_an_image_path_that_is_a_folder_says_so(tmp_path):
+    from scenecode_graph.data import image_io
+    with pytest.raises(DataError, match="is a folder, not an image file"):
+        image_io.read_rgb(tmp_path)
+    with pytest.raises(DataError, match="file not found"):
+        image_io.read_rgb(tmp_path / "missing.png")

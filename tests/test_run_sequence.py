@@ -522,3 +522,7 @@ def test_the_summary_counts_frames_lost_by_tracking():
     assert text.splitlines()[0].startswith("frames 3 (0 skipped on reading, 2 lost by "
                                            "tracking), keyframes 1")
     assert "ate_rmse_m n/a: one frame tracked" in text
+    assert "ATE RMSE n/a (SE3), n/a (Sim3)" in text  # no unit on a missing value
+    metrics.update(ate_rmse_m=0.1234, ate_rmse_sim3_m=0.1)
+    assert "ATE RMSE 0.123 m (SE3), 0.100 m (Sim3)" in run_sequence.summary(metrics, 3, 1, 0,
+                                                                           "out")

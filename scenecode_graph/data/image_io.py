@@ -37,7 +37,8 @@ def _cv2():
 def _read_raw(path: PathLike, flags) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
-        raise DataError("file not found", path)
+        raise DataError("is a folder, not an image file" if path.is_dir() else "file not found",
+                        path)
     data = np.fromfile(str(path), dtype=np.uint8)
     img = _cv2().imdecode(data, flags) if data.size else None
     if img is None:

@@ -55,6 +55,10 @@ def _folder(path, sequence=None):
         if sequence is not None:
             raise DataError("sequence= needs a dataset root, this is a sequence folder", path)
         return FolderSource(path)
+    if not path.exists():
+        raise DataError("no such folder", path)
+    if not path.is_dir():
+        raise DataError("is a file, not a dataset root or a sequence folder", path)
     raise DataError("neither a dataset root (dataset.json) nor a sequence folder "
                     "(camera.json)", path)
 
