@@ -211,7 +211,11 @@ def open_folder_dataset(args):
     from .errors import DataError
     if not args.path:
         raise DataError("--data folder needs --path DIR")
-    return FolderDataset(args.path)
+    path = Path(args.path)
+    if (path / "camera.json").is_file() and not (path / "dataset.json").is_file():
+        raise DataError(f"--path is a sequence folder (camera.json); --data folder trains on "
+                        f"a dataset root (dataset.json): pass its parent, {path.parent}", path)
+    return FolderDataset(path)
 
 
 def kept_epoch_files(out: Path):

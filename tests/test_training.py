@@ -282,6 +282,16 @@ def test_cli_trains_on_a_dataset_folder_holding_out_the_last_sequence(tmp_path):
     assert "val zero_code(" in log
 
 
+def test_a_sequence_folder_is_refused_naming_the_root_to_pass(tmp_path, capsys):
+    from scenecode_graph.data.folder_format import FolderWriter
+    FolderWriter(tmp_path / "ds").write_sequence("seq", toy_frames(4, 2 * W, 2 * H, seed=0))
+    assert main(["--data", "folder", "--path", str(tmp_path / "ds" / "seq"), "--out",
+                 str(tmp_path / "out"), *FOLDER_TINY]) == 2
+    err = capsys.readouterr().err
+    assert "is a sequence folder" in err and f"pass its parent, {tmp_path / 'ds'}" in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_val_fraction_zero_holds_out_nothing_and_a_bad_one_is_refused(tmp_path, capsys):
     from scenecode_graph.data.folder_format import FolderWriter
     from scenecode_graph.train import held_out_count
