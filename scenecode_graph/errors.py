@@ -63,6 +63,23 @@ def _terminate(signum, frame):
     raise Terminated
 
 
+def show_defaults(parser):
+    """Add ``(default: X)`` to the help of every option of ``parser`` that has a default and
+    whose help does not already say it (argparse's ArgumentDefaultsHelpFormatter would repeat
+    the defaults the helps name themselves, and skip the options without help). Returns the
+    parser."""
+    import argparse
+    for action in parser._actions:
+        default = action.default
+        if not action.option_strings or any(default is v for v in (None, False,
+                                                                     argparse.SUPPRESS)):
+            continue
+        if action.help == argparse.SUPPRESS or "default" in (action.help or ""):
+            continue
+        action.help = (action.help + " " if action.help else "") + "(default: %(default)s)"
+    return parser
+
+
 def run_cli(body, argv=None) -> int:
     """Run a CLI's body; a SceneCodeError reaches the user as ``error: ...`` on stderr and exit
     status 2 (a clear message naming the file or value, not a traceback), an OSError (a full

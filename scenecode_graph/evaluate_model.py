@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Dict, List, Sequence
 
 from .atomic import nearest_existing
-from .errors import DataError, int_at_least, run_cli
+from .errors import DataError, int_at_least, run_cli, show_defaults
 
 # the model card's epoch-selection rooms: held out, and after the shipped training run's 10
 # validation rooms (1,000,000..1,000,009); the benchmarks' test rooms start at 1,600,000
@@ -121,7 +121,7 @@ def parse_args(argv: Sequence[str] = None):
                         "encoded, zero code) on --figure-frames frames into this PNG")
     p.add_argument("--figure-frames", type=int_at_least(1), default=4,
                    help="frames in --figure, spread over the evaluated ones (default 4)")
-    return p.parse_args(argv)
+    return show_defaults(p).parse_args(argv)
 
 
 def _synthetic_options(args) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 
 from .data.frame import Frame
 from .data.sources import LOADERS
-from .errors import ConfigError, DataError, FactorError, run_cli
+from .errors import ConfigError, DataError, FactorError, run_cli, show_defaults
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
 
@@ -70,7 +70,7 @@ def _main(argv=None) -> int:
                    help="Huber threshold of the semantic factors (and of the label-space "
                         "prior), in sigmas (sigma 0.2 of softmax difference); 0 for none")
     p.add_argument("--out", default="outputs/fuse_labels")
-    args = p.parse_args(argv)
+    args = show_defaults(p).parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
     repeated = sorted({i for i in args.frames if args.frames.count(i) > 1})

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from .data.folder_format import FolderWriter
 from .data.frame import Frame
 from .data.synthetic import BASELINES, HOLD_OUT_SEED, SyntheticSequence
-from .errors import DataError, int_at_least, run_cli
+from .errors import DataError, int_at_least, run_cli, show_defaults
 
 _positive = int_at_least(1)
 
@@ -92,7 +92,7 @@ def main(argv: Optional[list] = None) -> int:
     ap.add_argument("--overwrite", action="store_true",
                     help="rewrite sequences already in --out (else they are kept, so that an "
                          "interrupted run resumes; one of another length or size is refused)")
-    args = ap.parse_args(argv)
+    args = show_defaults(ap).parse_args(argv)
 
     def body(_):
         names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import List, Optional
 
 
-from .errors import DataError, int_at_least, run_cli
+from .errors import DataError, int_at_least, run_cli, show_defaults
 from .outputs import marker_name, partial_recording_path
 
 _positive = int_at_least(1)
@@ -87,7 +87,7 @@ def parse_args(argv=None):
                    help="save:FILE.rrd | spawn | connect[:URL] | off "
                         "(default: save:OUT/run.rrd)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    return show_defaults(p).parse_args(argv)
 
 
 SYNTHETIC_DEFAULTS = {"seed": 0, "frames": 60, "baseline": "small"}

@@ -30,7 +30,7 @@ from networks.data import TensorData
 from networks.plot import plot_history
 from networks.training import Trainer
 
-from .errors import ModelError, int_at_least, run_cli
+from .errors import ModelError, int_at_least, run_cli, show_defaults
 
 log = logging.getLogger("scenecode_graph.train")
 
@@ -88,7 +88,7 @@ def parse_args(argv=None):
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--abort-after-step", type=int, default=None,
                    help="testing: SIGKILL itself after the first checkpoint at or past this step")
-    args = p.parse_args(argv)
+    args = show_defaults(p).parse_args(argv)
     for name, kinds in DATA_OPTIONS.items():  # ignored, one would train on other data than meant
         if getattr(args, name) is not None and args.data not in kinds:
             p.error(f"--{name.replace('_', '-')} is not used with --data {args.data} (it is "

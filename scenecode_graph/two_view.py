@@ -26,7 +26,7 @@ import gtsam
 import numpy as np
 
 from .data.frame import Frame
-from .errors import DataError, run_cli
+from .errors import DataError, run_cli, show_defaults
 from .geometry import PinholeCamera, rotation_angle_deg
 from .graph_builder import overlap
 from .keyframes import KeyframeMap
@@ -122,7 +122,7 @@ def _main(argv=None) -> int:
                         help="intrinsics of the input images (instead of --hfov)")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
     p.add_argument("--out", default="outputs/two_view")
-    args = p.parse_args(argv)
+    args = show_defaults(p).parse_args(argv)
     model = load_model(args.model)
     frames, sizes = [], []
     for path in (args.image_a, args.image_b):

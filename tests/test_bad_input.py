@@ -280,3 +280,23 @@ def test_an_image_path_that_is_a_folder_says_so(tmp_path):
         image_io.read_rgb(tmp_path)
     with pytest.raises(DataError, match="file not found"):
         image_io.read_rgb(tmp_path / "missing.png")
+
+
+def test_every_cli_help_names_its_defaults(capsys):
+    """--help shows each option's default (the helps that name their own are left alone)."""
+    from scenecode_graph import make_dataset, run_sequence, train
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in ("--epochs EPOCHS (default: 15)", "--seed SEED (default: 0)",
+                  "--backbone BACKBONE (default: resnet_tiny)"):
+        assert shown in text
+    with pytest.raises(SystemExit):
+        run_sequence.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: outputs/run_sequence)" in text
+    assert "--window WINDOW keyframes in the sliding window (default: 4)" in text
+    assert text.count("default 60") == 1  # --frames names its own, once
+    with pytest.raises(SystemExit):
+        make_dataset.main(["--help"])
+    assert "(default: 256)" in " ".join(capsys.readouterr().out.split())
