@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from scenecode_graph.errors import int_at_least
+from scenecode_graph.errors import finite_float, int_at_least
 
 from . import common
 from .common import BenchmarkError, add_result_name, run_main, save_figure, write_result
@@ -69,15 +69,7 @@ def train(size: int, args) -> Path:
     return out
 
 
-def non_negative_float(text: str) -> float:
-    """An argparse type: a finite float >= 0."""
-    value = float(text)
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite value >= 0, got {text}")
-    return value
-
-
-non_negative_float.__name__ = "float>=0"
+non_negative_float = finite_float(0.0)
 
 
 def main(argv=None):

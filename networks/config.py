@@ -112,8 +112,11 @@ class TrainConfig:
         if self.epochs < 1 or self.batch_size < 1:
             raise ModelError(f"epochs and batch_size must be >= 1 (got {self.epochs}, "
                              f"{self.batch_size})")
-        if not self.lr > 0 or self.weight_decay < 0:
-            raise ModelError(f"invalid lr {self.lr} or weight_decay {self.weight_decay}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ModelError(f"lr (--lr) must be finite and > 0, got {self.lr}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ModelError(f"weight_decay (--weight-decay) must be finite and >= 0, got "
+                             f"{self.weight_decay}")
         if self.checkpoint_every < 1:
             raise ModelError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         # a negative KL or zero-code weight rewards what the loss should charge for

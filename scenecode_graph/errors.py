@@ -63,6 +63,24 @@ def _terminate(signum, frame):
     raise Terminated
 
 
+def finite_float(minimum: float = 0.0, inclusive: bool = True):
+    """An argparse type: a finite float >= ``minimum`` (> it where not ``inclusive``);
+    argparse names the option on failure."""
+    import argparse
+    import math
+    relation = ">=" if inclusive else ">"
+
+    def parse(text: str) -> float:
+        value = float(text)
+        ok = value >= minimum if inclusive else value > minimum
+        if not (math.isfinite(value) and ok):
+            raise argparse.ArgumentTypeError(f"must be a finite value {relation} {minimum:g}, "
+                                             f"got {text}")
+        return value
+    parse.__name__ = f"float{relation}{minimum:g}"
+    return parse
+
+
 def show_defaults(parser):
     """Add ``(default: X)`` to the help of every option of ``parser`` that has a default and
     whose help does not already say it (argparse's ArgumentDefaultsHelpFormatter would repeat

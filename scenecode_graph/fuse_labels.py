@@ -23,7 +23,8 @@ import numpy as np
 
 from .data.frame import Frame
 from .data.sources import LOADERS
-from .errors import ConfigError, DataError, FactorError, run_cli, show_defaults
+from .errors import (ConfigError, DataError, FactorError, finite_float, run_cli,
+                     show_defaults)
 from .label_fusion import FusionConfig, FusionView, fuse_all
 
 
@@ -62,10 +63,12 @@ def _main(argv=None) -> int:
     p.add_argument("--frames", type=int, nargs="+", default=[0, 2, 4],
                    help="frame indices; the first is the reference view")
     p.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    p.add_argument("--prior-sigma", type=float, default=FusionConfig.prior_sigma)
-    p.add_argument("--label-prior-sigma", type=float, default=FusionConfig.label_prior_sigma,
+    positive, non_negative = finite_float(0.0, inclusive=False), finite_float(0.0)
+    p.add_argument("--prior-sigma", type=positive, default=FusionConfig.prior_sigma,
+                   help="sigma of the zero-code prior on every view's semantic code")
+    p.add_argument("--label-prior-sigma", type=positive, default=FusionConfig.label_prior_sigma,
                    help="sigma of the label-space prior of the code_label_prior method")
-    p.add_argument("--semantic-huber", type=float,
+    p.add_argument("--semantic-huber", type=non_negative,
                    default=FusionConfig().semantic.huber,
                    help="Huber threshold of the semantic factors (and of the label-space "
                         "prior), in sigmas (sigma 0.2 of softmax difference); 0 for none")

@@ -27,7 +27,9 @@ def test_two_view_reports_the_pairs_true_motion(tmp_path, monkeypatch, untrained
     assert out["true_rotation_deg"]["median"] == pytest.approx(np.median(turn))
     assert (out["pairs"], out["gap"], out["resolution"]) == (2, 2, "128x96")
     assert set(out["translation_direction_error_deg"]) == {"median", "mean"}
-    assert out["translation_length_ratio"]["mean"] >= 0
+    # (the formulas are checked on known estimates below; here: both pairs reach the table)
+    assert all(np.isfinite(v) and v > 0 for v in out["translation_length_ratio"].values())
+    assert all(np.isfinite(v) for v in out["translation_direction_error_deg"].values())
     for key in ("depth_abs_rel", "depth_abs_rel_median_scaled", "miou"):
         assert set(out[key]) == {"zero_code", "optimised"}
         assert all(np.isfinite(v) for v in out[key].values())

@@ -126,7 +126,8 @@ def test_fuse_labels_refuses_a_non_positive_prior(tmp_path, untrained_model_path
         fuse_labels.main(["--frames", "0", "1", "--label-prior-sigma", "0", "--model",
                           str(untrained_model_path), "--out", str(tmp_path / "o")])
     assert exc.value.code == 2
-    assert "label_prior_sigma must be positive" in capsys.readouterr().err
+    assert "argument --label-prior-sigma: must be a finite value > 0, got 0" in \
+        capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 
@@ -143,7 +144,7 @@ def test_fuse_labels_refuses_a_negative_huber_threshold(tmp_path, untrained_mode
                           str(untrained_model_path), "--out", str(tmp_path / "o")])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "huber must be positive" in err and "--semantic-huber" in err
+    assert "argument --semantic-huber: must be a finite value >= 0, got -1" in err
     assert not (tmp_path / "o").exists()
 
 

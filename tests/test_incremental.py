@@ -402,6 +402,8 @@ def test_slam_incremental_backend_in_rgbd_mode_and_without_semantics(rgbd, seman
     assert m["miou_fused"] is not None
     if not semantic_code:
         assert m["miou_fused"] == m["miou_zero_code"]
+    else:  # the oracle's true codes explain every view: fusing finds them (1.0 against 0.91)
+        assert m["miou_fused"] > m["miou_zero_code"] + 0.05
 
 
 def test_a_marginal_the_solver_cannot_give_leaves_that_keyframes_maps(frames):
