@@ -517,9 +517,13 @@ class DenseResidual:
     def compress(self, H: np.ndarray, g: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """(R (n x n), y (n)) with R^T R = H and R^T y = g; null directions give zero rows.
 
-        Cholesky when H is clearly positive definite (the common case, and ~50x cheaper than an
-        eigen-decomposition); otherwise eigen-decomposition, dropping eigenvalues below
-        rank_tol * the largest.
+        Cholesky when H is clearly positive definite (~50x cheaper than an eigen-decomposition:
+        single-view factors such as the depth measurement and label prior); otherwise
+        eigen-decomposition, dropping eigenvalues below rank_tol * the largest. A two-view
+        factor's H always takes the second path: moving both poses together changes nothing,
+        so it has a 6-dimensional null space (12 % of a SLAM run's time at 2 BLAS threads, a
+        review measured; a reduced Cholesky did not pass the guard either, since weakly seen
+        code directions leave H ~1e10 ill-conditioned).
         """
         n = len(g)
         tol = self.config.rank_tol * max(float(np.max(np.diag(H))) if n else 0.0, 0.0)

@@ -95,6 +95,8 @@ def main(argv: Optional[list] = None) -> int:
     args = show_defaults(ap).parse_args(argv)
 
     def body(_):
+        from .outputs import check_out_folder
+        check_out_folder(args.out)  # a file there, or above it: refused as every command does
         names = make_dataset(args.out, args.scenes, args.frames, args.width, args.height,
                              args.seed, args.baseline, args.hold_out, args.overwrite)
         print(f"{len(names)} sequences in {args.out}")

@@ -60,7 +60,7 @@ def test_a_kept_sequence_of_another_length_or_size_is_refused(tmp_path, capsys):
 def test_bad_outputs_and_held_out_rooms_are_refused_before_rendering(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     assert main(["--scenes", "1", "--frames", "2", "--out", str(tmp_path / "afile")]) == 2
-    assert "afile: cannot create the dataset folder" in capsys.readouterr().err
+    assert "afile: --out is a file, not a folder for the outputs" in capsys.readouterr().err
     # the last training room is 999,999: one more would be a held-out (test) room
     assert main(["--scenes", "2", "--frames", "2", "--out", str(tmp_path / "ds"), "--seed",
                  "999999"]) == 2
