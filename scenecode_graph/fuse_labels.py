@@ -14,6 +14,8 @@ per --out (``.scenecode_graph.lock``, shared with the other commands).
 """
 from __future__ import annotations
 
+from . import single_thread_blas  # noqa: F401  (first: before numpy loads its BLAS)
+
 import argparse
 import sys
 from pathlib import Path

@@ -19,6 +19,8 @@ are refined together once (``--no-final-refinement`` skips that).
 """
 from __future__ import annotations
 
+from . import single_thread_blas  # noqa: F401  (first: before numpy loads its BLAS)
+
 import argparse
 import sys
 import time

@@ -15,6 +15,8 @@ than ``min_overlap`` of either view lands in the other are reported in ``faults`
 """
 from __future__ import annotations
 
+from . import single_thread_blas  # noqa: F401  (first: before numpy loads its BLAS)
+
 import argparse
 import sys
 import warnings

@@ -300,3 +300,23 @@ def test_every_cli_help_names_its_defaults(capsys):
     with pytest.raises(SystemExit):
         make_dataset.main(["--help"])
     assert "(default: 256)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_the_geometry_clis_run_numpys_blas_on_one_thread_unless_told():
+    """run_sequence, fuse_labels and two_view set OPENBLAS_NUM_THREADS=1 before numpy loads
+    (faster for the dense factors' small systems), unless the user set it; the package itself
+    loads no numpy first, or the setting would come too late."""
+    import os
+    import subprocess
+    import sys
+    code = ("import sys, scenecode_graph; before = 'numpy' in sys.modules; "
+            "import scenecode_graph.{m}, os; print(before, os.environ['OPENBLAS_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    for module in ("run_sequence", "fuse_labels", "two_view"):
+        out = subprocess.run([sys.executable, "-c", code.format(m=module)], env=env,
+                             capture_output=True, text=True, check=True).stdout.split()
+        assert out == ["False", "1"], module
+    out = subprocess.run([sys.executable, "-c", code.format(m="run_sequence")],
+                         env={**env, "OPENBLAS_NUM_THREADS": "2"}, capture_output=True,
+                         text=True, check=True).stdout.split()
+    assert out == ["False", "2"]
