@@ -27,7 +27,7 @@ from .data.frame import Frame
 from .data.sources import LOADERS
 from .errors import (ConfigError, DataError, FactorError, finite_float, run_cli,
                      show_defaults)
-from .label_fusion import FusionConfig, FusionView, fuse_all
+from .label_fusion import METHODS, FusionConfig, FusionView, fuse_all
 
 
 def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[FusionView]:
@@ -114,8 +114,10 @@ def _main(argv=None) -> int:
     return 0
 
 
-# what a run writes into --out (and the next run into it removes first)
-OUTPUTS = ("fusion.json", "labels_*.png", "entropy_*.png")
+# what a run writes into --out (and the next run into it removes first): exact names, so that
+# another command's files in the same folder (two_view's labels_a.png) are never taken for ours
+OUTPUTS = ("fusion.json",) + tuple(name for m in METHODS for name in (
+    f"labels_{m}.png", f"labels_{m}_colour.png", f"entropy_{m}.png"))
 
 
 def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, gt) -> None:

@@ -141,6 +141,7 @@ KEYFRAME_DIR = "keyframes"
 # removed by the next run (files of those names without it are someone else's, and refused)
 RUN_MARKER = marker_name("run_sequence")
 RUN_PATTERNS = RUN_FILES + (f"{KEYFRAME_DIR}/kf_[0-9]*_*.png",)
+OURS_HINT = f", no {KEYFRAMES} of a run"  # how a run from before the marker is known
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -187,7 +188,7 @@ def clear_previous_run(out: Path, keep: Optional[str] = None) -> int:
     recording's), not removed. Returns the count removed."""
     from .outputs import clear_previous_outputs
     return clear_previous_outputs(out, "run_sequence", RUN_PATTERNS, keep=keep,
-                                  ours=written_by_a_run, ours_hint=f", no {KEYFRAMES} of a run")
+                                  ours=written_by_a_run, ours_hint=OURS_HINT)
 
 
 def check_readable(source, indices, need: int = 2) -> None:
@@ -270,9 +271,14 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
     """The run proper, once the inputs are checked and ``out`` (created) is this run's alone."""
     from .rerun_log import RerunLogger
 
+    from .outputs import previous_outputs
+    # someone else's files are refused before the recording opens: a refused run leaves
+    # nothing, not even a run.partial.rrd
+    previous_outputs(out, "run_sequence", RUN_PATTERNS, ours=written_by_a_run,
+                     ours_hint=OURS_HINT)
     # the recording is closed complete when the run ends; on an exception (an error, Ctrl-C)
-    # it is kept at once as run.partial.rrd. It is opened first: a viewer that cannot be
-    # started must not cost the old run either
+    # it is kept at once as run.partial.rrd. It is opened before the old run is cleared: a
+    # viewer that cannot be started must not cost the old run either
     with RerunLogger(target) as logger:
         # only now: bad input above must not cost the old run
         cleared = clear_previous_run(out, keep=logger.temp_file)

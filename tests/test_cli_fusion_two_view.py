@@ -107,6 +107,13 @@ def test_fuse_labels_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
     monkeypatch.undo()
     assert fuse_labels.main(args + ["--out", str(out)]) == 0
     assert json.loads((out / "fusion.json").read_text())["frames"] == [0, 1]
+    # another command's files in the same folder are not taken for this one's
+    (out / ".two_view").write_text("two_view's marker")
+    for name in ("labels_a.png", "labels_a_colour.png", "two_view.json"):
+        (out / name).write_text("two_view's")
+    assert fuse_labels.main(args + ["--out", str(out)]) == 0
+    assert (out / "labels_a.png").read_text() == "two_view's"
+    assert (out / "labels_a_colour.png").read_text() == "two_view's"
 
 
 def test_fuse_labels_refuses_frames_without_depth_or_pose(tmp_path, untrained_model_path, capsys):

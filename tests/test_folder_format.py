@@ -109,19 +109,38 @@ def test_a_writer_cleans_up_what_killed_writers_left(tmp_path):
     import os
     FolderWriter(tmp_path).write_sequence("a", make_frames(2))
     FolderWriter(tmp_path).write_sequence("b", make_frames(2))
-    dead = tmp_path / ".c.pid999999999.x1.partial"  # no such process
-    alive = tmp_path / f".c.pid{os.getpid()}.x2.partial"  # a writer still at work
-    legacy = tmp_path / ".c.x3.partial"  # from a writer that did not name its process
-    for folder in (dead, alive, legacy):
+    from scenecode_graph.data.folder_format import _host
+    here = _host()
+    dead = tmp_path / f".c.h{here}-pid999999999.x1.partial"  # no such process
+    alive = tmp_path / f".c.h{here}-pid{os.getpid()}.x2.partial"  # a writer still at work
+    elsewhere = tmp_path / ".c.hotherhost-pid999999999.x3.partial"  # pids of another host
+    unknown = tmp_path / ".c.x4.partial"  # not of this writer's making
+    for folder in (dead, alive, elsewhere, unknown):
         (folder / "rgb").mkdir(parents=True)
-    os.replace(tmp_path / "a", tmp_path / ".a.0123abcd.old")  # killed between the renames
-    (tmp_path / ".b.4567ef.old").mkdir()  # killed after them, before the old copy went
+    os.replace(tmp_path / "a", tmp_path / f".a.{'0' * 32}.old")  # killed between the renames
+    (tmp_path / f".b.{'1' * 32}.old").mkdir()  # killed after them, before the old copy went
+    (tmp_path / f".notes.{'2' * 32}.old").mkdir()  # no sequence of that name: not ours
     with pytest.warns(UserWarning, match="a: an overwrite of this sequence was stopped"):
         FolderWriter(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")
-                  and p.is_dir()) == [alive.name]
+                  and p.is_dir()) == sorted([alive.name, elsewhere.name, unknown.name,
+                                             f".notes.{'2' * 32}.old"])
     assert len(FolderDataset(tmp_path).sequence("a")) == 2  # put back whole
     assert len(FolderDataset(tmp_path).sequence("b")) == 2
+
+
+def test_a_writer_in_a_folder_that_is_not_a_dataset_touches_no_hidden_folder(tmp_path):
+    """Pointed at a home folder by mistake, the writer leaves its hidden folders alone, even
+    ones whose names look like a writer's."""
+    import os
+    from scenecode_graph.data.folder_format import _host
+    for name in (".config.bak.old", f".vim.{'0' * 32}.old",
+                 f".c.h{_host()}-pid999999999.x.partial"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "vim").mkdir()
+    before = sorted(os.listdir(tmp_path))
+    FolderWriter(tmp_path)
+    assert sorted(os.listdir(tmp_path)) == before
 
 
 def test_existing_sequence_is_kept_unless_overwrite(tmp_path):

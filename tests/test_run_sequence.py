@@ -373,6 +373,7 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
              out / ".run.rrd.abc123.tmp"]
     for path in stale:
         path.write_text("from an earlier run")
+    (out / "run.rrd").write_text("RRF2, a recording from an earlier run")  # (its magic)
     mine = out / "notes.txt"  # not this command's: kept
     mine.write_text("a user's file")
     # files of a run's names in a folder that no run marked are someone else's: refused
@@ -381,6 +382,13 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
     err = capsys.readouterr().err
     assert rc == 2 and all(p.exists() for p in stale)
     assert "which no run_sequence run wrote there (no .run_sequence marker" in err
+    # ... also with the default recording into the folder: refused before it opens
+    rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
+                            "--out", str(out), "--quiet"])
+    assert rc == 2 and all(p.exists() for p in stale)
+    assert not (out / "run.partial.rrd").exists()
+    assert [p.name for p in out.glob(".run.rrd.*.tmp")] == [".run.rrd.abc123.tmp"]  # planted
+    capsys.readouterr()
     # a run from before the marker is known by its keyframes.txt
     (out / "keyframes.txt").write_text("# keyframe frame timestamp tx ty tz qx qy qz qw\n")
     stale.append(out / "keyframes.txt")

@@ -229,6 +229,13 @@ class FolderDataset:
             yield from self.sequence(s)
 
 
+def _host() -> str:
+    """This machine's name as a staging folder carries it (letters, digits and '-')."""
+    import re
+    import socket
+    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
+
+
 def _process_alive(pid: int) -> bool:
     """Whether process ``pid`` runs on this machine (one of another user's counts)."""
     try:
@@ -251,26 +258,38 @@ class FolderWriter:
             raise DataError(f"cannot create the dataset folder ({exc.strerror or exc})",
                             self.root) from None
         self.depth_factor = float(depth_factor)
-        if any(self.root.glob(".*.partial")) or any(self.root.glob(".*.old")):
+        if (self.root / "dataset.json").is_file() and (
+                any(self.root.glob(".*.partial")) or any(self.root.glob(".*.old"))):
             with self._locked():
                 self._clean_up_stopped_writers()
 
     def _clean_up_stopped_writers(self) -> None:
-        """(Under the dataset lock.) A writer killed outright (SIGKILL, a power cut) leaves
-        its staging folder ``.NAME.pidP.*.partial``: removed here once process P is gone. An
-        overwrite killed between its two renames leaves the old sequence as ``.NAME.*.old``:
-        put back if NAME is missing (with a warning), removed if NAME is in place. (Both
-        renames run under the same lock, so a live writer is never caught between them.)"""
+        """(Under the dataset lock; only in a root that is a dataset of this format, and only
+        for names of this writer's own making.) A writer killed outright (SIGKILL, a power
+        cut) leaves its staging folder ``.NAME.hHOST-pidP.*.partial``: removed once process P
+        of this host is gone (another host's, or one without that form, is left alone). An
+        overwrite killed between its two renames leaves a listed sequence NAME as
+        ``.NAME.<32 hex>.old``: put back if NAME is missing (with a warning), removed if NAME
+        is in place. (Both renames run under the same lock, so a live writer is never caught
+        between them.)"""
         import re
         import warnings
+        if not (self.root / "dataset.json").is_file():
+            return  # not (yet) a dataset: nothing here is known to be a writer's
+        try:
+            listed = self._index()["sequences"]
+        except DataError:
+            return  # not a dataset of this format (refused when a sequence is written)
         for staging in self.root.glob(".*.partial"):
-            match = re.search(r"\.pid([0-9]+)\.[^.]*\.partial$", staging.name)
-            if staging.is_dir() and not (match and _process_alive(int(match.group(1)))):
+            match = re.search(r"\.h([A-Za-z0-9-]+)-pid([0-9]+)\.[^.]*\.partial$", staging.name)
+            if staging.is_dir() and match and match.group(1) == _host() \
+                    and not _process_alive(int(match.group(2))):
                 shutil.rmtree(staging, ignore_errors=True)
         for old in self.root.glob(".*.old"):
-            name = old.name[1:].rsplit(".", 2)[0]
-            if not old.is_dir() or not name:
+            match = re.fullmatch(r"\.(.+)\.[0-9a-f]{32}\.old", old.name)
+            if not (old.is_dir() and match and match.group(1) in listed):
                 continue
+            name = match.group(1)
             if (self.root / name).exists():
                 shutil.rmtree(old, ignore_errors=True)
             else:
@@ -324,9 +343,9 @@ class FolderWriter:
         if final.exists() and not overwrite:
             raise DataError("sequence already exists (pass overwrite=True to replace it)", final)
         self._index()
-        # the pid in its name tells a later writer whether this one still runs
-        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.pid{os.getpid()}.", suffix=".partial",
-                                    dir=str(self.root)))
+        # host and pid in its name tell a later writer whether this one still runs
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.h{_host()}-pid{os.getpid()}.",
+                                    suffix=".partial", dir=str(self.root)))
         try:
             # mkdtemp makes it 0700: give the sequence a plain folder's mode (umask applied)
             umask = os.umask(0)
