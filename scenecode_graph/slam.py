@@ -225,12 +225,17 @@ class SemanticSlam:
             span = 1 + self._skipped
             velocity = _orthonormal(_power(self._last_pose.between(pose), 1.0 / span))
             report = FrameReport(frame.index, pose, False, result, 0.0)
-            if self._needs_keyframe(kf, pose, result):
-                report.is_keyframe = True
-                tm = time.perf_counter()
-                report.mapping, report.window_size = self._add_keyframe(frame, pose)
-                report.mapping_seconds = time.perf_counter() - tm
-                report.pose = self.kmap.pose(self._last_keyframe().index)
+            reference = self._reference_inliers  # the keyframe rule may take this frame's
+            try:
+                if self._needs_keyframe(kf, pose, result):
+                    report.is_keyframe = True
+                    tm = time.perf_counter()
+                    report.mapping, report.window_size = self._add_keyframe(frame, pose)
+                    report.mapping_seconds = time.perf_counter() - tm
+                    report.pose = self.kmap.pose(self._last_keyframe().index)
+            except BaseException:
+                self._reference_inliers = reference
+                raise
             # the motion model moves on only now: a keyframe step that raised left it as it was
             self._velocity_span, self._velocity, self._skipped = span, velocity, 0
         self._last_pose = report.pose
@@ -282,11 +287,14 @@ class SemanticSlam:
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
         """Add ``frame`` as a keyframe at ``pose`` and map it. If decoding or mapping raises
-        (a frame the decoder refuses, a raising callback, Ctrl-C), the map is put back as it
-        was: the keyframe is removed and every estimate restored, so that the caller may go on
-        with the next frame (``skip_frame`` for this one) as if it had never come."""
+        (a frame the decoder refuses, a raising stage callback, Ctrl-C), the map is put back
+        as it was: the keyframe is removed and every estimate restored, and ``process`` leaves
+        the motion model and the keyframe rule as they were, so that the caller may go on
+        with the next frame (``skip_frame`` for this one). With the window backend that is
+        exactly the run in which the frame never came; the incremental one rebuilds its iSAM2
+        at the restored map (and keeps a switch to dogleg made by the failed step), so it
+        differs by that relinearisation. (``on_frame`` runs after the frame is processed.)"""
         before = gtsam.Values(self.kmap.values)
-        reference = self._reference_inliers
         self._reference_inliers = None
         kf = None
         try:
@@ -294,7 +302,6 @@ class SemanticSlam:
             self.keyframe_frames[kf.index] = frame.index
             return self._map(kf.index)
         except BaseException:
-            self._reference_inliers = reference
             if kf is not None:
                 self.kmap.remove(kf.index)
                 self.kmap.update(before)

@@ -163,9 +163,9 @@ class _Refused(Exception):
     pass
 
 
-def _failing_slam(where, bad, backend):
+def _failing_slam(where, bad, backend, **config):
     """SLAM whose keyframe step at frame ``bad`` raises ``_Refused`` in the decoder or in
-    mapping (a stage callback). Returns it and the function that feeds it one frame, going on
+    mapping (a stage callback, at the joint stage). Returns it and the function that feeds it one frame, going on
     with ``skip_frame`` after the failure, as run_sequence does for an unreadable frame."""
     decoder, current = OracleDecoder(), [None]
 
@@ -175,10 +175,12 @@ def _failing_slam(where, bad, backend):
         return decoder(frame)
 
     def stage_callback(stage, iteration, values, error, graph):
-        if where == "mapping" and current[0] == bad:
+        # at the last stage: the earlier stages have already moved the map's estimates
+        if where == "mapping" and current[0] == bad and stage == "joint":
             raise _Refused
 
-    slam = SemanticSlam(decode, SlamConfig(backend=backend), stage_callback=stage_callback)
+    slam = SemanticSlam(decode, SlamConfig(backend=backend, **config),
+                        stage_callback=stage_callback)
 
     def feed(frame):
         current[0] = frame.index
@@ -224,6 +226,25 @@ def test_a_keyframe_step_that_raises_leaves_the_slam_state_as_it_was(where):
     assert [i for i, _, _ in failed.trajectory] == [i for i, _, _ in skipped.trajectory]
     for (_, _, a), (_, _, b) in zip(failed.trajectory, skipped.trajectory):
         assert a.equals(b, 1e-12)
+
+
+def test_a_failed_keyframe_that_was_its_keyframes_first_frame_is_not_the_rules_reference():
+    """Every frame a keyframe (a 2 degree roll per frame, the rotation rule at 1): the frame
+    whose keyframe step raised was the first tracked against its keyframe, and the inlier
+    rule's reference it had set goes with it."""
+    frames = sequence(1, [roll(2 * i) for i in range(6)])
+    rules = dict(NO_RULE, keyframe_rotation_deg=1.0)
+    failed, feed = _failing_slam("decoder", 3, "window", **rules)
+    skipped = SemanticSlam(OracleDecoder(), SlamConfig(**rules))
+    for frame in frames:
+        feed(frame)
+        if frame.index == 3:
+            skipped.skip_frame()
+        else:
+            run(skipped, [frame])
+        assert failed._reference_inliers == skipped._reference_inliers, frame.index
+    assert failed.keyframe_frames == skipped.keyframe_frames
+    assert 3 not in failed.keyframe_frames.values() and len(failed.kmap) == 5
 
 
 def test_a_keyframe_whose_incremental_mapping_raises_leaves_no_trace():
