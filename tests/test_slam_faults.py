@@ -165,8 +165,9 @@ class _Refused(Exception):
 
 def _failing_slam(where, bad, backend, **config):
     """SLAM whose keyframe step at frame ``bad`` raises ``_Refused`` in the decoder or in
-    mapping (a stage callback, at the joint stage). Returns it and the function that feeds it one frame, going on
-    with ``skip_frame`` after the failure, as run_sequence does for an unreadable frame."""
+    mapping (a stage callback, at the joint stage). Returns it and the function that feeds it
+    one frame, going on with ``skip_frame`` after the failure, as run_sequence does for an
+    unreadable frame."""
     decoder, current = OracleDecoder(), [None]
 
     def decode(frame):
