@@ -56,7 +56,9 @@ class _SemanticBase(DenseResidual):
         h, w, c = l0_a.shape
         self.index = index
         self.l0_a = l0_a.reshape(h * w, c)[index]
-        self.js_a = js_a.reshape(h * w, c, -1)  # gathered per chunk: no N x C x Cs copy
+        # gathered per chunk: no N x C x Cs copy (the fixed association's B side, whose
+        # correspondences never change, is the one exception: FixedAssociationResidual)
+        self.js_a = js_a.reshape(h * w, c, -1)
         self.l0_b, self.js_b = l0_b, js_b
         self._all_pixels = np.array_equal(index, np.arange(h * w))
         self._js_b_flat = np.ascontiguousarray(js_b).reshape(h * w, -1)
@@ -186,7 +188,8 @@ class FixedAssociationResidual(_SemanticBase):
         self.corners, self.corner_w = bilinear_corners(w.uv, h, wd)
         self.l0_b_w = gather_corners(self.l0_b.reshape(h * wd, c), self.corners, self.corner_w)
         # the association is fixed, so is B's Jacobian at it: gathered once, not at every
-        # evaluation (a sixth of label fusion's time; row by row, so the same numbers)
+        # evaluation (a sixth of label fusion's time; row by row, so the same numbers). It
+        # costs N x C x Cs floats per factor: 2.5 MB at SLAM's level 1 of 128x96 (stride 2)
         self.js_b_w = gather_corners(self.js_b.reshape(h * wd, c, -1), self.corners,
                                      self.corner_w)
 

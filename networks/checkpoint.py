@@ -37,6 +37,10 @@ def save_checkpoint(path, model, train_state: Optional[dict] = None) -> None:
         torch.save(data, f)
 
 
+class DamagedCheckpoint(ModelError):
+    """A checkpoint file that cannot be read back (truncated, corrupt)."""
+
+
 def read_checkpoint(path) -> dict:
     """The checkpoint dict; ModelError for a missing, corrupt, truncated or foreign file."""
     path = Path(path)
@@ -45,9 +49,9 @@ def read_checkpoint(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for damaged zip/pickle data
-        raise ModelError(f"{path}: corrupt or truncated checkpoint, or one that would need "
-                         f"unpickling code ({type(e).__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
+        raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint, or one that would "
+                                f"need unpickling code ({type(e).__name__}: "
+                                f"{str(e).splitlines()[0] if str(e) else ''})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ModelError(
             f"{path}: not a scenecode-graph checkpoint (format "

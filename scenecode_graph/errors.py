@@ -115,8 +115,9 @@ def run_cli(body, argv=None) -> int:
     import threading
     import warnings
     previous = None
-    # the commands' own warnings (UserWarning) read as one line, like their errors, not as
-    # a source location and the line of code that warned; other categories keep theirs
+    # UserWarnings (the commands' own, and any a library raises as one) read as one line,
+    # like the errors, not as a source location and the line of code that warned; other
+    # categories (RuntimeWarning, DeprecationWarning, ...) keep Python's format
     default_format = warnings.formatwarning
     warnings.formatwarning = _one_line_warning(default_format)
     if threading.current_thread() is threading.main_thread() and \

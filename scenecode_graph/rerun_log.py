@@ -209,6 +209,7 @@ class RerunLogger:
         self.target = target
         self.rec: Optional[rr.RecordingStream] = None
         self._final: Optional[Path] = None
+        self._intended: Optional[Path] = None  # a save target's file, before any fallback
         self._tmp: Optional[str] = None
         self._iteration = -1
         self._traj: Dict[str, List[np.ndarray]] = {"frames": [], "ground_truth": []}
@@ -232,7 +233,7 @@ class RerunLogger:
                 raise DataError(f"rerun target {target!r}: cannot write beside {final} "
                                 f"({exc})") from None
             os.close(fd)
-            self._final = final
+            self._final = self._intended = final
             rec.save(self._tmp)
         elif kind == "spawn":
             viewer = viewer_executable()
@@ -487,12 +488,30 @@ class RerunLogger:
 
     def _close_unfinished(self) -> None:
         """At exit without ``close()``: a save target's recording is incomplete, so it goes to
-        FILE.partial.rrd (kept for a look at what happened) and FILE.rrd is left alone."""
-        if self._final is not None and self.rec is not None:
-            self._final = partial_recording_path(self._final)
-            warnings.warn(f"rerun recording not finished (the run did not end normally): kept "
-                          f"as {self._final}")
-        self.close()
+        FILE.partial.rrd (kept for a look at what happened) and FILE.rrd is left alone. Said
+        once it is there; if even that fails (the flush fails again), the logger is given up,
+        what reached the disk is moved there all the same, and the error is raised."""
+        if self.rec is None:
+            return
+        if self._tmp is None:  # spawn / connect: nothing to keep
+            self.close()
+            return
+        self._final = partial = partial_recording_path(self._intended)
+        try:
+            self.close()
+        except BaseException:
+            rec, self.rec = self.rec, None
+            atexit.unregister(self._close_unfinished)
+            try:
+                rec.disconnect()
+            except Exception:  # already failing: the move below is what matters
+                pass
+            if self._tmp is not None and os.path.exists(self._tmp):
+                os.replace(self._tmp, partial)
+            self._tmp = None
+            raise
+        warnings.warn(f"rerun recording not finished (the run did not end normally): kept "
+                      f"as {partial}")
 
     def __enter__(self) -> "RerunLogger":
         return self
@@ -504,5 +523,7 @@ class RerunLogger:
         try:
             self._close_unfinished()
         except Exception as err:  # the run's own exception is the one to see
+            where = (f"; what reached the disk is in {self._final}"
+                     if self._final is not None and self._final.exists() else "")
             warnings.warn(f"rerun target {self.target!r}: the unfinished recording could not "
-                          f"be kept ({err})")
+                          f"be finished ({err}){where}")

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from networks.checkpoint import save_checkpoint
+from networks.checkpoint import DamagedCheckpoint, save_checkpoint
 from networks.config import NetworkConfig, TrainConfig
 from networks.data import TensorData
 from networks.plot import plot_history
@@ -278,7 +278,8 @@ def run(args) -> Trainer:
     # would interleave their logs and checkpoints. The folder is checked again under the lock,
     # since a run that held it may have changed it
     with output_folder_lock(out, "train") if rank == 0 else contextlib.nullcontext(out):
-        check_run_folder(out, args)
+        if rank == 0:  # (another rank's check could race rank 0's --overwrite set-aside)
+            check_run_folder(out, args)
         return _run_in(args, out, device, rank, net_cfg, train_cfg)
 
 
@@ -374,9 +375,9 @@ def _train(args, out, device, rank, net_cfg, train_cfg, started=lambda: None):
     if args.resume:
         try:
             trainer.resume(ckpt)
-        except ModelError as exc:
+        except DamagedCheckpoint as exc:
             epochs = sorted(kept_epoch_files(out), key=lambda p: int(p.stem[5:]))
-            if "corrupt" not in str(exc) or not epochs:
+            if not epochs:
                 raise
             raise ModelError(f"{exc}; the run kept {epochs[-1].name} (--keep-epochs): copy it "
                              f"over checkpoint.pt to resume from the end of that epoch") from None

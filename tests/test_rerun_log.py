@@ -163,6 +163,32 @@ def test_a_recording_that_fails_to_flush_at_the_end_is_kept_apart(tmp_path, monk
     assert not list(tmp_path.glob(".run.rrd.*.tmp"))
 
 
+def test_a_recording_that_never_flushes_is_given_up_once_with_what_reached_the_disk(
+        tmp_path, monkeypatch):
+    """A flush that keeps failing: one warning says what happened and where the data went (it
+    used to say "kept" and then "could not be kept", and atexit tried again), no temp file
+    stays, and the exit hook is gone."""
+    import atexit
+    final = tmp_path / "run.rrd"
+    registered = []
+    monkeypatch.setattr(atexit, "register", lambda f: registered.append(f))
+    monkeypatch.setattr(atexit, "unregister", lambda f: registered.remove(f))
+    with pytest.warns(UserWarning) as caught:
+        with pytest.raises(RuntimeError, match="disk full"):
+            with RerunLogger(f"save:{final}") as log:
+                _tiny_scene(log)
+
+                def fails(*args, **kwargs):
+                    raise RuntimeError("disk full")
+                monkeypatch.setattr(log.rec, "flush", fails)
+                log.close()
+    messages = [str(w.message) for w in caught]
+    assert len(messages) == 1 and "could not be finished (disk full)" in messages[0]
+    assert f"what reached the disk is in {tmp_path / 'run.partial.rrd'}" in messages[0]
+    assert (tmp_path / "run.partial.rrd").is_file() and not final.exists()
+    assert not list(tmp_path.glob(".run.rrd.*.tmp")) and registered == []
+
+
 def test_the_viewer_is_found_beside_this_python_even_off_the_path(tmp_path, monkeypatch):
     """``.venv/bin/python -m ...`` without an activated environment: the viewer rerun-sdk
     installed beside that Python is the one spawn starts; with none, spawn is refused."""
