@@ -155,13 +155,19 @@ def test_fuse_labels_refuses_a_negative_huber_threshold(tmp_path, untrained_mode
     assert not (tmp_path / "o").exists()
 
 
-def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
+def _two_images(tmp_path):
+    """Frames 0 and 2 of a small synthetic walk, as PNG files: two_view's input."""
     seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
     paths = []
     for i in (0, 2):
         p = tmp_path / f"im{i}.png"
         cv2.imwrite(str(p), (seq[i].rgb[..., ::-1] * 255).astype(np.uint8))
         paths.append(str(p))
+    return paths
+
+
+def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
+    paths = _two_images(tmp_path)
     out = tmp_path / "tv"
     rc = two_view.main(paths + ["--model", str(untrained_model_path), "--out", str(out)])
     assert rc == 0
@@ -179,12 +185,7 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
 
 def test_two_view_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
         tmp_path, untrained_model_path, capsys):
-    seq = SyntheticSequence(seed=4, num_frames=3, width=160, height=120, baseline="small")
-    paths = []
-    for i in (0, 2):
-        p = tmp_path / f"im{i}.png"
-        cv2.imwrite(str(p), (seq[i].rgb[..., ::-1] * 255).astype(np.uint8))
-        paths.append(str(p))
+    paths = _two_images(tmp_path)
     out = tmp_path / "tv"
     out.mkdir()
     (out / "depth_a.png").write_bytes(b"a user's own depth image")

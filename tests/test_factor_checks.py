@@ -183,6 +183,18 @@ def test_intensities_outside_0_1_are_refused(scene):
 
 
 # -- holes in B's depth --------------------------------------------------------------------
+def plane_seen_by_two_views():
+    """Two small semantic views of seed 7 and one plane's depth in each (A's and B's frame):
+    a depth_b that agrees with depth_a wherever A's points land in B."""
+    kf_a, kf_b, T_a, T_b = two_views(7, width=64, height=48, semantic_code=3, classes=4)
+    cam = kf_a.camera
+    normal, distance = np.array([0.15, -0.1, 1.0]), 2.0
+    T_ab = T_a.between(T_b)  # B's frame into A's
+    R, t = T_ab.rotation().matrix(), T_ab.translation()
+    return (kf_a, kf_b, T_a, T_b, plane_depth(cam, normal, distance),
+            plane_depth(cam, R.T @ normal, distance - normal @ t))
+
+
 def plane_depth(camera, normal, distance):
     """Depth image of the plane normal . X = distance (camera frame)."""
     return distance / (camera.rays() @ normal)
@@ -196,13 +208,8 @@ def test_a_hole_in_depth_b_hides_only_the_points_it_is_nearest_to():
     before, dropping about 3x as many around these isolated holes). Where depth_b has no hole
     the sampling is plain bilinear, bit for bit. A plane seen by both views makes depth_b
     consistent with depth_a."""
-    kf_a, kf_b, T_a, T_b = two_views(7, width=64, height=48, semantic_code=3, classes=4)
+    kf_a, kf_b, T_a, T_b, depth_a, depth_b = plane_seen_by_two_views()
     cam = kf_a.camera
-    normal, distance = np.array([0.15, -0.1, 1.0]), 2.0
-    depth_a = plane_depth(cam, normal, distance)
-    T_ab = T_a.between(T_b)  # B's frame into A's
-    R, t = T_ab.rotation().matrix(), T_ab.translation()
-    depth_b = plane_depth(cam, R.T @ normal, distance - normal @ t)
     holes = np.zeros(cam.shape, bool)
     grid = holes[::3, ::3]
     grid[...] = np.random.default_rng(0).random(grid.shape) < 0.3

@@ -139,14 +139,20 @@ def test_depth_measurement_turns_lm_into_rgbd():
     rng = np.random.default_rng(51)
     truth = rng.normal(size=8)
     f = DepthMeasurementFactor(kf_a, D(0), kf_a.depth(truth))
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(f)
-    graph.add(CodePriorFactor(D(0), 8, 100.0))  # weak: only fixes what the data cannot
-    values = gtsam.Values()
-    values.insert(D(0), np.zeros(8))
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    result = solve_depth_code(f)
     np.testing.assert_allclose(result.atVector(D(0)), truth, atol=1e-3)
     assert f.evaluate(result).cost < 1e-6 and f.kind == "depth"
+
+
+def solve_depth_code(depth_factor, code_size=8):
+    """LM on D(0) from the zero code: ``depth_factor`` and a weak code prior (it only fixes
+    what the data cannot)."""
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(depth_factor)
+    graph.add(CodePriorFactor(D(0), code_size, 100.0))
+    values = gtsam.Values()
+    values.insert(D(0), np.zeros(code_size))
+    return gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
 
 
 @pytest.mark.parametrize("stride", [2, 3])

@@ -5,18 +5,18 @@ factor's slant weight. A weight that should be 0 but is not still gives finite r
 exact Jacobians, so the Jacobian and residual tests pass without these."""
 import dataclasses
 
-import gtsam
 import numpy as np
 import pytest
 
-from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
+from factors import (DepthMeasurementFactor, FixedAssociationSemanticFactor,
                      GeometricFactor, ResidualConfig)
 from factors.scene import two_views
 from factors.warp import DepthDecoder, strided_pixels
 from scenecode_graph.geometry import bilinear, correspondences, relative_pose
 from scenecode_graph.keys import D, S, X
 from scenecode_graph.linear_decoding import MIN_PROXIMITY, depth_to_proximity, proximity_to_depth
-from test_factor_checks import plane_depth
+from test_factor_checks import plane_seen_by_two_views
+from test_factor_jacobians import solve_depth_code
 from test_factor_robust import values_of
 
 PLAIN = dict(huber=None, slant_max_deg=None, occlusion_threshold=None)
@@ -77,12 +77,7 @@ def test_depth_measurement_drops_pixels_without_a_measurement():
     # away from the truth too: the missing pixels stay at exactly 0, the others do not
     weights = f.residual.point_weights([np.zeros(8)])
     assert np.all(weights[missing] == 0.0) and np.all(weights[~missing] > 0.0)
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(f)
-    graph.add(CodePriorFactor(D(0), 8, 100.0))  # weak: only fixes what the data cannot
-    values = gtsam.Values()
-    values.insert(D(0), np.zeros(8))
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    result = solve_depth_code(f)
     np.testing.assert_allclose(result.atVector(D(0)), truth, atol=1e-3)
     assert f.evaluate(result).cost < 1e-6
     assert f.evaluate(result).num_valid == (~missing).sum()
@@ -93,13 +88,8 @@ def test_fixed_association_default_occlusion_threshold_is_ten_percent():
     behind depth_b by more than 10 % (documented in ResidualConfig): a point 20 % behind B's
     surface (depth_b = z / 1.2) is dropped, one 5 % behind (z / 1.05) is kept. A plane seen by
     both views gives depth_b consistent with depth_a, then scaled by band."""
-    kf_a, kf_b, T_a, T_b = two_views(7, width=64, height=48, semantic_code=3, classes=4)
+    kf_a, kf_b, T_a, T_b, depth_a, plane_b = plane_seen_by_two_views()
     cam = kf_a.camera
-    normal, distance = np.array([0.15, -0.1, 1.0]), 2.0
-    depth_a = plane_depth(cam, normal, distance)
-    T_ab = T_a.between(T_b)  # B's frame into A's
-    R, t = T_ab.rotation().matrix(), T_ab.translation()
-    plane_b = plane_depth(cam, R.T @ normal, distance - normal @ t)
     h, w = cam.shape
     left = np.arange(w) < w // 2
     depth_b = plane_b / np.where(left, 1.2, 1.05)[None, :]

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from scenecode_graph import metrics as M
+from test_metrics import _noisy_matrices
 
 
 def test_umeyama_scale_is_the_best_scale_for_the_returned_rotation():
@@ -49,16 +50,6 @@ def test_associate_window_is_closed():
     assert M.associate([1.0, 2.0], [1.5, 2.5], max_diff=0.5) == [(0, 0), (1, 1)]
 
 
-def _matrices(rng, n, error_rate):
-    out = []
-    for _ in range(n):
-        gt = rng.integers(1, M.NUM_CLASSES + 1, (8, 10))
-        pred = np.where(rng.random(gt.shape) < error_rate,
-                        rng.integers(1, M.NUM_CLASSES + 1, gt.shape), gt)
-        out.append(M.confusion_matrix(gt, pred))
-    return np.array(out)
-
-
 def _percentile(values, q):
     """Linear-interpolation percentile (numpy's default), by hand."""
     v = sorted(values)
@@ -73,7 +64,7 @@ def test_paired_bootstrap_interval_is_2_5_to_97_5_percent():
     draws the same groups (rng.integers(0, n_groups, (resamples, n_groups)) from the seed),
     sums the drawn groups' matrices and takes mIoU reproduces them to 1e-12."""
     rng = np.random.default_rng(21)
-    a, b = _matrices(rng, 9, 0.35), _matrices(rng, 9, 0.25)
+    a, b = _noisy_matrices(rng, 9, 0.35), _noisy_matrices(rng, 9, 0.25)
     groups = np.array([5, 5, 2, 2, 2, 9, 7, 7, 1])  # unsorted ids, unequal sizes
     resamples, seed = 300, 4
     r = M.paired_bootstrap_miou(a, b, groups=groups, resamples=resamples, seed=seed)

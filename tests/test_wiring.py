@@ -88,19 +88,26 @@ def test_the_semantic_stage_masks_the_points_keyframe_b_hides(frames, monkeypatc
     assert np.all(weight[~valid] == 0.0)
 
 
+def _views_with_a_nearer_half(frames, seed, factor):
+    """Fusion views of ``frames`` from oracle decodings (seeded), with view 1's true depth
+    scaled by ``factor`` in its left half: a surface nearer than the truth there."""
+    rng = np.random.default_rng(seed)
+    views = []
+    for i, f in enumerate(frames):
+        depth = f.depth.astype(float)
+        if i == 1:
+            depth[:, : W // 2] *= factor
+        views.append(FusionView(oracle_decoding(f, rng, np.zeros(4), rng.normal(size=4)),
+                                depth, f.pose))
+    return views
+
+
 def test_code_fusion_masks_the_points_a_nearer_surface_hides_in_the_other_view(
         frames, monkeypatch):
     """Code fusion's factor 0 -> 1 takes view 1's depth (at the factors' level) as its
     occluder: where view 1 sees a surface at half the true depth (its left half), the
     reference's points that land there get weight 0; where it sees the true surface, 1."""
-    rng = np.random.default_rng(1)
-    views = []
-    for i, f in enumerate(frames):
-        depth = f.depth.astype(float)
-        if i == 1:
-            depth[:, : W // 2] *= 0.5
-        views.append(FusionView(oracle_decoding(f, rng, np.zeros(4), rng.normal(size=4)),
-                                depth, f.pose))
+    views = _views_with_a_nearer_half(frames, 1, 0.5)
     made = recording(monkeypatch, label_fusion)
     config = FusionConfig(level=1)
     code_fusion(views, config)
@@ -123,14 +130,7 @@ def test_elementwise_fusion_uses_its_occlusion_tolerance(frames):
     at a tolerance of 0.05 (those reference pixels keep their own probabilities) and passes
     it at 0.2 (they are multiplied by view 1's); where view 1 sees the true surface both
     tolerances fuse."""
-    rng = np.random.default_rng(2)
-    views = []
-    for i, f in enumerate(frames):
-        depth = f.depth.astype(float)
-        if i == 1:
-            depth[:, : W // 2] *= 0.9
-        views.append(FusionView(oracle_decoding(f, rng, np.zeros(4), rng.normal(size=4)),
-                                depth, f.pose))
+    views = _views_with_a_nearer_half(frames, 2, 0.9)
     single = softmax(views[0].levels[0].logits0)
     # the reference pixels that land on the surface view 1 truly sees there (within 2 %: clear
     # of depth edges, where the nearest pixel may see another surface)
