@@ -28,6 +28,7 @@ from .data.sources import LOADERS
 from .errors import (ConfigError, DataError, FactorError, finite_float, run_cli,
                      show_defaults)
 from .label_fusion import METHODS, FusionConfig, FusionView, fuse_all
+from .outputs import summary_has
 
 
 def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[FusionView]:
@@ -105,11 +106,11 @@ def _main(argv=None) -> int:
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)  # refuses frames without depth or pose
     with output_folder_lock(args.out, "fuse_labels") as out:  # one run at a time per folder
-        previous_outputs(out, "fuse_labels", OUTPUTS)  # someone else's files: refused now
+        previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)  # someone else's: refused now
         fused = fuse_all(views, config)
         # the last run's files go only now, and all of them: its fusion.json beside this run's
         # PNGs would look complete if the writing stopped part way
-        clear_previous_outputs(out, "fuse_labels", OUTPUTS)
+        clear_previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)
         write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
     return 0
 
@@ -118,6 +119,10 @@ def _main(argv=None) -> int:
 # another command's files in the same folder (two_view's labels_a.png) are never taken for ours
 OUTPUTS = ("fusion.json",) + tuple(name for m in METHODS for name in (
     f"labels_{m}.png", f"labels_{m}_colour.png", f"entropy_{m}.png"))
+# a run from before the markers is known by its summary
+MINE = dict(ours=lambda out: summary_has(out / "fusion.json",
+                                          ("frames", "config", "methods")),
+            ours_hint=", no fusion.json of a run")
 
 
 def write_fusion_outputs(out: Path, frame_indices, config: FusionConfig, fused, gt) -> None:

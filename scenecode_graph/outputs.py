@@ -230,6 +230,18 @@ def previous_outputs(out: Path, command: str, patterns: Sequence[str],
     return found
 
 
+def summary_has(path: Path, keys: Sequence[str]) -> bool:
+    """Whether the JSON file ``path`` is an object holding ``keys``: how a command knows its
+    own summary from a run before the markers."""
+    import json
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and all(k in data for k in keys)
+
+
 def clear_previous_outputs(out: Path, command: str, patterns: Sequence[str], **kwargs) -> int:
     """Remove what ``previous_outputs`` finds, so that the folder never mixes two runs (new
     PNGs beside the last run's summary, which would look complete), then mark ``out`` as
@@ -237,8 +249,9 @@ def clear_previous_outputs(out: Path, command: str, patterns: Sequence[str], **k
     found = previous_outputs(out, command, patterns, **kwargs)
     for path in found:
         path.unlink()
-    atomic_write_text(out / marker_name(command), f"scenecode_graph.{command} writes this folder; "
-                                            f"the next run into it replaces its files\n")
+    atomic_write_text(out / marker_name(command),
+                      f"scenecode_graph.{command} writes this folder; the next run into it "
+                      f"replaces its files\n")
     return len(found)
 
 

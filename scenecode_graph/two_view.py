@@ -33,6 +33,7 @@ from .geometry import PinholeCamera, rotation_angle_deg
 from .graph_builder import overlap
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageReport, optimise_map
+from .outputs import summary_has
 from .tracking import Tracker, TrackingConfig
 
 
@@ -142,17 +143,21 @@ def _main(argv=None) -> int:
     config.solver.method = args.solver
     # the folder is checked (and held) before the work: a bad --out costs no optimisation
     with output_folder_lock(args.out, "two_view") as out:
-        previous_outputs(out, "two_view", OUTPUTS)  # someone else's files: refused now
+        previous_outputs(out, "two_view", OUTPUTS, **MINE)  # someone else's: refused now
         result = two_view_sfm(model, frames[0], frames[1], config)
         # the last run's files go only now, and all of them: its two_view.json beside this
         # run's PNGs would look complete if the writing stopped part way
-        clear_previous_outputs(out, "two_view", OUTPUTS)
+        clear_previous_outputs(out, "two_view", OUTPUTS, **MINE)
         write_two_view_outputs(out, result)
     return 0
 
 
 # what a run writes into --out (and the next run into it removes first)
 OUTPUTS = ("two_view.json", "depth_[ab].png", "labels_[ab].png", "labels_[ab]_colour.png")
+# a run from before the markers is known by its summary
+MINE = dict(ours=lambda out: summary_has(out / "two_view.json",
+                                          ("T_ba_matrix", "codes", "stages")),
+            ours_hint=", no two_view.json of a run")
 
 
 def intrinsics_camera(intrinsics, w: int, h: int, path) -> PinholeCamera:

@@ -91,6 +91,10 @@ def test_fuse_labels_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
     assert fuse_labels.main(args + ["--out", str(out)]) == 2
     assert "which no fuse_labels run wrote there" in capsys.readouterr().err
     assert (out / "fusion.json").read_text() == '{"my": "own results"}'
+    # a run from before the markers is known by its summary, and replaced
+    (out / "fusion.json").write_text('{"frames": [0, 1], "config": {}, "methods": {}}')
+    assert fuse_labels.main(args + ["--out", str(out)]) == 0
+    assert (out / ".fuse_labels").is_file() and (out / "labels_code.png").is_file()
     out = tmp_path / "fusion"
     assert fuse_labels.main(args + ["--out", str(out)]) == 0
     assert (out / "fusion.json").is_file()
