@@ -225,7 +225,8 @@ class SemanticSlam:
             span = 1 + self._skipped
             velocity = _orthonormal(_power(self._last_pose.between(pose), 1.0 / span))
             report = FrameReport(frame.index, pose, False, result, 0.0)
-            reference = self._reference_inliers  # the keyframe rule may take this frame's
+            # the keyframe rule may take this frame's inlier ratio as its reference: undone too
+            reference = self._reference_inliers
             try:
                 if self._needs_keyframe(kf, pose, result):
                     report.is_keyframe = True
