@@ -287,6 +287,9 @@ def check_run_folder(out: Path, args) -> None:
     """What --out holds against --resume / --overwrite: a TrainingError before anything is
     written or an old run removed."""
     from networks.training import TrainingError
+    if (out / "dataset.json").is_file() or (out / "camera.json").is_file():
+        raise TrainingError(f"--out {out} is a dataset folder: a run's checkpoints and logs "
+                            f"would be mixed into the data; choose another --out")
     if (out / REPLACED_RUN).exists():  # in every mode: it may hold the only copy of a run
         raise TrainingError(f"{out / REPLACED_RUN} holds the files of a run that an earlier "
                             f"--overwrite set aside and was stopped before it could put back: "

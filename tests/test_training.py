@@ -290,6 +290,12 @@ def test_a_sequence_folder_is_refused_naming_the_root_to_pass(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "is a sequence folder" in err and f"pass its parent, {tmp_path / 'ds'}" in err
     assert not (tmp_path / "out").exists()
+    # nor is a dataset folder a place for a run's files
+    before = sorted(p.name for p in (tmp_path / "ds").iterdir())
+    assert main(["--data", "folder", "--path", str(tmp_path / "ds"), "--out",
+                 str(tmp_path / "ds"), *FOLDER_TINY]) == 2
+    assert "is a dataset folder" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == before
 
 
 def test_val_fraction_zero_holds_out_nothing_and_a_bad_one_is_refused(tmp_path, capsys):
