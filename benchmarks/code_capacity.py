@@ -69,9 +69,6 @@ def train(size: int, args) -> Path:
     return out
 
 
-non_negative_float = finite_float(0.0)
-
-
 def main(argv=None):
     return run_main(_main, argv)
 
@@ -83,7 +80,7 @@ def _main(argv):
                    help="code sizes (0: the discriminative baseline)")
     p.add_argument("--epochs", type=int_at_least(1), default=4)
     p.add_argument("--num-frames", type=int_at_least(1), default=1500)
-    p.add_argument("--kl-start-epoch", type=non_negative_float, default=1.0)
+    p.add_argument("--kl-start-epoch", type=finite_float(0.0), default=1.0)
     p.add_argument("--test-frames", type=int_at_least(1), default=300)
     p.add_argument("--runs", default="runs/code_capacity",
                    help="training runs, one folder per code size; a size trained there before "

@@ -25,8 +25,7 @@ import numpy as np
 
 from .data.frame import Frame
 from .data.sources import LOADERS
-from .errors import (ConfigError, DataError, FactorError, finite_float, run_cli,
-                     show_defaults)
+from .errors import DataError, finite_float, run_cli, show_defaults
 from .label_fusion import METHODS, FusionConfig, FusionView, fuse_all
 from .outputs import summary_has
 
@@ -82,12 +81,9 @@ def _main(argv=None) -> int:
     repeated = sorted({i for i in args.frames if args.frames.count(i) > 1})
     if repeated:  # a view fused with itself counts its own evidence twice
         p.error(f"--frames: index {repeated[0]} is given more than once")
-    try:  # before any work: a bad value is refused with the option's name
-        config = FusionConfig(prior_sigma=args.prior_sigma,
-                              label_prior_sigma=args.label_prior_sigma
-                              ).with_semantic_huber(args.semantic_huber)
-    except (ConfigError, FactorError) as exc:
-        p.error(f"{exc} (--prior-sigma / --label-prior-sigma / --semantic-huber)")
+    # (the option types have refused a bad value by the option's name)
+    config = FusionConfig(prior_sigma=args.prior_sigma, label_prior_sigma=args.label_prior_sigma
+                          ).with_semantic_huber(args.semantic_huber)
     if args.dataset in POSELESS:  # would fail at the first view, after the model is loaded
         p.error(f"--dataset {args.dataset}: its frames are single images without camera "
                 f"poses, and label fusion needs a pose and depth for every view: use "

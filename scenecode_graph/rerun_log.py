@@ -161,14 +161,22 @@ def viewer_executable() -> Optional[str]:
     return shutil.which("rerun")
 
 
+def _viewer_for(target: str) -> str:
+    """``viewer_executable``, or a DataError naming the target when there is none."""
+    viewer = viewer_executable()
+    if viewer is None:
+        raise DataError(f"rerun target {target!r}: no rerun viewer found (neither beside "
+                        f"this Python nor on the PATH); use save:FILE.rrd and open it later")
+    return viewer
+
+
 def check_target(target: str) -> None:
     """``parse_target``; for spawn a viewer to start; for save a folder that exists or can be
     made, and no folder in the way of the file: a DataError before the caller starts any work
     or removes anything."""
     kind, where = parse_target(target)
-    if kind == "spawn" and viewer_executable() is None:
-        raise DataError(f"rerun target {target!r}: no rerun viewer found (neither beside "
-                        f"this Python nor on the PATH); use save:FILE.rrd and open it later")
+    if kind == "spawn":
+        _viewer_for(target)
     if kind != "save":
         return
     final = Path(where)
@@ -236,10 +244,7 @@ class RerunLogger:
             self._final = self._intended = final
             rec.save(self._tmp)
         elif kind == "spawn":
-            viewer = viewer_executable()
-            if viewer is None:
-                raise DataError(f"rerun target {target!r}: no rerun viewer found (neither "
-                                f"beside this Python nor on the PATH)")
+            viewer = _viewer_for(target)
             try:
                 rr.spawn(executable_path=viewer, recording=rec)
             except RuntimeError as exc:

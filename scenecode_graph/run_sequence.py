@@ -141,7 +141,6 @@ KEYFRAME_DIR = "keyframes"
 # removed by the next run (files of those names without it are someone else's, and refused)
 RUN_MARKER = marker_name("run_sequence")
 RUN_PATTERNS = RUN_FILES + (f"{KEYFRAME_DIR}/kf_[0-9]*_*.png",)
-OURS_HINT = f", no {KEYFRAMES} of a run"  # how a run from before the marker is known
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -155,6 +154,10 @@ def written_by_a_run(out: Path) -> bool:
             return f.readline().rstrip("\n") == KEYFRAMES_HEADER
     except (OSError, UnicodeDecodeError):
         return False
+
+
+# a run from before the marker is known by its keyframes.txt
+MINE = dict(ours=written_by_a_run, ours_hint=f", no {KEYFRAMES} of a run")
 
 
 def write_outputs(out: Path, slam, frames_by_index, metrics=None, keyframes=None):
@@ -187,8 +190,7 @@ def clear_previous_run(out: Path, keep: Optional[str] = None) -> int:
     written by a run: DataError, nothing removed. ``keep``: this run's own temp file (its
     recording's), not removed. Returns the count removed."""
     from .outputs import clear_previous_outputs
-    return clear_previous_outputs(out, "run_sequence", RUN_PATTERNS, keep=keep,
-                                  ours=written_by_a_run, ours_hint=OURS_HINT)
+    return clear_previous_outputs(out, "run_sequence", RUN_PATTERNS, keep=keep, **MINE)
 
 
 def check_readable(source, indices, need: int = 2) -> None:
@@ -274,8 +276,7 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
     from .outputs import previous_outputs
     # someone else's files are refused before the recording opens: a refused run leaves
     # nothing, not even a run.partial.rrd
-    previous_outputs(out, "run_sequence", RUN_PATTERNS, ours=written_by_a_run,
-                     ours_hint=OURS_HINT)
+    previous_outputs(out, "run_sequence", RUN_PATTERNS, **MINE)
     # the recording is closed complete when the run ends; on an exception (an error, Ctrl-C)
     # it is kept at once as run.partial.rrd. It is opened before the old run is cleared: a
     # viewer that cannot be started must not cost the old run either

@@ -258,6 +258,7 @@ class FolderWriter:
             raise DataError(f"cannot create the dataset folder ({exc.strerror or exc})",
                             self.root) from None
         self.depth_factor = float(depth_factor)
+        # only in a dataset (a root without dataset.json holds nothing known to be a writer's)
         if (self.root / "dataset.json").is_file() and (
                 any(self.root.glob(".*.partial")) or any(self.root.glob(".*.old"))):
             with self._locked():
@@ -274,8 +275,6 @@ class FolderWriter:
         between them.)"""
         import re
         import warnings
-        if not (self.root / "dataset.json").is_file():
-            return  # not (yet) a dataset: nothing here is known to be a writer's
         try:
             listed = self._index()["sequences"]
         except DataError:
