@@ -149,6 +149,11 @@ def _main(argv):
                    help="only the motion statistics of the references' sequences (Table 1, and "
                         "from each reference to its later views), from the trajectories alone: "
                         "nothing is rendered or fused")
+    p.add_argument("--ray-length-as-depth", action="store_true",
+                   help="a what-if about the paper's data, not a setting: every method's data "
+                        "association takes each pixel's distance from the camera centre for its "
+                        "depth z (SceneNet RGB-D stores that ray length; read as z, points off "
+                        "the optical axis land too far). Evaluation is unchanged")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -199,7 +204,7 @@ def _main(argv):
     tasks = [SceneTask(s, args.first_seed + s,
                        min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
                        REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config,
-                       methods)
+                       methods, args.ray_length_as_depth)
              for s in range(n_seq)]
     done, t0 = 0, time.time()
     with scene_results(tasks, model, args.model, args.jobs) as results:
@@ -237,7 +242,8 @@ def _main(argv):
                      "semantic_huber": config.semantic.huber,
                      "iterations": config.solver.max_iterations,
                      "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing,
-                     "association_depth": config.association_depth}
+                     "association_depth": config.association_depth,
+                     "ray_length_as_depth": args.ray_length_as_depth}
     result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "reference_motion": to_reference,
               "seconds": time.time() - t0,
@@ -283,6 +289,7 @@ class SceneTask(NamedTuple):
     bounds: bool
     config: FusionConfig
     methods: tuple  # of METHODS, "single" first
+    ray_length_as_depth: bool = False  # the association's depths are ray lengths (--help)
 
 
 _MODEL = {}  # the network of a worker process, loaded once by _init_worker
@@ -321,7 +328,7 @@ def score_scene(task: SceneTask, model):
     """One scene: (scene index, its poses, one record per reference), a record being
     {(views, method): (confusion matrix, same in the overlap, same outside, mean entropy)}.
     Saves the example figures of the references numbered below ``task.figures``."""
-    s, seed, refs, first_ref, figures, fig_dir, bounds, config, scene_methods = task
+    s, seed, refs, first_ref, figures, fig_dir, bounds, config, scene_methods, as_ray = task
     frames = list(SyntheticSequence(seed=seed, num_frames=FRAMES_PER_SEQUENCE,
                                     width=model.config.width, height=model.config.height,
                                     baseline=BASELINES[s % len(BASELINES)]))
@@ -329,6 +336,8 @@ def score_scene(task: SceneTask, model):
     for r in range(refs):
         group = frames[REFERENCE_STRIDE * r: REFERENCE_STRIDE * r + 4]
         views = views_from_frames(model, group)
+        if as_ray:
+            views = [ray_length_as_depth(v) for v in views]
         gt = group[0].labels
         fused_by_n, record = {}, {}
         for n in range(1, 5):
@@ -350,6 +359,14 @@ def score_scene(task: SceneTask, model):
         if first_ref + r < figures:
             example_figure(Path(fig_dir) / f"example_{first_ref + r:02d}.png", group, fused_by_n)
     return s, [f.pose for f in frames], records
+
+
+def ray_length_as_depth(view):
+    """The view with each pixel's ray length (distance from the camera centre, as SceneNet
+    RGB-D stores depth) in place of its depth z: what an association that took such data for z
+    would use. The length is z times |K^-1 [u, v, 1]|, so it is z on the optical axis only."""
+    norm = np.linalg.norm(view.levels[0].camera.rays(), axis=-1)
+    return replace(view, depth=view.depth * norm)
 
 
 def overlap_mask(views, config) -> np.ndarray:

@@ -292,3 +292,37 @@ def test_compare_refuses_options_that_do_not_apply(capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
         compare_label_fusion.main(argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_ray_length_as_depth_reaches_every_method(tmp_path, monkeypatch, untrained_model_path):
+    """--ray-length-as-depth hands every method's association the pixel's distance from the
+    camera centre in place of z: equal on the optical axis, longer towards the corners."""
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    real_views, real_fuse = label_fusion.views_from_frames, label_fusion.fuse_all
+    true_depths, fused_depths = [], []
+
+    def recording_views(model, frames):
+        true_depths.append([f.depth for f in frames])
+        return real_views(model, frames)
+
+    def recording_fuse(views, config, methods):
+        fused_depths.append([v.depth for v in views])
+        cameras.append(views[0].levels[0].camera)
+        return real_fuse(views, config, methods)
+    cameras = []
+    monkeypatch.setattr(label_fusion, "views_from_frames", recording_views)
+    monkeypatch.setattr(label_fusion, "fuse_all", recording_fuse)
+    label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
+                       "--methods", "multiplication", "--ray-length-as-depth",
+                       "--model", str(untrained_model_path), "--result-name", "ray",
+                       "--out", str(tmp_path / "r")])
+    data = json.loads((tmp_path / "ray.json").read_text())
+    assert data["config"]["ray_length_as_depth"] is True
+    assert len(fused_depths) == 4  # 1 to 4 views of the one reference
+    truth, fused, cam = true_depths[0], fused_depths[-1], cameras[-1]
+    assert len(fused) == 4
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    length = np.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2 + 1.0)
+    assert length[0, 0] > 1.05  # a corner's ray is much longer than its z
+    for t, f in zip(truth, fused):  # every view, by the same per-pixel factor
+        np.testing.assert_allclose(f, t * length, rtol=1e-12)
