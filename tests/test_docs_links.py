@@ -1,0 +1,59 @@
+"""The documentation's links and the committed results point at things that are there: a
+README table that links a result file, or a result that names its per-image file, is only worth
+something if a reader can open it."""
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = sorted([ROOT / "README.md", ROOT / "benchmarks" / "README.md",
+               *(ROOT / "docs").glob("*.md"), *(ROOT / "scenecode_graph" / "models").glob("*.md")])
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def heading_anchors(path: Path) -> set:
+    """GitHub's anchors of a markdown file's headings: lower case, punctuation dropped, spaces
+    to hyphens."""
+    anchors = set()
+    for line in path.read_text().splitlines():
+        if line.startswith("#"):
+            text = line.lstrip("#").strip().lower()
+            anchors.add(re.sub(r"[^\w\- ]", "", text).replace(" ", "-"))
+    return anchors
+
+
+def local_links(path: Path):
+    for target in LINK.findall(path.read_text()):
+        if not re.match(r"[a-z]+:", target):  # http:, https:, mailto: are not checked here
+            yield target
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_local_link_resolves(doc):
+    missing = []
+    for target in local_links(doc):
+        file_part, _, anchor = target.partition("#")
+        dest = (doc.parent / file_part) if file_part else doc
+        if not dest.exists():
+            missing.append(target)
+        elif anchor and dest.suffix == ".md" and anchor not in heading_anchors(dest):
+            missing.append(target)
+    assert not missing, f"{doc.relative_to(ROOT)} links to what is not there: {missing}"
+
+
+def test_heading_anchors_follow_github():
+    doc = ROOT / "benchmarks" / "README.md"
+    assert "code-capacity-the-papers-figure-4-issue-3" in heading_anchors(doc)
+
+
+def test_results_name_only_files_that_are_there():
+    results = ROOT / "benchmarks" / "results"
+    dangling = []
+    for path in sorted(results.glob("*.json")):
+        data = json.loads(path.read_text())
+        if isinstance(data, dict) and isinstance(data.get("per_image"), str):
+            if not (results / data["per_image"]).exists():
+                dangling.append(f"{path.name} -> {data['per_image']}")
+    assert not dangling, f"results naming a per-image file that is not committed: {dangling}"
