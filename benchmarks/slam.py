@@ -61,12 +61,17 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                             baseline=baseline)
     frames = list(seq)
     slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend))
-    track_s, mapping = [], []
+    track_s, mapping, zncc, rejected = [], [], [], 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for f in frames:
             r = slam.process(f)
+            if r.tracking is not None:  # every frame but the first keyframe
+                if r.tracking.ok:
+                    zncc.append(r.tracking.zncc)
+                else:
+                    rejected += 1
             if r.is_keyframe and r.mapping:
                 mapping.append((r.window_size, len(slam.kmap), 1000 * r.mapping_seconds))
             elif not r.is_keyframe:
@@ -87,7 +92,11 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
     m = evaluate()
     m.update({"seed": seed, "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
-              "mapping": mapping})
+              # how close the accepted frames came to the tracker's ZNCC test, and how many it
+              # or the other tests refused (TrackingConfig)
+              "tracking_zncc_min": min(zncc) if zncc else None,
+              "tracking_zncc_median": float(np.median(zncc)) if zncc else None,
+              "tracking_rejections": rejected, "mapping": mapping})
     if refine:  # the same run, then one global refinement (SemanticSlam.refine)
         t1 = time.perf_counter()
         with warnings.catch_warnings():
@@ -141,6 +150,9 @@ def summarise(per_seq):
                      "depth_abs_rel_optimised_median_scaled"):
         vals = [s[k] for s in per_seq if s.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
+    zncc = [s["tracking_zncc_min"] for s in per_seq if s.get("tracking_zncc_min") is not None]
+    out["tracking_zncc_min"] = min(zncc) if zncc else None  # the lowest over all sequences
+    out["tracking_rejections"] = sum(s.get("tracking_rejections", 0) for s in per_seq)
     by_window = defaultdict(list)
     for s in per_seq:
         for w, _, ms in s["mapping"]:

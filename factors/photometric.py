@@ -128,3 +128,19 @@ class TrackingResidual(PhotometricResidual):
                  self.config.min_depth, jacobians)
         return w, ddp, (ok & w.valid) * self._slant, (w.pose_map(False) if jacobians else None)
 
+    def zncc(self, T_b: gtsam.Pose3) -> float:
+        """Zero-mean normalised cross-correlation, over the points that count (weight > 0), of
+        the keyframe's intensities and the frame's where they land at ``T_b``: 1 for a fit
+        perfect up to the frame's gain and offset, about 0 for an unrelated image. NaN with
+        fewer than two such points or no contrast in either (nothing to correlate)."""
+        state = self.prepare(self.check_variables([T_b]), False)
+        r, weight, _ = self.residuals(state, slice(None))
+        valid = weight > 0
+        if valid.sum() < 2:
+            return float("nan")
+        a = self.i_a[valid]
+        b = a - r[valid, 0]  # the frame's intensities at the warped points
+        a, b = a - a.mean(), b - b.mean()
+        scale = np.sqrt((a @ a) * (b @ b))
+        return float(a @ b / scale) if scale > 0 else float("nan")
+

@@ -8,8 +8,13 @@ Jacobians, with the keyframe's pose and code held; its own normal equations, no 
 per frame).
 
 A frame is rejected (``TrackingResult.ok`` False, with the reason) when too few pixels land in
-the frame or too few of those are inliers of the Huber threshold: the caller skips it and
-tracks the next frame against the keyframe again, so a bad frame never enters the map.
+the frame, too few of those are inliers of the Huber threshold, or the keyframe and the frame
+warped to it correlate too little (zero-mean normalised cross-correlation, ZNCC): the caller
+skips it and tracks the next frame against the keyframe again, so a bad frame never enters the
+map. The inlier test alone passes wrong poses in low-contrast rooms (where nearly every
+residual is below the Huber threshold whatever the pose) and where most of the keyframe has
+been pushed out of view; ZNCC does not depend on the image's contrast. It does not catch a
+wrong pose that fits as well as the true one (benchmarks/README.md, the tracking section).
 """
 from __future__ import annotations
 
@@ -22,21 +27,36 @@ import numpy as np
 from factors import ImageView, ResidualConfig, TrackingResidual
 
 from .data.frame import Frame
+from .errors import check_config
 from .geometry import image_pyramid
 from .linear_decoding import LinearDecoding
 
 
 @dataclass
 class TrackingConfig:
-    levels: Tuple[int, ...] = (3, 2, 1, 0)  # coarse to fine (level 3 catches ~10 deg turns)
+    # coarse to fine. Started 5 deg off the true pose (oracle depth, session 19), 1 in 5 of the
+    # accepted results was still wrong (1 in 10 for motions a keyframe rule allows), 10 deg off
+    # 1 in 3 (1 in 4): the motion model's guess matters
+    levels: Tuple[int, ...] = (3, 2, 1, 0)
     iterations: int = 10  # per level
     photometric: ResidualConfig = field(
         default_factory=lambda: ResidualConfig.default("photometric"))
     min_valid_fraction: float = 0.25  # of keyframe pixels landing in the frame
     min_inlier_ratio: float = 0.5  # of those, inside the Huber threshold
+    # ZNCC of the keyframe and the warped frame at the last of ``levels`` (-1 keeps only the
+    # refusal of a frame without contrast, NaN). On 5760 oracle-depth tracks (session 19) 0.6
+    # rejected 55 % of the wrong poses that the landing and inlier tests accept, and none of
+    # the right ones (0.7: 67 %, and one right one); right poses with a wrong depth code
+    # (abs-rel 0.14) kept ZNCC >= 0.71. 0.6 leaves a margin for real images' noise and blur
+    min_zncc: float = 0.6
     step_tolerance: float = 1e-5
     # largest accepted LM step (tangent norm, rad and m): frame-to-keyframe motion is far smaller
     max_step: float = 0.5
+
+    def __post_init__(self):
+        check_config("TrackingConfig", "min_zncc", self.min_zncc,
+                     bool(np.isfinite(self.min_zncc) and -1 <= self.min_zncc <= 1),
+                     "between -1 and 1")
 
 
 @dataclass
@@ -48,6 +68,9 @@ class TrackingResult:
     cost: float
     iterations: int
     reason: str = ""
+    # ZNCC of the keyframe and the frame warped to it, at the finest level tracked (NaN:
+    # nothing to correlate, or a pose already rejected by a test before it: not computed)
+    zncc: float = float("nan")
 
 
 class Tracker:
@@ -70,15 +93,20 @@ class Tracker:
             pose, it, stats = self._align(residual, pose)
             total_it += it
         valid_fraction = stats.num_valid / max(stats.num_points, 1)
-        reason = ""
+        reason, zncc = "", float("nan")
         if valid_fraction < cfg.min_valid_fraction:
             reason = f"only {100 * valid_fraction:.0f}% of the keyframe lands in the frame"
         elif stats.inlier_ratio < cfg.min_inlier_ratio:
             reason = f"only {100 * stats.inlier_ratio:.0f}% photometric inliers"
         elif not np.all(np.isfinite(pose.matrix())):
             reason = "pose is not finite"
+        else:
+            zncc = residual.zncc(pose)  # the last level's residual (level 0 by default)
+            if not zncc >= cfg.min_zncc:  # NaN (no contrast) is rejected too
+                reason = (f"the frame warped to the keyframe correlates {zncc:.2f} with it "
+                          f"(ZNCC; at least {cfg.min_zncc} needed)")
         return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, stats.cost,
-                              total_it, reason)
+                              total_it, reason, zncc)
 
     def _align(self, residual, pose):
         lam = 1e-4

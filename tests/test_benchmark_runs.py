@@ -68,8 +68,47 @@ def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
     length = sum(np.linalg.norm(a.between(b).translation()) for a, b in zip(poses, poses[1:]))
     assert m["trajectory_length_m"] == pytest.approx(length)
     assert (m["seed"], m["tracked_frames"]) == (seed, 8) and m["keyframes"] >= 1
+    assert m["tracking_rejections"] == 0
+    assert 0.6 <= m["tracking_zncc_min"] <= m["tracking_zncc_median"] <= 1.0
     assert m["ate_percent_of_length"] == pytest.approx(100 * m["ate_rmse_m"] / length)
     assert m["ate_rmse_sim3_m"] <= m["ate_rmse_m"] + 1e-12  # Sim3 has one freedom more
     summary = slam.summarise([m])
     assert (summary["sequences_averaged"], summary["failed_seeds"]) == (1, [])
     assert summary["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])
+    assert (summary["tracking_zncc_min"], summary["tracking_rejections"]) == (
+        m["tracking_zncc_min"], 0)
+
+
+def test_tracking_accept_counts_each_track_once_and_zncc_only_removes():
+    from benchmarks import tracking_accept as ta
+    records = ta.tracks(1, rotations=(0, 30), translations=(0.0,))
+    assert len(records) == 3 * 2 * 2  # baselines x frame gaps x starts
+    # started at the truth on the small baseline one frame on: found, and accepted
+    easy = [t for t in records if (t["baseline"], t["gap"], t["start_deg"]) == ("small", 1, 0)]
+    assert easy[0]["accepted"] and not ta.beyond(easy[0]["error"], ta.RIGHT)
+    assert easy[0]["zncc"] > 0.8  # 0.90: seed 0 is a low-contrast room
+    table = ta.summarise(records, 0.6)
+    total = table["all"]["total"]
+    assert total["tracks"] == len(records)
+    for c in [*table["all"].values(), *table["keyframe_motion"].values()]:
+        a, z = c["without_zncc"], c["with_zncc"]
+        assert a["right"] + a["wrong"] <= a["accepted"] <= c["tracks"]
+        assert a["grossly_wrong"] <= a["wrong"]
+        for k in a:  # the ZNCC test only ever removes accepted tracks
+            assert z[k] <= a[k]
+    rows = [c for k, c in table["all"].items() if k not in ("total", "exact start")]
+    assert table["all"]["exact start"]["tracks"] == 6  # translations (0,): the 0-deg row
+    for k in total["without_zncc"]:
+        assert sum(c["without_zncc"][k] for c in rows) == total["without_zncc"][k]
+    accepted = [t for t in records if t["accepted"]]
+    assert total["with_zncc"]["accepted"] == sum(t["zncc"] >= 0.6 for t in accepted)
+
+
+def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
+    from benchmarks import tracking_accept as ta
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    monkeypatch.setattr(ta, "START_ROTATIONS_DEG", (0,))
+    monkeypatch.setattr(ta, "START_TRANSLATIONS_M", (0.0,))
+    ta.main(["--seeds", "1", "--result-name", "acc"])
+    data = json.loads((tmp_path / "acc.json").read_text())
+    assert data["min_zncc"] == 0.6 and data["table"]["all"]["total"]["tracks"] == 6

@@ -14,7 +14,7 @@ import pytest
 
 import benchmarks.common
 from benchmarks import (code_capacity, factor_speed, label_fusion, precompute_speed,
-                        render_speed, slam, train_speed, two_view)
+                        render_speed, slam, tracking_accept, train_speed, two_view)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -122,7 +122,7 @@ def test_an_output_path_of_the_wrong_kind_is_refused_before_the_work(results_dir
     (code_capacity, "--test-frames", "0"), (code_capacity, "--sizes", "-1"),
     (code_capacity, "--kl-start-epoch", "-1"),
     (label_fusion, "--references", "0"), (label_fusion, "--figures", "-1"),
-    (label_fusion, "--jobs", "0"),
+    (label_fusion, "--jobs", "0"), (tracking_accept, "--seeds", "0"),
 ])
 def test_counts_below_their_minimum_are_refused_by_name(module, option, value, results_dir,
                                                         capsys):
@@ -199,7 +199,7 @@ def test_code_capacity_result_name_and_its_figure_beside_the_json(results_dir,
 @pytest.mark.parametrize("module, default", [
     (two_view, "two_view"), (render_speed, "render_speed"), (slam, "slam"),
     (precompute_speed, "precompute_speed"), (train_speed, "train_speed"),
-    (code_capacity, "code_capacity"),
+    (code_capacity, "code_capacity"), (tracking_accept, "tracking_accept"),
 ])
 def test_the_default_result_name_is_the_benchmarks_own(module, default, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -8,7 +8,8 @@ from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.keys import D, X
 from scenecode_graph.oracle import oracle_decoding
-from scenecode_graph.tracking import Tracker
+from scenecode_graph.errors import ConfigError
+from scenecode_graph.tracking import Tracker, TrackingConfig
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +48,67 @@ def test_tracking_recovers_true_pose(scene):
         assert np.linalg.norm(err.translation()) < 0.02, k
         assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 0.5, k
         assert result.inlier_ratio > 0.9
+
+
+def _level0_residual(levels, frame, keyframe_pose, code, intensity=None):
+    kf = levels[0]
+    grey = frame.gray if intensity is None else intensity
+    return TrackingResidual(kf, ImageView(kf.camera, grey), keyframe_pose, code)
+
+
+def test_zncc_ignores_gain_and_offset_and_finds_no_relation_to_noise(scene):
+    frames, levels, code = scene
+    true = frames[1].pose
+    plain = _level0_residual(levels, frames[1], frames[0].pose, code)
+    zncc = plain.zncc(true)
+    assert 0.9 < zncc <= 1.0  # exact depth at the true pose: nearly a perfect fit
+    dimmer = _level0_residual(levels, frames[1], frames[0].pose, code,
+                              0.5 * frames[1].gray + 0.2)
+    assert dimmer.zncc(true) == pytest.approx(zncc, abs=1e-9)
+    noise = np.random.default_rng(1).uniform(size=frames[1].gray.shape)
+    unrelated = _level0_residual(levels, frames[1], frames[0].pose, code, noise)
+    assert abs(unrelated.zncc(true)) < 0.1
+    flat = _level0_residual(levels, frames[1], frames[0].pose, code,
+                            np.full(frames[1].gray.shape, 0.5))
+    assert np.isnan(flat.zncc(true))  # no contrast: nothing to correlate
+
+
+def test_an_accepted_result_carries_its_zncc(scene):
+    frames, levels, code = scene
+    result = Tracker().track(levels, frames[0].pose, code, frames[1], frames[0].pose)
+    assert result.ok, result.reason
+    expected = _level0_residual(levels, frames[1], frames[0].pose, code).zncc(result.pose)
+    assert result.zncc == pytest.approx(expected, abs=1e-12)
+    assert result.zncc >= Tracker().config.min_zncc
+
+
+def test_a_wrong_pose_that_passes_the_inlier_test_is_rejected_by_zncc():
+    """A low-contrast room (grey std 0.06, below the Huber threshold of 0.1: nearly every
+    residual is an inlier at any pose), large baseline. Started at the true pose, tracking
+    slides 14 deg / 0.36 m away, pushing most of the keyframe out of view: the landing and
+    inlier tests pass it, the correlation of what is left does not."""
+    frames = list(SyntheticSequence(seed=0, num_frames=4, width=128, height=96,
+                                    baseline="large"))
+    rng = np.random.default_rng([0, 2])
+    code = 0.5 * rng.normal(size=8)
+    levels = oracle_decoding(frames[0], rng, code, levels=4)
+    true = frames[1].pose
+    lenient = Tracker(TrackingConfig(min_zncc=-1.0)).track(levels, frames[0].pose, code,
+                                                           frames[1], true)
+    err = lenient.pose.between(true)
+    assert lenient.ok  # the landing and inlier tests alone accept it ...
+    assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) > 5  # ... wrongly
+    assert lenient.inlier_ratio > 0.9
+    result = Tracker().track(levels, frames[0].pose, code, frames[1], true)
+    assert not result.ok
+    assert "ZNCC" in result.reason and result.zncc < TrackingConfig().min_zncc
+    assert result.pose.equals(lenient.pose, 1e-12)  # the same optimisation, only refused
+
+
+@pytest.mark.parametrize("value", [1.5, -2.0, float("nan")])
+def test_min_zncc_outside_the_correlation_range_is_refused(value):
+    with pytest.raises(ConfigError, match="TrackingConfig: min_zncc must be between -1 and 1"):
+        TrackingConfig(min_zncc=value)
 
 
 def test_black_frame_is_rejected_not_tracked(scene):

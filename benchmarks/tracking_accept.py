@@ -1,0 +1,149 @@
+"""How often the tracker accepts a wrong pose, and what its ZNCC test removes (session 19).
+
+    python -m benchmarks.tracking_accept [--seeds 40] [--result-name tracking_accept]
+
+Known truth: for each synthetic room (seeds 0.., training range; baselines small, default and
+large) a keyframe with oracle decodings (its true depth at a random code, levels 0-3) is tracked
+against a later frame (1 and 3 frames later) from the true pose perturbed by a rotation of 0-40
+degrees about a random axis and a translation of 0, 0.1 or 0.3 m in a random direction. Every
+track is run once with the ZNCC test off (``min_zncc=-1``) and scored both ways from its ZNCC:
+the other tests accept it, and it passes ZNCC >= ``TrackingConfig().min_zncc`` or not.
+
+A result is *right* within 2 degrees and 5 cm of the truth and *wrong* beyond 5 degrees or 10
+cm (*grossly* beyond 15 degrees or 0.5 m). Rows: counts per start rotation, for the tracks
+started at the true pose itself, and in all, over all pairs and over the pairs whose true motion
+a keyframe rule allows (at most 12 degrees and 0.3 m).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import gtsam
+import numpy as np
+
+from scenecode_graph.data.synthetic import SyntheticSequence
+from scenecode_graph.errors import int_at_least
+from scenecode_graph.oracle import oracle_decoding
+from scenecode_graph.tracking import Tracker, TrackingConfig
+
+from .common import add_result_name, run_main, write_result
+
+BASELINES = ("small", "default", "large")
+GAPS = (1, 3)  # frames from the keyframe to the tracked frame
+START_ROTATIONS_DEG = (0, 5, 10, 15, 20, 25, 30, 40)
+START_TRANSLATIONS_M = (0.0, 0.1, 0.3)
+RIGHT = (2.0, 0.05)  # deg, m
+WRONG = (5.0, 0.1)
+GROSS = (15.0, 0.5)
+KEYFRAME_MOTION = (12.0, 0.3)  # what the SLAM keyframe rules let a frame move from its keyframe
+
+
+def motion_size(T: gtsam.Pose3):
+    """(rotation in degrees, translation in metres) of a relative pose."""
+    return (float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
+            float(np.linalg.norm(T.translation())))
+
+
+def beyond(size, limits) -> bool:
+    return size[0] > limits[0] or size[1] > limits[1]
+
+
+def _unit(rng):
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def tracks(seeds: int, rotations=None, translations=None, width: int = 128, height: int = 96):
+    """One record per track: start perturbation, true motion, whether the landing and inlier
+    tests accept it, its ZNCC and its error against the truth. ``rotations`` (degrees) and
+    ``translations`` (m): the starts, by default START_ROTATIONS_DEG x START_TRANSLATIONS_M."""
+    rotations = START_ROTATIONS_DEG if rotations is None else rotations
+    translations = START_TRANSLATIONS_M if translations is None else translations
+    tracker = Tracker(TrackingConfig(min_zncc=-1.0))  # ZNCC recorded, not tested
+    out = []
+    for seed in range(seeds):
+        for b, baseline in enumerate(BASELINES):
+            frames = list(SyntheticSequence(seed=seed, num_frames=max(GAPS) + 1, width=width,
+                                            height=height, baseline=baseline))
+            rng = np.random.default_rng([seed, b])
+            code = 0.5 * rng.normal(size=8)
+            levels = oracle_decoding(frames[0], rng, code, levels=4)
+            for gap in GAPS:
+                true = frames[gap].pose
+                motion = motion_size(frames[0].pose.between(true))
+                for rot in rotations:
+                    for trans in translations:
+                        start = true.compose(gtsam.Pose3(
+                            gtsam.Rot3.Expmap(np.deg2rad(rot) * _unit(rng)), trans * _unit(rng)))
+                        r = tracker.track(levels, frames[0].pose, code, frames[gap], start)
+                        out.append({"seed": seed, "baseline": baseline, "gap": gap,
+                                    "start_deg": rot, "start_m": trans, "motion": motion,
+                                    "accepted": bool(r.ok), "zncc": r.zncc,
+                                    "error": motion_size(r.pose.between(true))})
+    return out
+
+
+def count(records, min_zncc: float) -> dict:
+    """Counts of results accepted without the ZNCC test and with it at ``min_zncc``."""
+    def tally(with_zncc):
+        acc = [t for t in records if t["accepted"] and (not with_zncc or t["zncc"] >= min_zncc)]
+        return {"accepted": len(acc),
+                "right": sum(not beyond(t["error"], RIGHT) for t in acc),
+                "wrong": sum(beyond(t["error"], WRONG) for t in acc),
+                "grossly_wrong": sum(beyond(t["error"], GROSS) for t in acc)}
+    return {"tracks": len(records), "without_zncc": tally(False), "with_zncc": tally(True)}
+
+
+def summarise(records, min_zncc: float) -> dict:
+    keyframe_like = [t for t in records if not beyond(t["motion"], KEYFRAME_MOTION)]
+    table = {}
+    for name, subset in (("all", records), ("keyframe_motion", keyframe_like)):
+        table[name] = {str(rot): count([t for t in subset if t["start_deg"] == rot], min_zncc)
+                       for rot in sorted({t["start_deg"] for t in subset})}
+        # started at the true pose itself: what goes wrong here is the objective's optimum
+        table[name]["exact start"] = count(
+            [t for t in subset if t["start_deg"] == 0 and t["start_m"] == 0], min_zncc)
+        table[name]["total"] = count(subset, min_zncc)
+    return table
+
+
+def markdown_table(table) -> str:
+    lines = ["| pairs | start deg | tracks | accepted | right | wrong (gross) | with ZNCC: "
+             "accepted | right | wrong (gross) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, rows in table.items():
+        for rot, c in rows.items():
+            a, z = c["without_zncc"], c["with_zncc"]
+            lines.append(f"| {name} | {rot} | {c['tracks']} | {a['accepted']} | {a['right']} | "
+                         f"{a['wrong']} ({a['grossly_wrong']}) | {z['accepted']} | {z['right']} "
+                         f"| {z['wrong']} ({z['grossly_wrong']}) |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    return run_main(_main, argv)
+
+
+def _main(argv):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.tracking_accept", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int_at_least(1), default=40,
+                   help="rooms (seeds 0..N-1), each with 3 baselines, 2 frame gaps, 24 starts")
+    add_result_name(p, "tracking_accept")
+    args = p.parse_args(argv)
+    t0 = time.time()
+    records = tracks(args.seeds)
+    min_zncc = TrackingConfig().min_zncc
+    table = summarise(records, min_zncc)
+    result = {"table": table, "min_zncc": min_zncc, "seeds": args.seeds,
+              "thresholds": {"right": RIGHT, "wrong": WRONG, "gross": GROSS,
+                             "keyframe_motion": KEYFRAME_MOTION},
+              "seconds": time.time() - t0}
+    path = write_result(args.result_name, result)
+    print(markdown_table(table))
+    print(f"wrote {path}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
