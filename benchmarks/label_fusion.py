@@ -153,7 +153,8 @@ def _main(argv):
                    help="a what-if about the paper's data, not a setting: every method's data "
                         "association takes each pixel's distance from the camera centre for its "
                         "depth z (SceneNet RGB-D stores that ray length; read as z, points off "
-                        "the optical axis land too far). Evaluation is unchanged")
+                        "the optical axis land too far). Evaluation, and its overlap split, "
+                        "keep the true depth")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -336,15 +337,15 @@ def score_scene(task: SceneTask, model):
     for r in range(refs):
         group = frames[REFERENCE_STRIDE * r: REFERENCE_STRIDE * r + 4]
         views = views_from_frames(model, group)
-        if as_ray:
-            views = [ray_length_as_depth(v) for v in views]
+        # what the methods associate with; the overlap split below keeps the true depth
+        fusing = [ray_length_as_depth(v) for v in views] if as_ray else views
         gt = group[0].labels
         fused_by_n, record = {}, {}
         for n in range(1, 5):
             # all pairs are the reference pairs below 3 views (without the prior: at every
             # number of views, as the issue asks; the paper's Table 2 shows it at 2 only)
             methods = [m for m in scene_methods if m != "code_all_pairs" or n >= 3]
-            fused = fuse_all(views[:n], config, methods)
+            fused = fuse_all(fusing[:n], config, methods)
             if n >= 2 and bounds:  # the truth does not depend on n: fitted once
                 fused.update(code_bounds(views, fused["multiplication"], gt, config,
                                          truth=n == 2))

@@ -152,7 +152,8 @@ def summarise(per_seq):
         out[k] = float(np.mean(vals)) if vals else None
     zncc = [s["tracking_zncc_min"] for s in per_seq if s.get("tracking_zncc_min") is not None]
     out["tracking_zncc_min"] = min(zncc) if zncc else None  # the lowest over all sequences
-    out["tracking_rejections"] = sum(s.get("tracking_rejections", 0) for s in per_seq)
+    counted = [s["tracking_rejections"] for s in per_seq if "tracking_rejections" in s]
+    out["tracking_rejections"] = sum(counted) if counted else None  # None: runs before s19
     by_window = defaultdict(list)
     for s in per_seq:
         for w, _, ms in s["mapping"]:

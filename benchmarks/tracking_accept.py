@@ -1,13 +1,17 @@
 """How often the tracker accepts a wrong pose, and what its ZNCC test removes (session 19).
 
-    python -m benchmarks.tracking_accept [--seeds 40] [--result-name tracking_accept]
+    python -m benchmarks.tracking_accept [--seeds 40] [--code-scale 1] [--result-name NAME]
 
 Known truth: for each synthetic room (seeds 0.., training range; baselines small, default and
 large) a keyframe with oracle decodings (its true depth at a random code, levels 0-3) is tracked
 against a later frame (1 and 3 frames later) from the true pose perturbed by a rotation of 0-40
 degrees about a random axis and a translation of 0, 0.1 or 0.3 m in a random direction. Every
-track is run once with the ZNCC test off (``min_zncc=-1``) and scored both ways from its ZNCC:
-the other tests accept it, and it passes ZNCC >= ``TrackingConfig().min_zncc`` or not.
+track is run once with the ZNCC test off (``min_zncc=-1``: only a frame without contrast, NaN,
+is refused by it) and scored both ways from its ZNCC: the landing and inlier tests accept it,
+and it passes ZNCC >= ``TrackingConfig().min_zncc`` or not. ``threshold_sweep`` in the JSON
+counts the same tracks at other ZNCC and inlier-ratio thresholds. ``--code-scale S`` tracks
+with S times the true code, so with a wrong keyframe depth (0: the zero code; -1: twice its
+error), and reports that depth's abs-rel.
 
 A result is *right* within 2 degrees and 5 cm of the truth and *wrong* beyond 5 degrees or 10
 cm (*grossly* beyond 15 degrees or 0.5 m). Rows: counts per start rotation, for the tracks
@@ -23,7 +27,7 @@ import gtsam
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence
-from scenecode_graph.errors import int_at_least
+from scenecode_graph.errors import finite_float, int_at_least
 from scenecode_graph.oracle import oracle_decoding
 from scenecode_graph.tracking import Tracker, TrackingConfig
 
@@ -36,7 +40,11 @@ START_TRANSLATIONS_M = (0.0, 0.1, 0.3)
 RIGHT = (2.0, 0.05)  # deg, m
 WRONG = (5.0, 0.1)
 GROSS = (15.0, 0.5)
-KEYFRAME_MOTION = (12.0, 0.3)  # what the SLAM keyframe rules let a frame move from its keyframe
+# about what the SLAM keyframe rules let a frame move from its keyframe (the overlap rule; the
+# translation rule is relative to the scene depth, 0.3 m at the rooms' typical 2.5 m)
+KEYFRAME_MOTION = (12.0, 0.3)
+ZNCC_SWEEP = (0.4, 0.5, 0.6, 0.7, 0.8)
+INLIER_SWEEP = (0.6, 0.7, 0.8)
 
 
 def motion_size(T: gtsam.Pose3):
@@ -54,10 +62,13 @@ def _unit(rng):
     return v / np.linalg.norm(v)
 
 
-def tracks(seeds: int, rotations=None, translations=None, width: int = 128, height: int = 96):
+def tracks(seeds: int, rotations=None, translations=None, width: int = 128, height: int = 96,
+           code_scale: float = 1.0):
     """One record per track: start perturbation, true motion, whether the landing and inlier
-    tests accept it, its ZNCC and its error against the truth. ``rotations`` (degrees) and
-    ``translations`` (m): the starts, by default START_ROTATIONS_DEG x START_TRANSLATIONS_M."""
+    tests accept it, its ZNCC, inlier ratio and error against the truth, and the keyframe
+    depth's abs-rel. ``rotations`` (degrees) and ``translations`` (m): the starts, by default
+    START_ROTATIONS_DEG x START_TRANSLATIONS_M; ``code_scale``: the tracked code is this times
+    the true one (1: the true depth)."""
     rotations = START_ROTATIONS_DEG if rotations is None else rotations
     translations = START_TRANSLATIONS_M if translations is None else translations
     tracker = Tracker(TrackingConfig(min_zncc=-1.0))  # ZNCC recorded, not tested
@@ -69,6 +80,11 @@ def tracks(seeds: int, rotations=None, translations=None, width: int = 128, heig
             rng = np.random.default_rng([seed, b])
             code = 0.5 * rng.normal(size=8)
             levels = oracle_decoding(frames[0], rng, code, levels=4)
+            tracked_code = code_scale * code
+            truth = frames[0].depth
+            seen = truth > 0
+            abs_rel = float(np.mean(np.abs(levels[0].depth(tracked_code)[seen] - truth[seen])
+                                    / truth[seen]))
             for gap in GAPS:
                 true = frames[gap].pose
                 motion = motion_size(frames[0].pose.between(true))
@@ -76,10 +92,12 @@ def tracks(seeds: int, rotations=None, translations=None, width: int = 128, heig
                     for trans in translations:
                         start = true.compose(gtsam.Pose3(
                             gtsam.Rot3.Expmap(np.deg2rad(rot) * _unit(rng)), trans * _unit(rng)))
-                        r = tracker.track(levels, frames[0].pose, code, frames[gap], start)
+                        r = tracker.track(levels, frames[0].pose, tracked_code, frames[gap],
+                                          start)
                         out.append({"seed": seed, "baseline": baseline, "gap": gap,
                                     "start_deg": rot, "start_m": trans, "motion": motion,
                                     "accepted": bool(r.ok), "zncc": r.zncc,
+                                    "inlier_ratio": r.inlier_ratio, "depth_abs_rel": abs_rel,
                                     "error": motion_size(r.pose.between(true))})
     return out
 
@@ -108,6 +126,48 @@ def summarise(records, min_zncc: float) -> dict:
     return table
 
 
+def threshold_sweep(records) -> dict:
+    """Wrong and right results (over all pairs) that the landing and inlier tests accept and
+    that pass, in turn, each ZNCC threshold of ZNCC_SWEEP and each inlier-ratio threshold of
+    INLIER_SWEEP (instead of ZNCC)."""
+    accepted = [t for t in records if t["accepted"]]
+
+    def kept(test):
+        passed = [t for t in accepted if test(t)]
+        return {"wrong": sum(beyond(t["error"], WRONG) for t in passed),
+                "grossly_wrong": sum(beyond(t["error"], GROSS) for t in passed),
+                "right": sum(not beyond(t["error"], RIGHT) for t in passed)}
+    right = [t["zncc"] for t in accepted if not beyond(t["error"], RIGHT)]
+    return {"zncc": {str(z): kept(lambda t, z=z: t["zncc"] >= z) for z in ZNCC_SWEEP},
+            "inlier_ratio": {str(i): kept(lambda t, i=i: t["inlier_ratio"] >= i)
+                             for i in INLIER_SWEEP},
+            "right_zncc_min": min(right) if right else None,
+            "right_zncc_p01": float(np.percentile(right, 1)) if right else None}
+
+
+def zncc_cost_ms(repeats: int = 20) -> dict:
+    """Median time of one track and of the ZNCC it includes (seed 0, small baseline, the next
+    frame, from the true pose): what the test adds to a frame's tracking."""
+    from factors import ImageView, TrackingResidual
+    frames = list(SyntheticSequence(seed=0, num_frames=2, width=128, height=96))
+    rng = np.random.default_rng(0)
+    code = 0.5 * rng.normal(size=8)
+    levels = oracle_decoding(frames[0], rng, code, levels=4)
+    tracker = Tracker()
+    track_s, zncc_s = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = tracker.track(levels, frames[0].pose, code, frames[1], frames[1].pose)
+        track_s.append(time.perf_counter() - t0)
+        residual = TrackingResidual(levels[0], ImageView(levels[0].camera, frames[1].gray),
+                                    frames[0].pose, code)
+        t0 = time.perf_counter()
+        residual.zncc(r.pose)
+        zncc_s.append(time.perf_counter() - t0)
+    return {"track_ms": 1000 * float(np.median(track_s)),
+            "zncc_ms": 1000 * float(np.median(zncc_s))}
+
+
 def markdown_table(table) -> str:
     lines = ["| pairs | start deg | tracks | accepted | right | wrong (gross) | with ZNCC: "
              "accepted | right | wrong (gross) |", "|---|---|---|---|---|---|---|---|---|"]
@@ -129,18 +189,27 @@ def _main(argv):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int_at_least(1), default=40,
                    help="rooms (seeds 0..N-1), each with 3 baselines, 2 frame gaps, 24 starts")
+    p.add_argument("--code-scale", type=finite_float(float("-inf")), default=1.0,
+                   help="track with this times the true code: a wrong keyframe depth (0: the "
+                        "zero code, -1: twice its error; 1: the true depth)")
     add_result_name(p, "tracking_accept")
     args = p.parse_args(argv)
     t0 = time.time()
-    records = tracks(args.seeds)
+    records = tracks(args.seeds, code_scale=args.code_scale)
     min_zncc = TrackingConfig().min_zncc
     table = summarise(records, min_zncc)
     result = {"table": table, "min_zncc": min_zncc, "seeds": args.seeds,
+              "code_scale": args.code_scale,
+              # the tracked keyframe depth's abs-rel, averaged over the keyframes
+              "depth_abs_rel_mean": float(np.mean(list(
+                  {(t["seed"], t["baseline"]): t["depth_abs_rel"] for t in records}.values()))),
+              "threshold_sweep": threshold_sweep(records),
               "thresholds": {"right": RIGHT, "wrong": WRONG, "gross": GROSS,
                              "keyframe_motion": KEYFRAME_MOTION},
-              "seconds": time.time() - t0}
+              "speed": zncc_cost_ms(), "seconds": time.time() - t0}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
+    print(result["threshold_sweep"], result["speed"])
     print(f"wrote {path}")
     return result
 

@@ -132,15 +132,17 @@ class TrackingResidual(PhotometricResidual):
         """Zero-mean normalised cross-correlation, over the points that count (weight > 0), of
         the keyframe's intensities and the frame's where they land at ``T_b``: 1 for a fit
         perfect up to the frame's gain and offset, about 0 for an unrelated image. NaN with
-        fewer than two such points or no contrast in either (nothing to correlate)."""
-        state = self.prepare(self.check_variables([T_b]), False)
-        r, weight, _ = self.residuals(state, slice(None))
+        fewer than two such points, or where either side has no contrast (a standard deviation
+        below 1e-6 of the 0-1 intensity range): nothing to correlate."""
+        w, _, weight, _ = self.prepare(self.check_variables([T_b]), False)
         valid = weight > 0
         if valid.sum() < 2:
             return float("nan")
+        h, wd = self.camera.shape
         a = self.i_a[valid]
-        b = a - r[valid, 0]  # the frame's intensities at the warped points
+        b = bilinear_grad(self._i_b_flat, h, wd, w.uv[valid])[0]  # the frame's, as residuals()
         a, b = a - a.mean(), b - b.mean()
-        scale = np.sqrt((a @ a) * (b @ b))
-        return float(a @ b / scale) if scale > 0 else float("nan")
-
+        n = len(a)
+        if min(a @ a, b @ b) < n * 1e-12:
+            return float("nan")
+        return float(a @ b / np.sqrt((a @ a) * (b @ b)))

@@ -19,6 +19,7 @@ wrong pose that fits as well as the true one (benchmarks/README.md, the tracking
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from numbers import Real
 from typing import Sequence, Tuple
 
 import gtsam
@@ -35,28 +36,31 @@ from .linear_decoding import LinearDecoding
 @dataclass
 class TrackingConfig:
     # coarse to fine. Started 5 deg off the true pose (oracle depth, session 19), 1 in 5 of the
-    # accepted results was still wrong (1 in 10 for motions a keyframe rule allows), 10 deg off
-    # 1 in 3 (1 in 4): the motion model's guess matters
+    # results that the landing and inlier tests accepted was still wrong (1 in 10 for motions a
+    # keyframe rule allows), 10 deg off 1 in 3 (1 in 4); with the ZNCC test 1 in 6 (1 in 16)
+    # and 1 in 4 (1 in 6): the motion model's guess matters (benchmarks.tracking_accept)
     levels: Tuple[int, ...] = (3, 2, 1, 0)
     iterations: int = 10  # per level
     photometric: ResidualConfig = field(
         default_factory=lambda: ResidualConfig.default("photometric"))
     min_valid_fraction: float = 0.25  # of keyframe pixels landing in the frame
     min_inlier_ratio: float = 0.5  # of those, inside the Huber threshold
-    # ZNCC of the keyframe and the warped frame at the last of ``levels`` (-1 keeps only the
-    # refusal of a frame without contrast, NaN). On 5760 oracle-depth tracks (session 19) 0.6
-    # rejected 55 % of the wrong poses that the landing and inlier tests accept, and none of
-    # the right ones (0.7: 67 %, and one right one); right poses with a wrong depth code
-    # (abs-rel 0.14) kept ZNCC >= 0.71. 0.6 leaves a margin for real images' noise and blur
+    # ZNCC of the keyframe and the warped frame at the last of ``levels`` (chosen at level 0;
+    # coarser levels are smoother and correlate more), -1 keeps only the refusal of a frame
+    # without contrast (NaN). On 5760 oracle-depth tracks (benchmarks.tracking_accept) 0.6
+    # rejected 55 % of the wrong poses that the landing and inlier tests accept, and none of the
+    # right ones (0.7: 67 %, and one right one); see there for a wrong depth code. 0.6 leaves a
+    # margin for real images' noise and blur
     min_zncc: float = 0.6
     step_tolerance: float = 1e-5
     # largest accepted LM step (tangent norm, rad and m): frame-to-keyframe motion is far smaller
     max_step: float = 0.5
 
     def __post_init__(self):
-        check_config("TrackingConfig", "min_zncc", self.min_zncc,
-                     bool(np.isfinite(self.min_zncc) and -1 <= self.min_zncc <= 1),
-                     "between -1 and 1")
+        value = self.min_zncc
+        check_config("TrackingConfig", "min_zncc", value,
+                     isinstance(value, Real) and bool(np.isfinite(value) and -1 <= value <= 1),
+                     "a number between -1 and 1")
 
 
 @dataclass
@@ -68,8 +72,8 @@ class TrackingResult:
     cost: float
     iterations: int
     reason: str = ""
-    # ZNCC of the keyframe and the frame warped to it, at the finest level tracked (NaN:
-    # nothing to correlate, or a pose already rejected by a test before it: not computed)
+    # ZNCC of the keyframe and the frame warped to it, at the last of TrackingConfig.levels
+    # (NaN: nothing to correlate, or a pose already rejected by a test before it: not computed)
     zncc: float = float("nan")
 
 
@@ -102,7 +106,9 @@ class Tracker:
             reason = "pose is not finite"
         else:
             zncc = residual.zncc(pose)  # the last level's residual (level 0 by default)
-            if not zncc >= cfg.min_zncc:  # NaN (no contrast) is rejected too
+            if np.isnan(zncc):
+                reason = "no contrast to correlate the frame with the keyframe (ZNCC undefined)"
+            elif zncc < cfg.min_zncc:
                 reason = (f"the frame warped to the keyframe correlates {zncc:.2f} with it "
                           f"(ZNCC; at least {cfg.min_zncc} needed)")
         return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, stats.cost,

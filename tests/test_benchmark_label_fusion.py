@@ -309,9 +309,15 @@ def test_ray_length_as_depth_reaches_every_method(tmp_path, monkeypatch, untrain
         fused_depths.append([v.depth for v in views])
         cameras.append(views[0].levels[0].camera)
         return real_fuse(views, config, methods)
-    cameras = []
+    cameras, split_depths = [], []
+    real_overlap = label_fusion.overlap_mask
+
+    def recording_overlap(views, config):
+        split_depths.append([v.depth for v in views])
+        return real_overlap(views, config)
     monkeypatch.setattr(label_fusion, "views_from_frames", recording_views)
     monkeypatch.setattr(label_fusion, "fuse_all", recording_fuse)
+    monkeypatch.setattr(label_fusion, "overlap_mask", recording_overlap)
     label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
                        "--methods", "multiplication", "--ray-length-as-depth",
                        "--model", str(untrained_model_path), "--result-name", "ray",
@@ -326,3 +332,5 @@ def test_ray_length_as_depth_reaches_every_method(tmp_path, monkeypatch, untrain
     assert length[0, 0] > 1.05  # a corner's ray is much longer than its z
     for t, f in zip(truth, fused):  # every view, by the same per-pixel factor
         np.testing.assert_allclose(f, t * length, rtol=1e-12)
+    for t, d in zip(truth, split_depths[-1]):  # the overlap split: the true depth
+        np.testing.assert_array_equal(d, t)

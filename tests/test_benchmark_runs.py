@@ -91,17 +91,31 @@ def test_tracking_accept_counts_each_track_once_and_zncc_only_removes():
     total = table["all"]["total"]
     assert total["tracks"] == len(records)
     for c in [*table["all"].values(), *table["keyframe_motion"].values()]:
-        a, z = c["without_zncc"], c["with_zncc"]
+        a = c["without_zncc"]
         assert a["right"] + a["wrong"] <= a["accepted"] <= c["tracks"]
         assert a["grossly_wrong"] <= a["wrong"]
-        for k in a:  # the ZNCC test only ever removes accepted tracks
-            assert z[k] <= a[k]
+    sweep = ta.threshold_sweep(records)
+    assert sweep["zncc"]["0.6"] == {k: total["with_zncc"][k]
+                                    for k in ("wrong", "grossly_wrong", "right")}
+    assert sweep["right_zncc_min"] == min(t["zncc"] for t in accepted_right(records, ta))
     rows = [c for k, c in table["all"].items() if k not in ("total", "exact start")]
     assert table["all"]["exact start"]["tracks"] == 6  # translations (0,): the 0-deg row
     for k in total["without_zncc"]:
         assert sum(c["without_zncc"][k] for c in rows) == total["without_zncc"][k]
     accepted = [t for t in records if t["accepted"]]
     assert total["with_zncc"]["accepted"] == sum(t["zncc"] >= 0.6 for t in accepted)
+
+
+def accepted_right(records, ta):
+    return [t for t in records if t["accepted"] and not ta.beyond(t["error"], ta.RIGHT)]
+
+
+def test_tracking_accept_with_a_wrong_code_tracks_a_wrong_depth():
+    from benchmarks import tracking_accept as ta
+    true = ta.tracks(1, rotations=(0,), translations=(0.0,))
+    zero = ta.tracks(1, rotations=(0,), translations=(0.0,), code_scale=0.0)
+    assert all(t["depth_abs_rel"] < 1e-9 for t in true)
+    assert all(t["depth_abs_rel"] > 0.01 for t in zero)
 
 
 def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
@@ -112,3 +126,5 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     ta.main(["--seeds", "1", "--result-name", "acc"])
     data = json.loads((tmp_path / "acc.json").read_text())
     assert data["min_zncc"] == 0.6 and data["table"]["all"]["total"]["tracks"] == 6
+    assert set(data["threshold_sweep"]["zncc"]) == {"0.4", "0.5", "0.6", "0.7", "0.8"}
+    assert 0 < data["speed"]["zncc_ms"] < data["speed"]["track_ms"]

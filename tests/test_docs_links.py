@@ -15,12 +15,19 @@ LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 def heading_anchors(path: Path) -> set:
     """GitHub's anchors of a markdown file's headings: lower case, punctuation dropped, spaces
-    to hyphens."""
-    anchors = set()
+    to hyphens, "-1", "-2", ... after repeats; lines in fenced code are no headings."""
+    anchors, fenced = set(), False
     for line in path.read_text().splitlines():
-        if line.startswith("#"):
+        if line.startswith("```"):
+            fenced = not fenced
+        elif line.startswith("#") and not fenced:
             text = line.lstrip("#").strip().lower()
-            anchors.add(re.sub(r"[^\w\- ]", "", text).replace(" ", "-"))
+            anchor = base = re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+            repeat = 0
+            while anchor in anchors:
+                repeat += 1
+                anchor = f"{base}-{repeat}"
+            anchors.add(anchor)
     return anchors
 
 
@@ -43,9 +50,12 @@ def test_every_local_link_resolves(doc):
     assert not missing, f"{doc.relative_to(ROOT)} links to what is not there: {missing}"
 
 
-def test_heading_anchors_follow_github():
+def test_heading_anchors_follow_github(tmp_path):
     doc = ROOT / "benchmarks" / "README.md"
     assert "code-capacity-the-papers-figure-4-issue-3" in heading_anchors(doc)
+    md = tmp_path / "x.md"
+    md.write_text("# Usage\n```\n# not a heading\n```\n## Usage\n### A, b (c)!\n")
+    assert heading_anchors(md) == {"usage", "usage-1", "a-b-c"}
 
 
 def test_results_name_only_files_that_are_there():

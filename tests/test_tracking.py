@@ -68,9 +68,20 @@ def test_zncc_ignores_gain_and_offset_and_finds_no_relation_to_noise(scene):
     noise = np.random.default_rng(1).uniform(size=frames[1].gray.shape)
     unrelated = _level0_residual(levels, frames[1], frames[0].pose, code, noise)
     assert abs(unrelated.zncc(true)) < 0.1
-    flat = _level0_residual(levels, frames[1], frames[0].pose, code,
-                            np.full(frames[1].gray.shape, 0.5))
-    assert np.isnan(flat.zncc(true))  # no contrast: nothing to correlate
+    for grey in (0.5, 0.3, 0.123456789):  # no contrast: nothing to correlate, whatever grey
+        flat = _level0_residual(levels, frames[1], frames[0].pose, code,
+                                np.full(frames[1].gray.shape, grey))
+        assert np.isnan(flat.zncc(true)), grey
+
+
+def test_a_frame_without_contrast_is_refused_for_it(scene):
+    frames, levels, code = scene
+    grey = frames[1]
+    flat = type(grey)(np.full_like(grey.rgb, 0.3), grey.camera, source="flat frame")
+    tracker = Tracker(TrackingConfig(min_inlier_ratio=0.0))  # past the inlier test, to ZNCC
+    result = tracker.track(levels, frames[0].pose, code, flat, frames[1].pose)
+    assert not result.ok and np.isnan(result.zncc)
+    assert "no contrast" in result.reason
 
 
 def test_an_accepted_result_carries_its_zncc(scene):
@@ -86,7 +97,8 @@ def test_a_wrong_pose_that_passes_the_inlier_test_is_rejected_by_zncc():
     """A low-contrast room (grey std 0.06, below the Huber threshold of 0.1: nearly every
     residual is an inlier at any pose), large baseline. Started at the true pose, tracking
     slides 14 deg / 0.36 m away, pushing most of the keyframe out of view: the landing and
-    inlier tests pass it, the correlation of what is left does not."""
+    inlier tests pass it (100 % inliers), the correlation of what is left (0.47) does not.
+    (num_frames=4: a sequence's path depends on its length.)"""
     frames = list(SyntheticSequence(seed=0, num_frames=4, width=128, height=96,
                                     baseline="large"))
     rng = np.random.default_rng([0, 2])
@@ -97,17 +109,19 @@ def test_a_wrong_pose_that_passes_the_inlier_test_is_rejected_by_zncc():
                                                            frames[1], true)
     err = lenient.pose.between(true)
     assert lenient.ok  # the landing and inlier tests alone accept it ...
-    assert np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) > 5  # ... wrongly
-    assert lenient.inlier_ratio > 0.9
+    assert 13 < np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 16  # wrongly
+    assert 0.3 < np.linalg.norm(err.translation()) < 0.4
+    assert lenient.inlier_ratio > 0.995 and 0.4 < lenient.zncc < 0.55
     result = Tracker().track(levels, frames[0].pose, code, frames[1], true)
     assert not result.ok
     assert "ZNCC" in result.reason and result.zncc < TrackingConfig().min_zncc
     assert result.pose.equals(lenient.pose, 1e-12)  # the same optimisation, only refused
 
 
-@pytest.mark.parametrize("value", [1.5, -2.0, float("nan")])
+@pytest.mark.parametrize("value", [1.5, -2.0, float("nan"), "0.6", None])
 def test_min_zncc_outside_the_correlation_range_is_refused(value):
-    with pytest.raises(ConfigError, match="TrackingConfig: min_zncc must be between -1 and 1"):
+    with pytest.raises(ConfigError,
+                       match="TrackingConfig: min_zncc must be a number between -1 and 1"):
         TrackingConfig(min_zncc=value)
 
 
