@@ -28,6 +28,7 @@ import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence
 from scenecode_graph.errors import finite_float, int_at_least
+from scenecode_graph.geometry import rotation_angle_deg
 from scenecode_graph.oracle import oracle_decoding
 from scenecode_graph.tracking import Tracker, TrackingConfig
 
@@ -49,8 +50,7 @@ INLIER_SWEEP = (0.6, 0.7, 0.8)
 
 def motion_size(T: gtsam.Pose3):
     """(rotation in degrees, translation in metres) of a relative pose."""
-    return (float(np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))),
-            float(np.linalg.norm(T.translation())))
+    return rotation_angle_deg(T.rotation()), float(np.linalg.norm(T.translation()))
 
 
 def beyond(size, limits) -> bool:

@@ -5,7 +5,7 @@ import pytest
 
 from factors import ImageView, PhotometricFactor, TrackingResidual
 from scenecode_graph.data.synthetic import SyntheticSequence
-from scenecode_graph.geometry import image_pyramid
+from scenecode_graph.geometry import image_pyramid, rotation_angle_deg
 from scenecode_graph.keys import D, X
 from scenecode_graph.oracle import oracle_decoding
 from scenecode_graph.errors import ConfigError
@@ -109,7 +109,7 @@ def test_a_wrong_pose_that_passes_the_inlier_test_is_rejected_by_zncc():
                                                            frames[1], true)
     err = lenient.pose.between(true)
     assert lenient.ok  # the landing and inlier tests alone accept it ...
-    assert 13 < np.rad2deg(np.linalg.norm(gtsam.Rot3.Logmap(err.rotation()))) < 16  # wrongly
+    assert 13 < rotation_angle_deg(err.rotation()) < 16  # ... wrongly
     assert 0.3 < np.linalg.norm(err.translation()) < 0.4
     assert lenient.inlier_ratio > 0.995 and 0.4 < lenient.zncc < 0.55
     result = Tracker().track(levels, frames[0].pose, code, frames[1], true)
