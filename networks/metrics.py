@@ -3,9 +3,12 @@
 Modes: 'discriminative' (a code-size-0 model), 'zero_code' (c = 0, the prior mean) and
 'encoded' (c = the recognition models' mean for the ground truth: the code's capacity).
 Depth: mean |p - p_gt| (proximity) and abs-rel |d - d_gt| / d_gt over valid pixels; semantics:
-pixel accuracy and mean IoU over the classes present (union > 0), unknown pixels ignored.
-Every metric pools all pixels of the set (scenecode_graph.metrics.DepthAccumulator, used by
-the SLAM evaluation, averages per-image abs-rel instead).
+pixel accuracy and mean IoU over the classes present (union > 0), unknown pixels ignored,
+scored by scenecode_graph.metrics from one confusion matrix of the whole set (the same
+definitions as label fusion's). Every metric pools all pixels of the set
+(scenecode_graph.metrics.DepthAccumulator, used by the SLAM evaluation, averages per-image
+abs-rel instead). A metric with no pixel to score (no valid depth, no known label) is NaN,
+written as null in JSON, not 0.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import torch
 
 from scenecode_graph.errors import ModelError
 from scenecode_graph.linear_decoding import MIN_PROXIMITY
+from scenecode_graph.metrics import mean_iou, pixel_accuracy
 
 from .data import TensorData
 
@@ -61,9 +65,8 @@ def evaluate(model, data, modes: Optional[Sequence[str]] = None,
             raise ModelError(f"mode {m!r} does not apply to a model of code size {cfg.code_size}")
     device = next(module.parameters()).device
     c = cfg.num_classes
-    acc = {m: dict(l1=0.0, absrel=0.0, nd=0, correct=0, ns=0,
-                   inter=torch.zeros(c, dtype=torch.float64),
-                   union=torch.zeros(c, dtype=torch.float64)) for m in modes}
+    acc = {m: dict(l1=0.0, absrel=0.0, nd=0,
+                   confusion=torch.zeros((c + 1) * (c + 1), dtype=torch.int64)) for m in modes}
     for i in range(0, len(data), batch_size):
         rgb, prox, valid, labels = (t.to(device) for t in data.batch(
             torch.arange(i, min(i + batch_size, len(data)))))
@@ -71,12 +74,10 @@ def evaluate(model, data, modes: Optional[Sequence[str]] = None,
             _accumulate(acc[m], p, logits, prox, valid, labels, cfg.proximity_a, c)
     out = {}
     for m, a in acc.items():
-        present = a["union"] > 0
-        out[m] = {"proximity_l1": a["l1"] / max(a["nd"], 1),
-                  "depth_abs_rel": a["absrel"] / max(a["nd"], 1),
-                  "pixel_acc": a["correct"] / max(a["ns"], 1),
-                  "miou": float((a["inter"][present] / a["union"][present]).mean())
-                  if present.any() else 0.0}
+        cm = a["confusion"].reshape(c + 1, c + 1).numpy()  # id-indexed: channel k is id k + 1
+        nd = a["nd"] or float("nan")
+        out[m] = {"proximity_l1": a["l1"] / nd, "depth_abs_rel": a["absrel"] / nd,
+                  "pixel_acc": pixel_accuracy(cm), "miou": mean_iou(cm)}
     return out
 
 
@@ -88,10 +89,6 @@ def _accumulate(a, p, logits, prox, valid, labels, prox_a, c):
     a["absrel"] += float(((d - dg).abs() / dg).sum())
     a["nd"] += int(valid.sum())
     known = labels >= 0
-    pred, gt = logits.argmax(1)[known], labels[known]
-    a["correct"] += int((pred == gt).sum())
-    a["ns"] += int(known.sum())
-    a["inter"] += torch.bincount(gt[pred == gt], minlength=c).double().cpu()
-    a["union"] += (torch.bincount(pred, minlength=c)
-                   + torch.bincount(gt, minlength=c)).double().cpu()
-    a["union"] -= torch.bincount(gt[pred == gt], minlength=c).double().cpu()
+    ids_gt, ids_pred = labels[known] + 1, logits.argmax(1)[known] + 1
+    a["confusion"] += torch.bincount(ids_gt * (c + 1) + ids_pred,
+                                     minlength=(c + 1) * (c + 1)).cpu()

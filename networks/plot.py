@@ -4,6 +4,12 @@ from __future__ import annotations
 from scenecode_graph.outputs import atomic_open
 
 
+def _number(value) -> float:
+    """A metric of the history as a float: missing, or null in a reloaded history.json (a
+    metric with nothing to score), is NaN, a gap in the line."""
+    return float("nan") if value is None else float(value)
+
+
 def _save(fig, path) -> None:
     """Lay out, write atomically as PNG and close ``fig`` (closed even if the write fails)."""
     import matplotlib.pyplot as plt
@@ -30,9 +36,9 @@ def plot_history(history, path) -> None:
     axes[0].set_title("training losses")
     for mode in history[-1].get("val", {}):
         vals = [h.get("val", {}).get(mode, {}) for h in history]
-        axes[1].plot(ep, [v.get("proximity_l1", float("nan")) for v in vals], marker="o",
+        axes[1].plot(ep, [_number(v.get("proximity_l1")) for v in vals], marker="o",
                      label=mode)
-        axes[2].plot(ep, [v.get("miou", float("nan")) for v in vals], marker="o", label=mode)
+        axes[2].plot(ep, [_number(v.get("miou")) for v in vals], marker="o", label=mode)
     axes[1].set_title("val proximity L1")
     axes[2].set_title("val mIoU")
     for ax in axes:

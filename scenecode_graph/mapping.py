@@ -14,7 +14,7 @@ import gtsam
 
 from .graph_builder import STAGES, GraphConfig, build_graph, overlapping_pairs
 from .keyframes import KeyframeMap
-from .solver import SolveResult, SolverConfig, solve
+from .solver import ErrorHistory, SolveResult, SolverConfig, solve
 
 
 @dataclass
@@ -25,7 +25,7 @@ class MappingConfig:
 
 
 @dataclass
-class StageReport:
+class StageReport(ErrorHistory):
     stage: str
     errors: List[float]
     faults: List[str]
@@ -35,11 +35,6 @@ class StageReport:
     marginals: Optional[object] = None
     # the iteration whose estimate the stage kept (SolveResult.best_iteration); None: the last
     best_iteration: Optional[int] = None
-
-    @property
-    def final_error(self) -> float:
-        """The error of the estimate the stage kept."""
-        return self.errors[-1 if self.best_iteration is None else self.best_iteration]
 
     @property
     def improved(self) -> bool:

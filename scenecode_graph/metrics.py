@@ -44,29 +44,34 @@ N_IDS = NUM_CLASSES + 1  # ids 0..13
 # ---------------------------------------------------------------------------------------
 # semantic segmentation
 # ---------------------------------------------------------------------------------------
-def confusion_matrix(gt: np.ndarray, pred: np.ndarray, valid: Optional[np.ndarray] = None
-                     ) -> np.ndarray:
-    """(14, 14) int64 id-indexed confusion matrix (rows gt, columns prediction), unknown gt
-    masked."""
+def confusion_matrix(gt: np.ndarray, pred: np.ndarray, valid: Optional[np.ndarray] = None,
+                     num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """(num_classes + 1)-square int64 id-indexed confusion matrix (rows gt, columns
+    prediction; (14, 14) for this project's classes), unknown gt masked."""
     gt = np.asarray(gt)
     pred = np.asarray(pred)
     if gt.shape != pred.shape:
         raise DataError(f"labels {gt.shape} and prediction {pred.shape} differ in shape")
     for name, a in (("ground-truth labels", gt), ("predicted labels", pred)):
-        if a.size and (a.min() < 0 or a.max() > NUM_CLASSES):
-            raise DataError(f"{name} must be ids 0..{NUM_CLASSES}, got range "
+        if a.size and (a.min() < 0 or a.max() > num_classes):
+            raise DataError(f"{name} must be ids 0..{num_classes}, got range "
                             f"[{a.min()}, {a.max()}]")
     keep = gt != UNKNOWN
     if valid is not None:
         keep &= np.asarray(valid, bool)
-    idx = gt[keep].astype(np.int64) * N_IDS + pred[keep].astype(np.int64)
-    return np.bincount(idx, minlength=N_IDS * N_IDS).reshape(N_IDS, N_IDS)
+    n = num_classes + 1
+    idx = gt[keep].astype(np.int64) * n + pred[keep].astype(np.int64)
+    return np.bincount(idx, minlength=n * n).reshape(n, n)
 
 
 def _check_cm(cm: np.ndarray) -> np.ndarray:
+    """A square id-indexed matrix (id 0 the unknown class, then at least two classes); the
+    scores below take any class count (the network's ``num_classes``), 13 by default."""
     cm = np.asarray(cm, dtype=np.float64)
-    if cm.shape != (N_IDS, N_IDS):
-        raise DataError(f"confusion matrix must be {N_IDS}x{N_IDS} (id-indexed), got {cm.shape}")
+    if cm.ndim != 2 or cm.shape[0] != cm.shape[1] or cm.shape[0] < 3:
+        raise DataError(f"confusion matrix must be square and id-indexed (unknown id 0 and at "
+                        f"least 2 classes; {N_IDS}x{N_IDS} for this project's classes), got "
+                        f"{cm.shape}")
     return cm
 
 
@@ -77,7 +82,7 @@ def pixel_accuracy(cm: np.ndarray) -> float:
 
 
 def class_accuracies(cm: np.ndarray) -> np.ndarray:
-    """Per-class recall for ids 1..13 (NaN for a class absent from the ground truth)."""
+    """Per-class recall for ids 1.. (NaN for a class absent from the ground truth)."""
     cm = _check_cm(cm)
     gt = cm[1:].sum(1)
     tp = np.diag(cm)[1:]
@@ -102,7 +107,7 @@ def _iou(cm: np.ndarray) -> np.ndarray:
 
 
 def iou_per_class(cm: np.ndarray) -> np.ndarray:
-    """IoU for ids 1..13 (NaN for a class neither in ground truth nor predicted)."""
+    """IoU for ids 1.. (NaN for a class neither in ground truth nor predicted)."""
     return _iou(_check_cm(cm))
 
 
@@ -180,13 +185,15 @@ def paired_bootstrap_contrast(stacks, weights, groups=None, resamples: int = 200
 
 
 def semantic_scores(cm: np.ndarray) -> Dict[str, object]:
-    """pixel_acc, class_acc, miou (fractions) and iou per class name."""
+    """pixel_acc, class_acc, miou (fractions) and iou per class name (per id, "1", "2", ...,
+    for a matrix of another class count)."""
     iou = iou_per_class(cm)
+    names = CLASS_NAMES[1:] if len(iou) == NUM_CLASSES else [str(i + 1) for i in range(len(iou))]
     return {
         "pixel_acc": pixel_accuracy(cm),
         "class_acc": class_accuracy(cm),
         "miou": mean_iou(cm),
-        "iou": {CLASS_NAMES[i + 1]: (None if np.isnan(v) else float(v)) for i, v in enumerate(iou)},
+        "iou": {name: (None if np.isnan(v) else float(v)) for name, v in zip(names, iou)},
     }
 
 

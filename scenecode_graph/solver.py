@@ -83,13 +83,10 @@ class SolverConfig:
                           and self.fallback_prior_sigma > 0), "positive and finite")
 
 
-@dataclass
-class SolveResult:
-    values: gtsam.Values
-    errors: List[float]  # errors[0] before, errors[k] after iteration k
-    faults: List[str] = field(default_factory=list)
-    # the iteration whose estimate ``values`` is (0: the start); None: the last
-    best_iteration: Optional[int] = None
+class ErrorHistory:
+    """What a solve's error record says, for anything with ``errors`` (errors[0] before,
+    errors[k] after iteration k) and ``best_iteration`` (the iteration whose estimate was
+    kept; None: the last): SolveResult and mapping's StageReport."""
 
     @property
     def iterations(self) -> int:
@@ -97,8 +94,18 @@ class SolveResult:
 
     @property
     def final_error(self) -> float:
-        """The error of ``values`` (not always ``errors[-1]``: see the module docstring)."""
+        """The error of the kept estimate (not always ``errors[-1]``: see the module
+        docstring)."""
         return self.errors[-1 if self.best_iteration is None else self.best_iteration]
+
+
+@dataclass
+class SolveResult(ErrorHistory):
+    values: gtsam.Values
+    errors: List[float]  # errors[0] before, errors[k] after iteration k
+    faults: List[str] = field(default_factory=list)
+    # the iteration whose estimate ``values`` is (0: the start); None: the last
+    best_iteration: Optional[int] = None
 
 
 IterationCallback = Callable[[int, gtsam.Values, float], None]

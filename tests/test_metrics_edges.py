@@ -138,3 +138,22 @@ def test_entropy_from_logits_normalised_by_log_classes():
     two = np.full(13, -1e3)
     two[[3, 8]] = 0.0
     assert M.entropy_from_logits(two, normalise=True) == pytest.approx(np.log(2) / np.log(13))
+
+
+def test_semantic_scores_take_any_class_count_and_refuse_a_matrix_that_is_not_one():
+    gt = np.array([[1, 2, 3, 0], [3, 3, 1, 2]])
+    pred = np.array([[1, 2, 1, 3], [3, 0, 1, 2]])
+    cm = M.confusion_matrix(gt, pred, num_classes=3)
+    assert cm.shape == (4, 4) and cm.sum() == 7  # the unknown pixel is not counted
+    scores = M.semantic_scores(cm)
+    # ids 1: TP 2, gt 2, pred 3 -> 2/3; 2: 2/2; 3: TP 1, gt 3, pred 1 -> 1/3 (the pixel of
+    # unknown truth predicted 3 is not counted)
+    assert scores["miou"] == pytest.approx((2 / 3 + 1 + 1 / 3) / 3)
+    assert scores["pixel_acc"] == pytest.approx(5 / 7)
+    assert list(scores["iou"]) == ["1", "2", "3"]
+    assert list(M.semantic_scores(np.eye(M.N_IDS))["iou"])[0] == "bed"
+    with pytest.raises(M.DataError, match="ids 0..3"):
+        M.confusion_matrix(gt, pred + 1, num_classes=3)
+    for bad in (np.zeros((4, 5)), np.zeros((2, 2)), np.zeros(16)):
+        with pytest.raises(M.DataError, match="square and id-indexed"):
+            M.mean_iou(bad)

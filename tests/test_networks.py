@@ -378,6 +378,48 @@ def test_network_evaluation_miou_is_the_pooled_confusion_miou():
     assert got["pixel_acc"] == pytest.approx(M.pixel_accuracy(cm), rel=1e-12)
 
 
+@pytest.mark.parametrize("c", [2, 5, 13])
+def test_network_evaluation_scores_any_class_count_as_label_fusion_does(c):
+    """The training's evaluation and label fusion's metrics are one implementation: for a
+    network of any class count the pooled scores are scenecode_graph.metrics' of the
+    id-indexed confusion matrix (a class neither in ground truth nor predicted left out)."""
+    from networks.data import TensorData
+    from scenecode_graph import metrics as M
+    g = torch.Generator().manual_seed(c)
+    n, h, w = 3, 4, 6
+    labels = torch.randint(-1, c, (n, h, w), generator=g)
+    logits = torch.randn(n, c, h, w, generator=g)
+    data = TensorData(torch.zeros(n, 3, h, w), torch.full((n, h, w), 0.5),
+                      torch.ones(n, h, w, dtype=torch.bool), labels.to(torch.int8))
+    got = evaluate(fixed_predictor(torch.full((n, h, w), 0.5), logits), data)["discriminative"]
+    known = labels >= 0
+    pred = logits.argmax(1)
+    ious = []
+    for k in range(c):  # IoU by its definition, class by class
+        inter = int(((pred == k) & (labels == k)).sum())
+        union = int((((pred == k) & known) | (labels == k)).sum())
+        if union:
+            ious.append(inter / union)
+    assert got["miou"] == pytest.approx(np.mean(ious), rel=1e-12)
+    assert got["pixel_acc"] == pytest.approx(
+        float((pred[known] == labels[known]).double().mean()), rel=1e-12)
+    cm = M.confusion_matrix((labels + 1).numpy(), (pred + 1).numpy(), num_classes=c)
+    assert got["miou"] == pytest.approx(M.mean_iou(cm), rel=1e-12)
+
+
+def test_network_evaluation_without_pixels_to_score_is_nan_not_zero():
+    """A set with no known label and no valid depth has no score: NaN (null in JSON), not a
+    0 % mIoU that reads as a result."""
+    from networks.data import TensorData
+    n, h, w, c = 2, 3, 4, 13
+    data = TensorData(torch.zeros(n, 3, h, w), torch.full((n, h, w), 0.5),
+                      torch.zeros(n, h, w, dtype=torch.bool),
+                      torch.full((n, h, w), -1, dtype=torch.int8))
+    got = evaluate(fixed_predictor(torch.full((n, h, w), 0.5), torch.randn(n, c, h, w)),
+                   data)["discriminative"]
+    assert all(np.isnan(got[k]) for k in ("miou", "pixel_acc", "depth_abs_rel", "proximity_l1"))
+
+
 def test_network_evaluation_depth_metrics_pool_the_valid_pixels_only():
     from networks.data import TensorData
     g = torch.Generator().manual_seed(1)
