@@ -27,10 +27,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
+import gtsam
 import numpy as np
 
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
-from scenecode_graph.errors import ConfigError, FactorError, int_at_least
+from scenecode_graph.errors import ConfigError, FactorError, finite_float, int_at_least
 from scenecode_graph.fuse_labels import views_from_frames
 from scenecode_graph.geometry import image_pyramid
 from scenecode_graph.label_fusion import (ASSOCIATION_DEPTHS, FusionConfig, METHODS, fit_code,
@@ -155,6 +156,14 @@ def _main(argv):
                         "depth z (SceneNet RGB-D stores that ray length; read as z, points off "
                         "the optical axis land too far). Evaluation, and its overlap split, "
                         "keep the true depth")
+    p.add_argument("--pose-noise", nargs=2, type=finite_float(0.0), metavar=("DEGREES", "METRES"),
+                   default=(0.0, 0.0),
+                   help="a what-if for poses from a SLAM system, not a setting: every later "
+                        "view's pose, as the methods' data association sees it, is off its true "
+                        "pose by a rotation of DEGREES about a random axis and a translation of "
+                        "METRES in a random direction (in its camera frame; seeded by scene, "
+                        "reference and view). The reference's pose, the evaluation and its "
+                        "overlap split keep the truth")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
@@ -205,7 +214,7 @@ def _main(argv):
     tasks = [SceneTask(s, args.first_seed + s,
                        min(REFS_PER_SEQUENCE, args.references - REFS_PER_SEQUENCE * s),
                        REFS_PER_SEQUENCE * s, args.figures, str(fig_dir), args.bounds, config,
-                       methods, args.ray_length_as_depth)
+                       methods, args.ray_length_as_depth, tuple(args.pose_noise))
              for s in range(n_seq)]
     done, t0 = 0, time.time()
     with scene_results(tasks, model, args.model, args.jobs) as results:
@@ -244,7 +253,8 @@ def _main(argv):
                      "iterations": config.solver.max_iterations,
                      "label_prior_sigma": config.label_prior_sigma, "pairing": config.pairing,
                      "association_depth": config.association_depth,
-                     "ray_length_as_depth": args.ray_length_as_depth}
+                     "ray_length_as_depth": args.ray_length_as_depth,
+                     "pose_noise": {"degrees": args.pose_noise[0], "metres": args.pose_noise[1]}}
     result = {**table, "paired_bootstrap": bootstrap, "references": done, "resolution": f"{W}x{H}",
               "motion_statistics": motion, "reference_motion": to_reference,
               "seconds": time.time() - t0,
@@ -291,6 +301,7 @@ class SceneTask(NamedTuple):
     config: FusionConfig
     methods: tuple  # of METHODS, "single" first
     ray_length_as_depth: bool = False  # the association's depths are ray lengths (--help)
+    pose_noise: tuple = (0.0, 0.0)  # (degrees, metres) off each later view's pose (--help)
 
 
 _MODEL = {}  # the network of a worker process, loaded once by _init_worker
@@ -329,7 +340,8 @@ def score_scene(task: SceneTask, model):
     """One scene: (scene index, its poses, one record per reference), a record being
     {(views, method): (confusion matrix, same in the overlap, same outside, mean entropy)}.
     Saves the example figures of the references numbered below ``task.figures``."""
-    s, seed, refs, first_ref, figures, fig_dir, bounds, config, scene_methods, as_ray = task
+    (s, seed, refs, first_ref, figures, fig_dir, bounds, config, scene_methods, as_ray,
+     pose_noise) = task
     frames = list(SyntheticSequence(seed=seed, num_frames=FRAMES_PER_SEQUENCE,
                                     width=model.config.width, height=model.config.height,
                                     baseline=BASELINES[s % len(BASELINES)]))
@@ -339,6 +351,11 @@ def score_scene(task: SceneTask, model):
         views = views_from_frames(model, group)
         # what the methods associate with; the overlap split below keeps the true depth
         fusing = [ray_length_as_depth(v) for v in views] if as_ray else views
+        if any(pose_noise):
+            fusing = fusing[:1] + [
+                replace(v, pose=perturbed_pose(v.pose, *pose_noise,
+                                               np.random.default_rng([seed, r, k])))
+                for k, v in enumerate(fusing[1:], start=1)]
         gt = group[0].labels
         fused_by_n, record = {}, {}
         for n in range(1, 5):
@@ -360,6 +377,15 @@ def score_scene(task: SceneTask, model):
         if first_ref + r < figures:
             example_figure(Path(fig_dir) / f"example_{first_ref + r:02d}.png", group, fused_by_n)
     return s, [f.pose for f in frames], records
+
+
+def perturbed_pose(pose: gtsam.Pose3, degrees: float, metres: float, rng) -> gtsam.Pose3:
+    """``pose`` moved in its own frame by a rotation of exactly ``degrees`` about a random axis
+    and a translation of exactly ``metres`` in a random direction: a pose error of known size
+    (its camera centre moves by ``metres``, its orientation turns by ``degrees``)."""
+    axis, direction = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
+    error = gtsam.Pose3(gtsam.Rot3.Expmap(np.radians(degrees) * axis), metres * direction)
+    return pose.compose(error)
 
 
 def ray_length_as_depth(view):

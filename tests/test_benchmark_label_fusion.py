@@ -294,43 +294,88 @@ def test_compare_refuses_options_that_do_not_apply(capsys, argv, message):
     assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
+def record_inputs(monkeypatch, tmp_path) -> dict:
+    """Record what score_scene hands on: the true frames of each reference ("frames"), the
+    views the methods fuse ("fused") and the views the overlap split takes ("split"), each
+    call's list appended."""
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    seen = {"frames": [], "fused": [], "split": []}
+    real_views = label_fusion.views_from_frames
+    real_fuse, real_overlap = label_fusion.fuse_all, label_fusion.overlap_mask
+
+    def views(model, frames):
+        seen["frames"].append(list(frames))
+        return real_views(model, frames)
+
+    def fuse(views, config, methods):
+        seen["fused"].append(list(views))
+        return real_fuse(views, config, methods)
+
+    def overlap(views, config):
+        seen["split"].append(list(views))
+        return real_overlap(views, config)
+    monkeypatch.setattr(label_fusion, "views_from_frames", views)
+    monkeypatch.setattr(label_fusion, "fuse_all", fuse)
+    monkeypatch.setattr(label_fusion, "overlap_mask", overlap)
+    return seen
+
+
+def one_reference(model_path, tmp_path, *options) -> list:
+    return ["--references", "1", "--figures", "0", "--first-seed", "500000", "--methods",
+            "multiplication", "--model", str(model_path), "--out", str(tmp_path / "r"), *options]
+
+
 def test_ray_length_as_depth_reaches_every_method(tmp_path, monkeypatch, untrained_model_path):
     """--ray-length-as-depth hands every method's association the pixel's distance from the
     camera centre in place of z: equal on the optical axis, longer towards the corners."""
-    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
-    real_views, real_fuse = label_fusion.views_from_frames, label_fusion.fuse_all
-    true_depths, fused_depths = [], []
-
-    def recording_views(model, frames):
-        true_depths.append([f.depth for f in frames])
-        return real_views(model, frames)
-
-    def recording_fuse(views, config, methods):
-        fused_depths.append([v.depth for v in views])
-        cameras.append(views[0].levels[0].camera)
-        return real_fuse(views, config, methods)
-    cameras, split_depths = [], []
-    real_overlap = label_fusion.overlap_mask
-
-    def recording_overlap(views, config):
-        split_depths.append([v.depth for v in views])
-        return real_overlap(views, config)
-    monkeypatch.setattr(label_fusion, "views_from_frames", recording_views)
-    monkeypatch.setattr(label_fusion, "fuse_all", recording_fuse)
-    monkeypatch.setattr(label_fusion, "overlap_mask", recording_overlap)
-    label_fusion.main(["--references", "1", "--figures", "0", "--first-seed", "500000",
-                       "--methods", "multiplication", "--ray-length-as-depth",
-                       "--model", str(untrained_model_path), "--result-name", "ray",
-                       "--out", str(tmp_path / "r")])
+    seen = record_inputs(monkeypatch, tmp_path)
+    label_fusion.main(one_reference(untrained_model_path, tmp_path, "--ray-length-as-depth",
+                                    "--result-name", "ray"))
     data = json.loads((tmp_path / "ray.json").read_text())
     assert data["config"]["ray_length_as_depth"] is True
-    assert len(fused_depths) == 4  # 1 to 4 views of the one reference
-    truth, fused, cam = true_depths[0], fused_depths[-1], cameras[-1]
+    assert len(seen["fused"]) == 4  # 1 to 4 views of the one reference
+    truth = [f.depth for f in seen["frames"][0]]
+    fused = [v.depth for v in seen["fused"][-1]]
+    cam = seen["fused"][-1][0].levels[0].camera
     assert len(fused) == 4
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     length = np.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2 + 1.0)
     assert length[0, 0] > 1.05  # a corner's ray is much longer than its z
     for t, f in zip(truth, fused):  # every view, by the same per-pixel factor
         np.testing.assert_allclose(f, t * length, rtol=1e-12)
-    for t, d in zip(truth, split_depths[-1]):  # the overlap split: the true depth
-        np.testing.assert_array_equal(d, t)
+    for t, d in zip(truth, seen["split"][-1]):  # the overlap split: the true depth
+        np.testing.assert_array_equal(d.depth, t)
+
+
+def test_pose_noise_moves_only_the_later_views_poses(tmp_path, monkeypatch, untrained_model_path):
+    """--pose-noise hands the methods later views whose poses are off the truth by exactly the
+    given rotation and translation (the reference's is exact), the same on every run; the
+    overlap split keeps the true poses."""
+    from scenecode_graph.geometry import relative_pose, rotation_angle_deg
+    seen = record_inputs(monkeypatch, tmp_path)
+    argv = one_reference(untrained_model_path, tmp_path, "--pose-noise", "2", "0.05")
+    label_fusion.main(argv + ["--result-name", "noisy"])
+    data = json.loads((tmp_path / "noisy.json").read_text())
+    assert data["config"]["pose_noise"] == {"degrees": 2.0, "metres": 0.05}
+    truth = [f.pose for f in seen["frames"][0]]
+    fused = [v.pose for v in seen["fused"][-1]]
+    assert len(fused) == 4 and fused[0].equals(truth[0], 1e-12)
+    for t, f in zip(truth[1:], fused[1:]):
+        error = relative_pose(t, f)
+        assert rotation_angle_deg(error.rotation()) == pytest.approx(2.0, abs=1e-9)
+        assert np.linalg.norm(f.translation() - t.translation()) == pytest.approx(0.05, abs=1e-12)
+    assert len({tuple(np.round(f.translation(), 9)) for f in fused[1:]}) == 3  # not one offset
+    for t, s in zip(truth, seen["split"][-1]):
+        assert s.pose.equals(t, 1e-12)
+    label_fusion.main(argv + ["--result-name", "again"])
+    for a, b in zip(fused, seen["fused"][-1]):
+        np.testing.assert_array_equal(a.matrix(), b.pose.matrix())
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["4"]["multiplication"] == data["4"]["multiplication"]
+
+
+@pytest.mark.parametrize("values", [["-1", "0"], ["1", "nan"], ["1"]])
+def test_pose_noise_refuses_bad_values(capsys, values):
+    with pytest.raises(SystemExit) as exc:
+        label_fusion.main(["--pose-noise", *values])
+    assert exc.value.code == 2 and "--pose-noise" in capsys.readouterr().err
