@@ -67,3 +67,23 @@ def test_results_name_only_files_that_are_there():
             if not (results / data["per_image"]).exists():
                 dangling.append(f"{path.name} -> {data['per_image']}")
     assert not dangling, f"results naming a per-image file that is not committed: {dangling}"
+
+
+def python_blocks(path: Path) -> list:
+    """The ```python blocks of a markdown file, in order."""
+    return re.findall(r"^```python\n(.*?)^```", path.read_text(), flags=re.S | re.M)
+
+
+def test_the_factor_guide_runs_as_written(capsys):
+    """docs/adding_a_factor.md's code, run block after block in one namespace as a reader
+    would paste it: the worked example's residual and factor, its driver, and the map-graph
+    example, which must put the depth factor into the geometry stage's graph."""
+    blocks = python_blocks(ROOT / "docs" / "adding_a_factor.md")
+    assert len(blocks) >= 4
+    namespace = {"__name__": "guide"}
+    for block in blocks:
+        exec(compile(block, "docs/adding_a_factor.md", "exec"), namespace)
+    assert "depth" in namespace["graph"].kinds
+    assert namespace["result"].final_error < namespace["result"].errors[0]
+    assert [r.stage for r in namespace["reports"]] == ["geometry", "semantics", "joint"]
+    assert "FactorStats" in capsys.readouterr().out
