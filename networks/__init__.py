@@ -36,7 +36,10 @@ def load_model(path=None) -> SceneCodeNet:
                 if path == DEFAULT_MODEL else "")
         raise ModelError(f"{path}: model file not found{hint}")
     cfg_path = path.with_suffix(".json")
-    expected = NetworkConfig.load(cfg_path) if cfg_path.is_file() else None
+    # the config beside the model (model.pt -> model.json); a JSON passed as the model is no
+    # model, and read_checkpoint says so, not the config reader
+    expected = (NetworkConfig.load(cfg_path) if cfg_path != path and cfg_path.is_file()
+                else None)
     model, _ = load_checkpoint(path, expected)
     return model
 

@@ -9,6 +9,8 @@ A checkpoint is a dict of plain types and tensors:
 """
 from __future__ import annotations
 
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Optional
 
@@ -46,11 +48,19 @@ def read_checkpoint(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"{path}: checkpoint not found")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip: anything else is not ours
+        raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint, or no checkpoint at "
+                                f"all (not a PyTorch zip archive; a model is a model.pt, a "
+                                f"training run's folder or its checkpoint.pt)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for damaged zip/pickle data
+    except pickle.UnpicklingError:
+        # torch's own message advises weights_only=False, which would run the file's code
         raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint, or one that would "
-                                f"need unpickling code ({type(e).__name__}: "
+                                f"need unpickling code (it holds objects other than tensors "
+                                f"and plain data, and is not loaded)") from None
+    except Exception as e:  # torch raises many types for damaged zip/pickle data
+        raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
                                 f"{str(e).splitlines()[0] if str(e) else ''})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ModelError(

@@ -123,10 +123,34 @@ def test_quaternion_not_unit_names_line(tmp_path):
 def test_label_id_outside_class_map(folder_seq):
     path = folder_seq / "labels" / "000000.png"
     lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    lab[2, 2] = 20
+    lab[2, 2], lab[3, 3] = 20, 255
     cv2.imwrite(str(path), lab)
-    with raises_at(path, what=r"label ids outside the class map 0\.\.13 \(found 20\)"):
+    with raises_at(path, what=r"label ids outside the class map 0\.\.13 \(found 20, 255\): "
+                              r"map your classes .* to 0, unknown"):
         FolderSource(folder_seq)[0]
+
+
+def test_millimetre_depth_read_with_the_default_factor_warns_once(folder_seq):
+    """Millimetre depth (Kinect, 7-Scenes) written into the folder format under the default
+    factor 5000 reads 5 times too close: the first depth image of the sequence says so, and
+    names the setting; depth in the right unit, or the factor 1000, reads without a warning."""
+    import json
+    import warnings
+    for name in ("000000.png", "000001.png"):
+        path = folder_seq / "depth" / name
+        metres = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) / 5000.0
+        cv2.imwrite(str(path), np.rint(metres * 1000).astype(np.uint16))  # millimetres
+    with pytest.warns(UserWarning, match=r"000000.png: median depth 0\.\d\d m with "
+                                         r"depth_factor 5000: .*\"depth_factor\": 1000") as seen:
+        source = FolderSource(folder_seq)
+        source[0], source[1]
+    assert len(seen) == 1
+    camera = json.loads((folder_seq / "camera.json").read_text())
+    (folder_seq / "camera.json").write_text(json.dumps(dict(camera, depth_factor=1000)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        depth = FolderSource(folder_seq)[0].depth
+    assert np.median(depth[depth > 0]) > 1.0
 
 
 def test_in_memory_frames_with_infinite_depth_or_fractional_labels(tmp_path):

@@ -508,3 +508,19 @@ def test_each_training_step_uses_the_kl_weight_of_its_place_in_the_schedule():
         seen.append(trainer.train_step(torch.arange(2))["kl_beta"])
     # epochs 0.25, 0.75, 1.0, 1.5 of a ramp from 0.5 to 1.5
     assert seen == pytest.approx([0.0, 0.25, 0.5, 1.0])
+
+
+@pytest.mark.parametrize("name, content", [("history.json", b"[1, 2]"),
+                                           ("model.json", b'{"code_size": 8}'),
+                                           ("curves.png", b"\x89PNG\r\n\x1a\n" + bytes(40))],
+                         ids=["history", "config", "plot"])
+def test_a_model_path_to_another_kind_of_file_says_it_is_no_checkpoint(tmp_path, name, content):
+    """--model pointing at a run's JSON or plot: the message says the file is no checkpoint and
+    what a model is, not that the JSON is a bad config, nor torch's advice to unpickle it."""
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(ModelError) as exc:
+        load_model(path)
+    message = str(exc.value)
+    assert message.startswith(str(path)) and "no checkpoint at all" in message
+    assert "model.pt" in message and "weights_only" not in message

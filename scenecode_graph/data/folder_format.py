@@ -133,6 +133,21 @@ def _parse_indexed(path: Path, n: int, count: int) -> List[List[float]]:
     return rows  # type: ignore[return-value]
 
 
+# below this median depth (metres) a frame was more likely stored in millimetres and read with
+# the default factor 5000 (a room's 2-5 m read as 0.4-1 m) than taken this close up: a warning,
+# since a close-up (a table top) is legitimate
+MILLIMETRE_SUSPECT_M = 1.0
+
+
+def _warn_if_millimetres(depth: np.ndarray, factor: float, path: Path) -> None:
+    valid = depth[depth > 0]
+    if factor != 1000 and valid.size and float(np.median(valid)) < MILLIMETRE_SUSPECT_M:
+        import warnings
+        warnings.warn(f"{path}: median depth {float(np.median(valid)):.2f} m with depth_factor "
+                      f"{factor:g}: if this depth is in millimetres (Kinect, 7-Scenes, "
+                      f"ScanNet), set \"depth_factor\": 1000 in camera.json", stacklevel=3)
+
+
 class FolderSource(FrameSource):
     """One sequence folder of the project format (see the module docstring)."""
 
@@ -160,6 +175,7 @@ class FolderSource(FrameSource):
             path = self.dir / "poses.txt"
             self.poses = [pose_from_tum(r[:7], str(path), int(r[7]))
                           for r in _parse_indexed(path, self.n, 7)]
+        self._depth_scale_checked = False  # once per sequence, at its first depth image
         self.timestamps = None
         if (self.dir / "timestamps.txt").is_file():
             self.timestamps = [r[0] for r in _parse_indexed(self.dir / "timestamps.txt", self.n, 1)]
@@ -178,6 +194,9 @@ class FolderSource(FrameSource):
             path = self.dir / m / name
             if m == "depth":
                 arr = image_io.read_depth(path, self.depth_factor)
+                if not self._depth_scale_checked:
+                    self._depth_scale_checked = True
+                    _warn_if_millimetres(arr, self.depth_factor, path)
             elif m == "labels":
                 arr = image_io.read_labels(path)
             else:

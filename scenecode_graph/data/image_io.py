@@ -113,8 +113,11 @@ def read_labels(path: PathLike, max_id: int = NUM_CLASSES) -> np.ndarray:
     if not np.issubdtype(raw.dtype, np.integer):
         raise DataError(f"label image has non-integer pixel type {raw.dtype}", path)
     if raw.size and int(raw.max()) > max_id:
-        raise DataError(f"label ids outside the class map 0..{max_id} (found {int(raw.max())})",
-                        path)
+        found = np.unique(raw[raw > max_id])
+        listed = ", ".join(str(int(v)) for v in found[:8]) + (" ..." if len(found) > 8 else "")
+        raise DataError(f"label ids outside the class map 0..{max_id} (found {listed}): map "
+                        f"your classes to these ids, and any other value (an 'ignore' 255, a "
+                        f"class not among them) to 0, unknown", path)
     return raw.astype(np.uint8)
 
 
