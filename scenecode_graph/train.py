@@ -323,6 +323,12 @@ def _run_in(args, out: Path, device, rank, net_cfg, train_cfg) -> Trainer:
             log.setLevel(logging.INFO)
         return _train(args, out, device, rank, net_cfg, train_cfg,  # rank 0 owns the files
                       started=lambda: discard_old_run(aside) if rank == 0 else None)
+    except BaseException as exc:
+        if handlers:  # train.log says how the run ended (the terminal gets run_cli's error)
+            handlers[-1].handle(log.makeRecord(
+                log.name, logging.ERROR, __file__, 0,
+                f"stopped: {type(exc).__name__}{': ' if str(exc) else ''}{exc}", None, None))
+        raise
     finally:
         for h in handlers:
             log.removeHandler(h)

@@ -418,6 +418,8 @@ def test_a_corrupt_checkpoint_names_the_kept_epoch_to_resume_from(tmp_path, caps
     assert main(TINY + ["--out", str(out), "--resume"]) == 2
     err = capsys.readouterr().err
     assert "corrupt or truncated checkpoint" in err and "the run kept epoch1.pt" in err
+    last = (out / "train.log").read_text().splitlines()[-1]  # the log says why it stopped
+    assert "stopped: ModelError:" in last and "the run kept epoch1.pt" in last
     shutil.copyfile(out / "epoch1.pt", out / "checkpoint.pt")  # as the message says
     assert main(TINY + ["--out", str(out), "--resume"]) == 0
     assert read_checkpoint(out / "checkpoint.pt")["train"]["epoch"] == 2
