@@ -25,7 +25,8 @@ import numpy as np
 from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
 from scenecode_graph.errors import DataError, SceneCodeError, int_at_least
 from scenecode_graph.evaluation import evaluate_run
-from scenecode_graph.metrics import DepthAccumulator, median_scaled, trajectory_length
+from scenecode_graph.metrics import (DepthAccumulator, SemanticAccumulator, median_scaled,
+                                     trajectory_length)
 from scenecode_graph.slam import SemanticSlam, SlamConfig
 
 from .common import (add_result_name, result_name, run_main, save_figure,
@@ -90,6 +91,7 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
         return m
 
     m = evaluate()
+    m.update(elementwise_miou(slam.kmap, measured_depth=rgbd))
     m.update({"seed": seed, "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
               # how close the accepted frames came to the tracker's ZNCC test, and how many it
@@ -106,6 +108,33 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
         r["seconds"] = time.perf_counter() - t1
         m["refined"] = {k: r[k] for k in REFINED_KEYS}
     return m
+
+
+ELEMENTWISE = ("multiplication", "average")
+
+
+def elementwise_miou(kmap, measured_depth: bool, min_overlap: float = 0.25) -> dict:
+    """SemanticFusion-style fusion on the SLAM map, the baseline for ``miou_fused``: each
+    keyframe's zero-code probabilities fused element-wise (label_fusion.elementwise_fusion)
+    with those of every keyframe that overlaps it (graph_builder.overlapping_pairs, earlier and
+    later ones), associated by the map's final poses and depths (the measured depth in RGB-D
+    mode, the optimised one in mono), occlusion-masked; mIoU pooled over the keyframes, as
+    miou_fused. It sees the whole final map, where code fusion saw each window as it came."""
+    from scenecode_graph.graph_builder import overlapping_pairs
+    from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
+    pairs = overlapping_pairs(kmap, min_overlap=min_overlap)
+    acc = {m: SemanticAccumulator() for m in ELEMENTWISE}
+    scored = False
+    for kf in kmap:
+        if kf.frame.labels is None or not kf.level(0).num_classes:
+            continue
+        views = keyframe_views(kmap, [kf.index] + [b for a, b in pairs if a == kf.index],
+                               measured_depth=measured_depth and kf.frame.depth is not None)
+        for m in ELEMENTWISE:
+            labels = (elementwise_fusion(views, m).argmax(-1) + 1).astype(np.uint8)
+            acc[m].update(kf.frame.labels, labels)
+        scored = True
+    return {f"miou_{m}": (a.scores()["miou"] if scored else None) for m, a in acc.items()}
 
 
 def median_scaled_depth(kmap):
@@ -147,7 +176,8 @@ def summarise(per_seq):
               f"(seeds {out['failed_seeds']}); the means leave them out", flush=True)
     for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps",
                      "depth_abs_rel_zero_code_median_scaled",
-                     "depth_abs_rel_optimised_median_scaled"):
+                     "depth_abs_rel_optimised_median_scaled",
+                     *(f"miou_{m}" for m in ELEMENTWISE)):
         vals = [s[k] for s in per_seq if s.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
     zncc = [s["tracking_zncc_min"] for s in per_seq if s.get("tracking_zncc_min") is not None]
@@ -300,7 +330,8 @@ def _main(argv):
                  if not isinstance(v, (list, dict))}
             print(f"{mode} seq {i}: ATE {f['ate_rmse_m']} m ({f['ate_percent_of_length']}% of "
                   f"length), depth {f['depth_abs_rel_zero_code']} -> {f['depth_abs_rel_optimised']}"
-                  f", mIoU {f['miou_zero_code']} -> {f['miou_fused']}, {f['frames_per_second']} "
+                  f", mIoU {f['miou_zero_code']} -> {f['miou_fused']} (multiplication "
+                  f"{f['miou_multiplication']}), {f['frames_per_second']} "
                   f"fps, tracking {f['tracking_fps']} fps", flush=True)
             if "refined" in m:
                 print(f"  refined: {m['refined']}", flush=True)

@@ -122,6 +122,17 @@ class FusionView:
     pose: gtsam.Pose3
 
 
+def keyframe_views(kmap, indices: Sequence[int], measured_depth: bool = False
+                   ) -> List[FusionView]:
+    """Views of a keyframe map's keyframes ``indices`` (the first is the reference) at its
+    current estimate: their network outputs, their poses, and their depths: the map's own
+    (decoded from its depth codes, in the map's scale), or with ``measured_depth`` each
+    keyframe's measured depth image (RGB-D)."""
+    def depth(i):
+        return (kmap[i].frame.depth if measured_depth else kmap.depth(i)).astype(np.float64)
+    return [FusionView(kmap[i].levels, depth(i), kmap.pose(i)) for i in indices]
+
+
 def reference_correspondences(views: Sequence[FusionView], tol: float) -> List[tuple]:
     """For each later view k: (where the reference's pixels land in it, HxWx2, and which of
     them it sees, not occluded, HxW), at level 0 from the given depths and poses."""

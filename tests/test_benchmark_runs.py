@@ -128,3 +128,38 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     assert data["min_zncc"] == 0.6 and data["table"]["all"]["total"]["tracks"] == 6
     assert set(data["threshold_sweep"]["zncc"]) == {"0.4", "0.5", "0.6", "0.7", "0.8"}
     assert 0 < data["speed"]["zncc_ms"] < data["speed"]["track_ms"]
+
+
+def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
+    """The SLAM benchmark's SemanticFusion-style baseline, on a map whose poses and depths are
+    the truth and whose zero-code labels are wrong in each keyframe its own way (oracle
+    decodings, random true semantic codes): fusing the overlapping keyframes beats each one
+    alone; a keyframe with no overlapping one keeps its own labels."""
+    from scenecode_graph.keyframes import KeyframeMap
+    from scenecode_graph.metrics import SemanticAccumulator
+    from scenecode_graph.oracle import oracle_decoding
+    frames = list(SyntheticSequence(seed=3, num_frames=4, width=64, height=48, baseline="small"))
+    rng = np.random.default_rng(0)
+
+    def keyframe_map(chosen):
+        kmap = KeyframeMap()
+        for f in chosen:  # depth code 0 is the true depth; the semantic code is not 0
+            kmap.add(f, oracle_decoding(f, rng, np.zeros(4), 1.5 * rng.normal(size=4)),
+                     f.pose, index=f.index)
+        return kmap
+
+    def zero_code_miou(kmap):
+        acc = SemanticAccumulator()
+        for kf in kmap:
+            acc.update(kf.frame.labels, kmap.labels(kf.index, zero_code=True))
+        return acc.scores()["miou"]
+    kmap = keyframe_map(frames)
+    fused = slam.elementwise_miou(kmap, measured_depth=False)
+    measured = slam.elementwise_miou(kmap, measured_depth=True)
+    zero = zero_code_miou(kmap)
+    assert fused["miou_multiplication"] > zero + 0.05 and fused["miou_average"] > zero + 0.05
+    assert measured["miou_multiplication"] == pytest.approx(fused["miou_multiplication"],
+                                                            abs=0.01)
+    alone = keyframe_map(frames[:1])
+    assert slam.elementwise_miou(alone, measured_depth=False)["miou_multiplication"] == \
+        pytest.approx(zero_code_miou(alone), abs=1e-12)
