@@ -361,6 +361,7 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
                               "resized to the model's input like every frame")
             frame = frame.resized(model.config.width, model.config.height)
             frames_by_index[i] = frame
+            logger.set_frame(frame.index)  # the mapping's stage errors belong to this frame
             report = slam.process(frame)
             if progress is not None:
                 q = report.tracking

@@ -43,6 +43,14 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     assert "factor_errors/geometry/total" in entities  # STAGE/total, as the README says
     for kind in ("photometric", "geometric", "code_prior"):  # and STAGE/KIND
         assert f"factor_errors/geometry/{kind}" in entities, sorted(entities)
+    # each mapping update's errors are at the frame of its graph and maps, not the one before
+    from rerun.chunk import RrdReader
+    frames = {"/factor_graph": set(), "/factor_errors/joint/total": set()}
+    for chunk in RrdReader(str(rrd)).stream():
+        if chunk.entity_path in frames:
+            frames[chunk.entity_path] |= set(chunk.to_record_batch().column("frame").to_pylist())
+    assert None not in frames["/factor_errors/joint/total"]
+    assert frames["/factor_errors/joint/total"] == frames["/factor_graph"] != set()
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
     # nor where the atomic writers put theirs, beside their files; the lock file and the
     # run's marker stay
