@@ -119,6 +119,17 @@ def compare(path_a, path_b, resamples: int = 2000, drop_mismatched: bool = False
             "dropped": dropped, "resamples": resamples, "views": views}
 
 
+# config keys recorded since a session, with the value every run before it had: a run that
+# lacks one is the same setting as a run that records its default
+CONFIG_DEFAULTS = {"association_depth": "block_mean", "ray_length_as_depth": False,
+                   "pose_noise": {"degrees": 0.0, "metres": 0.0}}
+
+
+def _setting(meta: dict, key: str):
+    value = meta.get(key)
+    return {**CONFIG_DEFAULTS, **value} if key == "config" and isinstance(value, dict) else value
+
+
 def pool(paths, resamples: int = 2000) -> dict:
     """One run's figures from per-image files of the same model and setting on disjoint
     references (see the module's docstring), as a dict."""
@@ -126,7 +137,7 @@ def pool(paths, resamples: int = 2000) -> dict:
     first_meta = loaded[0][0]
     for path, (meta, _, _) in zip(paths, loaded):
         for key in ("model", "config"):
-            if meta.get(key) != first_meta.get(key):
+            if _setting(meta, key) != _setting(first_meta, key):
                 raise DataError(f"{key} is {meta.get(key)!r}, in {paths[0]} "
                                 f"{first_meta.get(key)!r}: pool runs of one model and setting",
                                 path)

@@ -168,6 +168,9 @@ def _main(argv):
                    help="worker processes, one scene at a time each, with one thread each "
                         "(the same table as one job with one thread)")
     args = p.parse_args(argv)
+    if args.pose_noise[0] > 180:
+        p.error(f"argument --pose-noise: a rotation of at most 180 degrees, got "
+                f"{args.pose_noise[0]:g}")
     if args.motion_only:
         if args.per_image or args.bounds:
             p.error("--motion-only renders and scores nothing: drop --per-image and --bounds")

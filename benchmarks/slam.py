@@ -134,7 +134,8 @@ def elementwise_miou(kmap, measured_depth: bool, min_overlap: float = 0.25) -> d
             labels = (elementwise_fusion(views, m).argmax(-1) + 1).astype(np.uint8)
             acc[m].update(kf.frame.labels, labels)
         scored = True
-    return {f"miou_{m}": (a.scores()["miou"] if scored else None) for m, a in acc.items()}
+    scores = {m: a.scores()["miou"] for m, a in acc.items()}  # NaN: no labelled pixel
+    return {f"miou_{m}": (v if scored and np.isfinite(v) else None) for m, v in scores.items()}
 
 
 def median_scaled_depth(kmap):

@@ -57,8 +57,8 @@ def read_checkpoint(path) -> dict:
     except pickle.UnpicklingError:
         # torch's own message advises weights_only=False, which would run the file's code
         raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint, or one that would "
-                                f"need unpickling code (it holds objects other than tensors "
-                                f"and plain data, and is not loaded)") from None
+                                f"need unpickling code (it may hold objects other than "
+                                f"tensors and plain data, and is not loaded)") from None
     except Exception as e:  # torch raises many types for damaged zip/pickle data
         raise DamagedCheckpoint(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
                                 f"{str(e).splitlines()[0] if str(e) else ''})") from None

@@ -136,6 +136,9 @@ def test_millimetre_depth_read_with_the_default_factor_warns_once(folder_seq):
     names the setting; depth in the right unit, or the factor 1000, reads without a warning."""
     import json
     import warnings
+    with warnings.catch_warnings():  # metres (median about 4 m) under the default: silent
+        warnings.simplefilter("error")
+        FolderSource(folder_seq)[0]
     for name in ("000000.png", "000001.png"):
         path = folder_seq / "depth" / name
         metres = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) / 5000.0

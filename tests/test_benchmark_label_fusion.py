@@ -258,6 +258,18 @@ def test_pooled_parts_give_the_whole_runs_comparisons(tmp_path, monkeypatch,
     with pytest.raises(DataError, match="scene seed 500003 is in .*part2.* and .*part2"):
         compare_label_fusion.pool([tmp_path / "part2_per_image.npz",  # one file named twice
                                    tmp_path / "part2_per_image.npz"])
+    # a run recorded before a config key existed is the setting of that key's default
+    from benchmarks.per_image import load_per_image, save_per_image
+    meta, seeds, stacks = load_per_image(tmp_path / "part2_per_image.npz")
+    for key in compare_label_fusion.CONFIG_DEFAULTS:
+        del meta["config"][key]
+    per_image = {}
+    for (n, m), stack in stacks.items():
+        per_image.setdefault(n, {})[m] = list(stack)
+    save_per_image(tmp_path / "old_per_image.npz", per_image, seeds,
+                   {k: v for k, v in meta.items() if k != "format"})
+    assert compare_label_fusion.pool([tmp_path / "part1_per_image.npz",
+                                      tmp_path / "old_per_image.npz"])["references"] == 8
     run("tight", 2, 500004, "--prior-sigma", "0.5")
     with pytest.raises(DataError, match="config is .*: pool runs of one model and setting"):
         compare_label_fusion.pool([tmp_path / "part1_per_image.npz",
@@ -374,7 +386,7 @@ def test_pose_noise_moves_only_the_later_views_poses(tmp_path, monkeypatch, untr
     assert again["4"]["multiplication"] == data["4"]["multiplication"]
 
 
-@pytest.mark.parametrize("values", [["-1", "0"], ["1", "nan"], ["1"]])
+@pytest.mark.parametrize("values", [["-1", "0"], ["1", "nan"], ["1"], ["200", "0"]])
 def test_pose_noise_refuses_bad_values(capsys, values):
     with pytest.raises(SystemExit) as exc:
         label_fusion.main(["--pose-noise", *values])

@@ -131,21 +131,23 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
 
 
 def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
-    """The SLAM benchmark's SemanticFusion-style baseline, on a map whose poses and depths are
-    the truth and whose zero-code labels are wrong in each keyframe its own way (oracle
-    decodings, random true semantic codes): fusing the overlapping keyframes beats each one
-    alone; a keyframe with no overlapping one keeps its own labels."""
+    """The SLAM benchmark's SemanticFusion-style baseline, on a map whose poses are the truth
+    and whose zero-code labels are wrong in each keyframe its own way (oracle decodings, random
+    true semantic codes): fusing the overlapping keyframes beats each one alone where the
+    association's depth is right (the map's, at the true depth code; or the measured one), and
+    gains less where it is the map's wrong depth; a keyframe with no overlapping one keeps its
+    own labels."""
     from scenecode_graph.keyframes import KeyframeMap
     from scenecode_graph.metrics import SemanticAccumulator
     from scenecode_graph.oracle import oracle_decoding
     frames = list(SyntheticSequence(seed=3, num_frames=4, width=64, height=48, baseline="small"))
-    rng = np.random.default_rng(0)
 
-    def keyframe_map(chosen):
+    def keyframe_map(chosen, depth_code_std):
+        rng = np.random.default_rng(0)
         kmap = KeyframeMap()
-        for f in chosen:  # depth code 0 is the true depth; the semantic code is not 0
-            kmap.add(f, oracle_decoding(f, rng, np.zeros(4), 1.5 * rng.normal(size=4)),
-                     f.pose, index=f.index)
+        for f in chosen:  # the map starts at depth code 0: the true depth only for std 0
+            kmap.add(f, oracle_decoding(f, rng, depth_code_std * rng.normal(size=4),
+                                        1.5 * rng.normal(size=4)), f.pose, index=f.index)
         return kmap
 
     def zero_code_miou(kmap):
@@ -153,13 +155,13 @@ def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
         for kf in kmap:
             acc.update(kf.frame.labels, kmap.labels(kf.index, zero_code=True))
         return acc.scores()["miou"]
-    kmap = keyframe_map(frames)
-    fused = slam.elementwise_miou(kmap, measured_depth=False)
-    measured = slam.elementwise_miou(kmap, measured_depth=True)
-    zero = zero_code_miou(kmap)
+    kmap = keyframe_map(frames, 0.0)
+    zero, fused = zero_code_miou(kmap), slam.elementwise_miou(kmap, measured_depth=False)
     assert fused["miou_multiplication"] > zero + 0.05 and fused["miou_average"] > zero + 0.05
-    assert measured["miou_multiplication"] == pytest.approx(fused["miou_multiplication"],
-                                                            abs=0.01)
-    alone = keyframe_map(frames[:1])
+    wrong = keyframe_map(frames, 1.0)  # its decoded depth about 8 % off
+    by_map = slam.elementwise_miou(wrong, measured_depth=False)["miou_multiplication"]
+    measured = slam.elementwise_miou(wrong, measured_depth=True)["miou_multiplication"]
+    assert measured > by_map + 0.05 and measured > zero_code_miou(wrong) + 0.05
+    alone = keyframe_map(frames[:1], 0.0)
     assert slam.elementwise_miou(alone, measured_depth=False)["miou_multiplication"] == \
         pytest.approx(zero_code_miou(alone), abs=1e-12)
