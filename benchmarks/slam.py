@@ -111,31 +111,41 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
 
 
 ELEMENTWISE = ("multiplication", "average")
+# the baseline's neighbour sets: every overlapping keyframe of the final map, or only those
+# the sliding window links (SlamConfig.link_neighbours before and after), as code fusion saw
+NEIGHBOURS = {"": None, "_links": SlamConfig().link_neighbours}
 
 
 def elementwise_miou(kmap, measured_depth: bool, min_overlap: float = 0.25) -> dict:
     """SemanticFusion-style fusion on the SLAM map, the baseline for ``miou_fused``: each
     keyframe's zero-code probabilities fused element-wise (label_fusion.elementwise_fusion)
-    with those of every keyframe that overlaps it (graph_builder.overlapping_pairs, earlier and
-    later ones), associated by the map's final poses and depths (the measured depth in RGB-D
-    mode, the optimised one in mono), occlusion-masked; mIoU pooled over the keyframes, as
-    miou_fused. It sees the whole final map, where code fusion saw each window as it came."""
+    with those of the keyframes that overlap it (graph_builder.overlapping_pairs), associated
+    by the map's final poses and depths (the measured depth in RGB-D mode, the optimised one in
+    mono), occlusion-masked; mIoU pooled over the keyframes, as miou_fused. ``miou_METHOD``
+    takes every overlapping keyframe, earlier and later: the whole final map, where code fusion
+    saw each window as it came; ``miou_METHOD_links`` only those within the window's links
+    (SlamConfig.link_neighbours keyframes before or after), the keyframes code fusion linked."""
     from scenecode_graph.graph_builder import overlapping_pairs
     from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
     pairs = overlapping_pairs(kmap, min_overlap=min_overlap)
-    acc = {m: SemanticAccumulator() for m in ELEMENTWISE}
+    position = {k: n for n, k in enumerate(kmap.indices)}
+    acc = {(m, s): SemanticAccumulator() for m in ELEMENTWISE for s in NEIGHBOURS}
     scored = False
     for kf in kmap:
         if kf.frame.labels is None or not kf.level(0).num_classes:
             continue
-        views = keyframe_views(kmap, [kf.index] + [b for a, b in pairs if a == kf.index],
-                               measured_depth=measured_depth and kf.frame.depth is not None)
-        for m in ELEMENTWISE:
-            labels = (elementwise_fusion(views, m).argmax(-1) + 1).astype(np.uint8)
-            acc[m].update(kf.frame.labels, labels)
+        for suffix, reach in NEIGHBOURS.items():
+            others = [b for a, b in pairs if a == kf.index and
+                      (reach is None or abs(position[b] - position[a]) <= reach)]
+            views = keyframe_views(kmap, [kf.index] + others,
+                                   measured_depth=measured_depth and kf.frame.depth is not None)
+            for m in ELEMENTWISE:
+                labels = (elementwise_fusion(views, m).argmax(-1) + 1).astype(np.uint8)
+                acc[m, suffix].update(kf.frame.labels, labels)
         scored = True
-    scores = {m: a.scores()["miou"] for m, a in acc.items()}  # NaN: no labelled pixel
-    return {f"miou_{m}": (v if scored and np.isfinite(v) else None) for m, v in scores.items()}
+    scores = {k: a.scores()["miou"] for k, a in acc.items()}  # NaN: no labelled pixel
+    return {f"miou_{m}{s}": (v if scored and np.isfinite(v) else None)
+            for (m, s), v in scores.items()}
 
 
 def median_scaled_depth(kmap):
@@ -178,7 +188,7 @@ def summarise(per_seq):
     for k in KEYS + ("ate_percent_of_length", "ate_sim3_percent_of_length", "tracking_fps",
                      "depth_abs_rel_zero_code_median_scaled",
                      "depth_abs_rel_optimised_median_scaled",
-                     *(f"miou_{m}" for m in ELEMENTWISE)):
+                     *(f"miou_{m}{s}" for m in ELEMENTWISE for s in NEIGHBOURS)):
         vals = [s[k] for s in per_seq if s.get(k) is not None]
         out[k] = float(np.mean(vals)) if vals else None
     zncc = [s["tracking_zncc_min"] for s in per_seq if s.get("tracking_zncc_min") is not None]
@@ -332,7 +342,8 @@ def _main(argv):
             print(f"{mode} seq {i}: ATE {f['ate_rmse_m']} m ({f['ate_percent_of_length']}% of "
                   f"length), depth {f['depth_abs_rel_zero_code']} -> {f['depth_abs_rel_optimised']}"
                   f", mIoU {f['miou_zero_code']} -> {f['miou_fused']} (multiplication "
-                  f"{f['miou_multiplication']}), {f['frames_per_second']} "
+                  f"{f['miou_multiplication']}, over the links {f['miou_multiplication_links']}), "
+                  f"{f['frames_per_second']} "
                   f"fps, tracking {f['tracking_fps']} fps", flush=True)
             if "refined" in m:
                 print(f"  refined: {m['refined']}", flush=True)

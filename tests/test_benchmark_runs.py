@@ -165,3 +165,29 @@ def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
     alone = keyframe_map(frames[:1], 0.0)
     assert slam.elementwise_miou(alone, measured_depth=False)["miou_multiplication"] == \
         pytest.approx(zero_code_miou(alone), abs=1e-12)
+
+
+def test_slam_elementwise_baseline_over_the_links_takes_only_near_keyframes(monkeypatch):
+    """miou_METHOD_links fuses each keyframe only with the keyframes within the window's links;
+    on a map of three overlapping keyframes with links of 1 it leaves out the pair 0-2."""
+    from scenecode_graph import label_fusion
+    from scenecode_graph.keyframes import KeyframeMap
+    from scenecode_graph.oracle import oracle_decoding
+    frames = list(SyntheticSequence(seed=3, num_frames=3, width=64, height=48, baseline="small"))
+    rng = np.random.default_rng(0)
+    kmap = KeyframeMap()
+    for f in frames:
+        kmap.add(f, oracle_decoding(f, rng, np.zeros(4), 1.5 * rng.normal(size=4)), f.pose,
+                 index=f.index)
+    fused, real = [], label_fusion.elementwise_fusion
+
+    def recording(views, method):
+        fused.append([v.levels[0] for v in views])
+        return real(views, method)
+    monkeypatch.setattr(label_fusion, "elementwise_fusion", recording)
+    monkeypatch.setitem(slam.NEIGHBOURS, "_links", 1)
+    slam.elementwise_miou(kmap, measured_depth=False)
+    ids = {id(kmap[k].levels[0]): k for k in kmap.indices}
+    # per keyframe: all its overlapping keyframes, then those within 1, each for two methods
+    assert [[ids[id(d)] for d in views] for views in fused[::2]] == [
+        [0, 1, 2], [0, 1], [1, 0, 2], [1, 0, 2], [2, 0, 1], [2, 1]]
