@@ -25,6 +25,8 @@ import numpy as np
 from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
 from scenecode_graph.errors import DataError, SceneCodeError, int_at_least
 from scenecode_graph.evaluation import evaluate_run
+from scenecode_graph.graph_builder import overlapping_pairs
+from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
 from scenecode_graph.metrics import (DepthAccumulator, SemanticAccumulator, median_scaled,
                                      trajectory_length)
 from scenecode_graph.slam import SemanticSlam, SlamConfig
@@ -125,9 +127,9 @@ def elementwise_miou(kmap, measured_depth: bool, min_overlap: float = 0.25) -> d
     takes every overlapping keyframe, earlier and later: the whole final map, where code fusion
     saw each window as it came; ``miou_METHOD_links`` only those within the window's links
     (SlamConfig.link_neighbours keyframes before or after), the keyframes code fusion linked."""
-    from scenecode_graph.graph_builder import overlapping_pairs
-    from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
     pairs = overlapping_pairs(kmap, min_overlap=min_overlap)
+    # one depth for the whole map: the measured one only where every keyframe has it
+    measured_depth = measured_depth and all(kf.frame.depth is not None for kf in kmap)
     position = {k: n for n, k in enumerate(kmap.indices)}
     acc = {(m, s): SemanticAccumulator() for m in ELEMENTWISE for s in NEIGHBOURS}
     scored = False
@@ -137,8 +139,7 @@ def elementwise_miou(kmap, measured_depth: bool, min_overlap: float = 0.25) -> d
         for suffix, reach in NEIGHBOURS.items():
             others = [b for a, b in pairs if a == kf.index and
                       (reach is None or abs(position[b] - position[a]) <= reach)]
-            views = keyframe_views(kmap, [kf.index] + others,
-                                   measured_depth=measured_depth and kf.frame.depth is not None)
+            views = keyframe_views(kmap, [kf.index] + others, measured_depth=measured_depth)
             for m in ELEMENTWISE:
                 labels = (elementwise_fusion(views, m).argmax(-1) + 1).astype(np.uint8)
                 acc[m, suffix].update(kf.frame.labels, labels)

@@ -170,7 +170,6 @@ def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
 def test_slam_elementwise_baseline_over_the_links_takes_only_near_keyframes(monkeypatch):
     """miou_METHOD_links fuses each keyframe only with the keyframes within the window's links;
     on a map of three overlapping keyframes with links of 1 it leaves out the pair 0-2."""
-    from scenecode_graph import label_fusion
     from scenecode_graph.keyframes import KeyframeMap
     from scenecode_graph.oracle import oracle_decoding
     frames = list(SyntheticSequence(seed=3, num_frames=3, width=64, height=48, baseline="small"))
@@ -179,12 +178,12 @@ def test_slam_elementwise_baseline_over_the_links_takes_only_near_keyframes(monk
     for f in frames:
         kmap.add(f, oracle_decoding(f, rng, np.zeros(4), 1.5 * rng.normal(size=4)), f.pose,
                  index=f.index)
-    fused, real = [], label_fusion.elementwise_fusion
+    fused, real = [], slam.elementwise_fusion
 
     def recording(views, method):
         fused.append([v.levels[0] for v in views])
         return real(views, method)
-    monkeypatch.setattr(label_fusion, "elementwise_fusion", recording)
+    monkeypatch.setattr(slam, "elementwise_fusion", recording)
     monkeypatch.setitem(slam.NEIGHBOURS, "_links", 1)
     slam.elementwise_miou(kmap, measured_depth=False)
     ids = {id(kmap[k].levels[0]): k for k in kmap.indices}

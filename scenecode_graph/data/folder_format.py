@@ -141,9 +141,10 @@ MILLIMETRE_SUSPECT_M = 1.0
 
 def _warn_if_millimetres(depth: np.ndarray, factor: float, path: Path) -> None:
     valid = depth[depth > 0]
-    if factor != 1000 and valid.size and float(np.median(valid)) < MILLIMETRE_SUSPECT_M:
+    median = float(np.median(valid)) if valid.size else np.inf
+    if factor != 1000 and median < MILLIMETRE_SUSPECT_M:
         import warnings
-        warnings.warn(f"{path}: median depth {float(np.median(valid)):.2f} m with depth_factor "
+        warnings.warn(f"{path}: median depth {median:.2f} m with depth_factor "
                       f"{factor:g}: if this depth is in millimetres (Kinect, 7-Scenes, "
                       f"ScanNet), set \"depth_factor\": 1000 in camera.json", stacklevel=3)
 
