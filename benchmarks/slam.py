@@ -43,28 +43,34 @@ REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_ab
 
 
 def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
-                backend: str = "window") -> SlamConfig:
+                backend: str = "window",
+                semantic_prior_sigma: Optional[float] = None) -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
-    default, see benchmarks/README); ``backend``: SlamConfig.backend."""
+    default, see benchmarks/README); ``backend``: SlamConfig.backend;
+    ``semantic_prior_sigma``: the mapping's zero-code prior on the semantic codes
+    (GraphConfig.semantic_prior_sigma; None: the default)."""
     config = SlamConfig(rgbd=rgbd, backend=backend)
-    if photometric_occlusion is None:
-        return config
     graph = config.mapping.graph
-    photometric = graph.photometric.with_(occlusion_threshold=photometric_occlusion)
-    return replace(config, mapping=replace(config.mapping,
-                                           graph=replace(graph, photometric=photometric)))
+    if photometric_occlusion is not None:
+        graph = replace(graph, photometric=graph.photometric.with_(
+            occlusion_threshold=photometric_occlusion))
+    if semantic_prior_sigma is not None:
+        graph = replace(graph, semantic_prior_sigma=semantic_prior_sigma)
+    return replace(config, mapping=replace(config.mapping, graph=graph))
 
 
 def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
-                 photometric_occlusion: Optional[float] = None, backend: str = "window"):
+                 photometric_occlusion: Optional[float] = None, backend: str = "window",
+                 semantic_prior_sigma: Optional[float] = None):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
-    slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend))
-    track_s, mapping, zncc, rejected = [], [], [], 0
+    slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend,
+                                           semantic_prior_sigma))
+    track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -73,6 +79,7 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
             if r.tracking is not None:  # every frame but the first keyframe
                 if r.tracking.ok:
                     zncc.append(r.tracking.zncc)
+                    retried += r.tracking.attempts > 1
                 else:
                     rejected += 1
             if r.is_keyframe and r.mapping:
@@ -96,11 +103,13 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
     m.update(elementwise_miou(slam.kmap, measured_depth=rgbd))
     m.update({"seed": seed, "tracking_fps": 1.0 / float(np.median(track_s)) if track_s else None,
               "keyframes": len(slam.kmap), "tracked_frames": len(slam.trajectory),
-              # how close the accepted frames came to the tracker's ZNCC test, and how many it
-              # or the other tests refused (TrackingConfig)
+              # how close the accepted frames came to the tracker's ZNCC test, how many it or
+              # the other tests refused (TrackingConfig), and how many were accepted only on
+              # the retry from the last good pose, their first start refused
               "tracking_zncc_min": min(zncc) if zncc else None,
               "tracking_zncc_median": float(np.median(zncc)) if zncc else None,
-              "tracking_rejections": rejected, "mapping": mapping})
+              "tracking_rejections": rejected, "tracking_retries_accepted": retried,
+              "mapping": mapping})
     if refine:  # the same run, then one global refinement (SemanticSlam.refine)
         t1 = time.perf_counter()
         with warnings.catch_warnings():
@@ -196,6 +205,9 @@ def summarise(per_seq):
     out["tracking_zncc_min"] = min(zncc) if zncc else None  # the lowest over all sequences
     counted = [s["tracking_rejections"] for s in per_seq if "tracking_rejections" in s]
     out["tracking_rejections"] = sum(counted) if counted else None  # None: runs before s19
+    counted = [s["tracking_retries_accepted"] for s in per_seq
+               if "tracking_retries_accepted" in s]
+    out["tracking_retries_accepted"] = sum(counted) if counted else None  # None: before s21
     by_window = defaultdict(list)
     for s in per_seq:
         for w, _, ms in s["mapping"]:
@@ -229,7 +241,7 @@ def plot(results, path: Path):
 
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
-              "photometric_occlusion": None, "model": "shipped"}
+              "photometric_occlusion": None, "semantic_prior_sigma": None, "model": "shipped"}
 
 
 def read_part(path: Path) -> dict:
@@ -312,6 +324,9 @@ def _main(argv):
     p.add_argument("--backend", choices=("window", "isam2"), default="window",
                    help="mapping backend (SlamConfig.backend): the sliding window (default) or "
                         "one incremental iSAM2 over the whole map")
+    p.add_argument("--semantic-prior-sigma", type=float, default=None, metavar="SIGMA",
+                   help="the mapping's zero-code prior sigma on the semantic codes "
+                        "(GraphConfig.semantic_prior_sigma; default: the library's)")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -323,9 +338,13 @@ def _main(argv):
         return merge(args.merge, args.result_name)
     try:  # the mapping config of every mode, checked before the model is loaded
         for mode in args.modes:
-            slam_config(mode == "rgbd", args.photometric_occlusion, args.backend)
+            slam_config(mode == "rgbd", args.photometric_occlusion, args.backend,
+                        args.semantic_prior_sigma)
     except SceneCodeError as exc:
-        p.error(f"--photometric-occlusion {args.photometric_occlusion}: {exc}")
+        given = [f"{flag} {value}" for flag, value in (
+            ("--photometric-occlusion", args.photometric_occlusion),
+            ("--semantic-prior-sigma", args.semantic_prior_sigma)) if value is not None]
+        p.error(f"{', '.join(given) or 'the default config'}: {exc}")
     from networks import load_model
     model = load_model(args.model)
     t0 = time.time()
@@ -336,7 +355,8 @@ def _main(argv):
             m = run_sequence(model, args.first_seed + i, args.frames, args.baseline,
                              mode == "rgbd", refine=args.final_refinement,
                              photometric_occlusion=args.photometric_occlusion,
-                             backend=args.backend)
+                             backend=args.backend,
+                             semantic_prior_sigma=args.semantic_prior_sigma)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -352,6 +372,7 @@ def _main(argv):
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
+           "semantic_prior_sigma": args.semantic_prior_sigma,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import gtsam
+import numpy as np
 
 from factors import (CodePriorFactor, DepthMeasurementFactor, FixedAssociationSemanticFactor,
                      GeometricFactor, LabelPriorFactor, PhotometricFactor, ResidualConfig,
                      SemanticFactor)
 
+from .errors import check_config
 from .geometry import correspondences, downsample_depth, relative_pose
 from .keyframes import KeyframeMap
 from .keys import prior_at
@@ -58,6 +60,20 @@ class GraphConfig:
     # optional label-space prior (LabelPriorFactor) on each keyframe's semantic code in the
     # stages with semantics: keeps its labels near its own zero-code prediction
     label_prior: Optional[ResidualConfig] = None
+
+    def __post_init__(self):
+        # checked here, where the setting is made, not at the first factor a solve builds
+        check_config("GraphConfig", "level", self.level,
+                     isinstance(self.level, (int, np.integer)) and self.level >= 0,
+                     "an integer >= 0")
+        for name in ("depth_prior_sigma", "semantic_prior_sigma", "gauge_sigma", "fixed_sigma"):
+            value = getattr(self, name)
+            check_config("GraphConfig", name, value,
+                         isinstance(value, (int, float, np.number)) and bool(
+                             np.isfinite(value) and value > 0), "finite and positive")
+        check_config("GraphConfig", "min_overlap", self.min_overlap,
+                     isinstance(self.min_overlap, (int, float, np.number))
+                     and bool(0 <= self.min_overlap <= 1), "in [0, 1]")
 
 
 class KeyframeGraph(gtsam.NonlinearFactorGraph):

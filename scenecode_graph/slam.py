@@ -258,6 +258,7 @@ class SemanticSlam:
             retry = self.tracker.track(*args, self._last_pose)
             if retry.ok or retry.cost < result.cost:
                 result = retry
+            result = replace(result, attempts=2)
         return result
 
     def _notify(self, report):

@@ -75,6 +75,9 @@ class TrackingResult:
     # ZNCC of the keyframe and the frame warped to it, at the last of TrackingConfig.levels
     # (NaN: nothing to correlate, or a pose already rejected by a test before it: not computed)
     zncc: float = float("nan")
+    # tracker runs this frame took: 2 when SemanticSlam retried from the last good pose after
+    # the first start was refused (the result is then the retry's, accepted or not)
+    attempts: int = 1
 
 
 class Tracker:

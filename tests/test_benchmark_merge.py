@@ -1,6 +1,7 @@
 """benchmarks.slam: --merge joins parts of one mode on different seeds, not overwriting them;
 its config options reach SLAM."""
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -46,6 +47,17 @@ def test_a_failed_sequence_is_counted_not_hidden_in_the_means(capsys):
     assert slam.summarise([ok])["failed_seeds"] == []
 
 
+def test_tracking_counts_are_summed_over_the_sequences_that_record_them():
+    seqs = [_part(seed, 0.4)["modes"]["mono"]["sequences"][0] for seed in (1, 2, 3)]
+    for seq, rejections, retries in zip(seqs, (0, 2, 1), (1, 2, None)):
+        seq["tracking_rejections"] = rejections
+        if retries is not None:  # the third as recorded before the retry count existed
+            seq["tracking_retries_accepted"] = retries
+    out = slam.summarise(seqs)
+    assert (out["tracking_rejections"], out["tracking_retries_accepted"]) == (3, 3)
+    assert slam.summarise(seqs[2:])["tracking_retries_accepted"] is None  # not a 0
+
+
 def test_merge_of_two_modes_keeps_both(results_dir):
     (results_dir / "m.json").write_text(json.dumps(_part(1, 0.4)))
     (results_dir / "r.json").write_text(json.dumps(_part(1, 0.2, mode="rgbd")))
@@ -61,6 +73,7 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     (lambda b: b["modes"]["mono"]["sequences"][0].update(refined={}), "mixes runs"),
     (lambda b: b.update(backend="isam2"), "differ in backend"),  # a: before the key, window
     (lambda b: b.update(photometric_occlusion=0.1), "differ in photometric_occlusion"),
+    (lambda b: b.update(semantic_prior_sigma=0.2), "differ in semantic_prior_sigma"),
     (lambda b: b.update(model="runs/x/model.pt"), "differ in model"),
     (lambda b: b["modes"]["mono"]["sequences"][0].pop("seed"), "do not all record their seed"),
 ])
@@ -80,6 +93,16 @@ def test_photometric_occlusion_option_reaches_the_mapping_config_and_is_off_by_d
     photometric = config.mapping.graph.photometric
     assert (photometric.occlusion_threshold, photometric.occlusion_weight) == (0.1, 0.1)
     assert config.rgbd and photometric.stride == slam.SlamConfig().mapping.graph.photometric.stride
+
+
+def test_semantic_prior_sigma_option_reaches_the_mapping_config_and_nothing_else():
+    default = slam.SlamConfig()
+    assert slam.slam_config(True) == slam.SlamConfig(rgbd=True)
+    config = slam.slam_config(True, None, "window", 0.2)
+    assert config.mapping.graph.semantic_prior_sigma == 0.2
+    assert replace(config.mapping.graph, semantic_prior_sigma=0.05) == default.mapping.graph
+    both = slam.slam_config(False, 0.1, "window", 0.2).mapping.graph  # the two options combine
+    assert both.photometric.occlusion_threshold == 0.1 and both.semantic_prior_sigma == 0.2
 
 
 def test_backend_option_reaches_the_slam_config_and_is_the_window_by_default():

@@ -68,15 +68,15 @@ def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
     length = sum(np.linalg.norm(a.between(b).translation()) for a, b in zip(poses, poses[1:]))
     assert m["trajectory_length_m"] == pytest.approx(length)
     assert (m["seed"], m["tracked_frames"]) == (seed, 8) and m["keyframes"] >= 1
-    assert m["tracking_rejections"] == 0
+    assert m["tracking_rejections"] == 0 and m["tracking_retries_accepted"] == 0
     assert 0.6 <= m["tracking_zncc_min"] <= m["tracking_zncc_median"] <= 1.0
     assert m["ate_percent_of_length"] == pytest.approx(100 * m["ate_rmse_m"] / length)
     assert m["ate_rmse_sim3_m"] <= m["ate_rmse_m"] + 1e-12  # Sim3 has one freedom more
     summary = slam.summarise([m])
     assert (summary["sequences_averaged"], summary["failed_seeds"]) == (1, [])
     assert summary["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])
-    assert (summary["tracking_zncc_min"], summary["tracking_rejections"]) == (
-        m["tracking_zncc_min"], 0)
+    assert (summary["tracking_zncc_min"], summary["tracking_rejections"],
+            summary["tracking_retries_accepted"]) == (m["tracking_zncc_min"], 0, 0)
 
 
 def test_tracking_accept_counts_each_track_once_and_zncc_only_removes():

@@ -5,6 +5,7 @@ from dataclasses import replace
 import pytest
 
 from scenecode_graph.errors import ConfigError
+from scenecode_graph.graph_builder import GraphConfig
 from scenecode_graph.label_fusion import FusionConfig
 from scenecode_graph.slam import SlamConfig
 from scenecode_graph.solver import SolverConfig
@@ -42,6 +43,23 @@ def test_slam_config_checks_levels_against_the_pyramid():
         SlamConfig(pyramid_levels=3)  # the default tracking starts at level 3
     with pytest.raises(ConfigError, match="tracking.levels"):
         SlamConfig(tracking=TrackingConfig(levels=()))
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("semantic_prior_sigma", 0.0, "finite and positive"),
+    ("semantic_prior_sigma", -0.05, "finite and positive"),
+    ("depth_prior_sigma", float("nan"), "finite and positive"),
+    ("gauge_sigma", float("inf"), "finite and positive"),
+    ("fixed_sigma", "1e-6", "finite and positive"),
+    ("level", -1, "an integer >= 0"),
+    ("level", 1.5, "an integer >= 0"),
+    ("min_overlap", 1.5, r"in \[0, 1\]"),
+])
+def test_graph_config_refuses_out_of_range_values(field, value, expected):
+    # refused where the setting is made, not at the first factor of a solve
+    with pytest.raises(ConfigError, match=f"GraphConfig: {field} must be {expected}, got"):
+        GraphConfig(**{field: value})
+    GraphConfig(semantic_prior_sigma=1, min_overlap=0)  # an int sigma and a zero overlap are fine
 
 
 @pytest.mark.parametrize("field, value", [

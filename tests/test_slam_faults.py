@@ -90,6 +90,8 @@ def test_a_failed_first_try_is_not_repeated_from_the_same_start():
     assert per_frame == [0, 1, 1, 1, 2]
     assert reports[1].pose is None and reports[4].pose is None
     assert all(reports[k].tracking.ok for k in (2, 3))
+    # the reports say how many starts each frame took: frame 4's retry is counted
+    assert [r.tracking.attempts for r in reports[1:]] == [1, 1, 1, 2]
 
 
 def test_the_retry_from_the_last_good_pose_recovers_a_camera_that_stopped():
@@ -106,6 +108,7 @@ def test_the_retry_from_the_last_good_pose_recovers_a_camera_that_stopped():
     assert len(last) == 2
     (guess, first), (start, retry) = last
     assert not first.ok and retry.ok and reports[11].tracking.ok
+    assert reports[11].tracking.attempts == 2 and reports[2].tracking.attempts == 1
     assert rotation_error_deg(guess, start) > 60  # the guess ran on over the lost frames
     true = frames[0].pose.between(frames[11].pose)
     assert rotation_error_deg(dict((i, p) for i, _, p in slam.trajectory)[11], true) < 0.5
