@@ -43,7 +43,8 @@ for the factor errors, then disabled again so frame data does not carry a stale 
 
 The factor graph is drawn as a bipartite graph, the usual factor-graph picture: rerun's
 GraphEdges join exactly two nodes while a factor may join several variables, so each factor is
-a node of its own (small, coloured and labelled by its type, e.g. 'photometric') with an edge to
+a node of its own (small, coloured by its type and labelled by it, with its error where
+known, e.g. 'photometric 41.2'; its id, shown on hover, names its variables) with an edge to
 each of its variables. Variables are the larger nodes 'x3', 'd3', 's3' (pose, depth code,
 semantic code of keyframe 3), placed in rows by kind and in columns by keyframe index.
 """
@@ -75,7 +76,9 @@ _FACTOR_COLOURS = [(219, 68, 55), (171, 71, 188), (0, 172, 193), (255, 112, 67),
                    (124, 179, 66), (92, 107, 192), (141, 110, 99), (120, 144, 156)]
 
 Node = Union[str, Tuple[str, str]]
-Factor = Tuple[str, str, Sequence[str]]  # (factor id, factor type, variable ids)
+# (factor id, factor type, variable ids), or with a 4th element: the factor's error, shown in
+# its label
+Factor = Union[Tuple[str, str, Sequence[str]], Tuple[str, str, Sequence[str], float]]
 
 
 def _entity_path(name) -> str:
@@ -92,15 +95,21 @@ def _split_symbol(node_id: str) -> Tuple[str, int]:
 
 
 def graph_elements(graph: gtsam.NonlinearFactorGraph,
-                   factor_types: Optional[Sequence[str]] = None
-                   ) -> Tuple[List[str], List[Factor]]:
+                   factor_types: Optional[Sequence[str]] = None,
+                   values: Optional[gtsam.Values] = None) -> Tuple[List[str], List[Factor]]:
     """Variables and factors of a gtsam graph in ``log_graph``'s form.
 
     ``factor_types[i]`` names factor i's type (CustomFactors all share one C++ class, so the
-    builder that made them knows their type best); default: the factor's class name.
+    builder that made them knows their type best); default: the factor's class name. A
+    factor's id is its type and variables, e.g. 'photometric(x3,x5,d3)' (a pairwise dense
+    factor's depth code is that of the keyframe it warps from), '#2' on for a second such
+    factor: the same factor keeps its id from one update's graph to the next. With ``values``
+    each factor also carries its error there (gtsam's 0.5 |whitened r|^2, robust loss
+    applied), which ``log_graph`` shows in its label.
     """
     nodes: Dict[str, None] = {}
     factors: List[Factor] = []
+    seen: Dict[str, int] = {}
     for i in range(graph.size()):
         f = graph.at(i)
         if f is None:  # removed factors leave a null slot
@@ -109,7 +118,12 @@ def graph_elements(graph: gtsam.NonlinearFactorGraph,
         for n in names:
             nodes.setdefault(n)
         kind = factor_types[i] if factor_types is not None else type(f).__name__
-        factors.append((f"f{i}", kind, names))
+        fid = f"{kind}({','.join(names)})"
+        seen[fid] = seen.get(fid, 0) + 1
+        if seen[fid] > 1:
+            fid += f"#{seen[fid]}"
+        factors.append((fid, kind, names) if values is None else
+                       (fid, kind, names, float(f.error(values))))
     return list(nodes), factors
 
 
@@ -398,7 +412,8 @@ class RerunLogger:
         return self._factor_colour[kind]
 
     def log_graph(self, nodes: Iterable[Node], edges: Iterable[Factor]) -> None:
-        """Variables ('x3' or ('x3', label)) and factors ((id, type, [variable ids])).
+        """Variables ('x3' or ('x3', label)) and factors ((id, type, [variable ids]), or
+        (id, type, [variable ids], error): labelled 'type error', e.g. 'photometric 41.2').
 
         Variables that factors name but ``nodes`` does not are added. See the module docstring
         for the drawing (one node per factor, edges to its variables).
@@ -412,8 +427,12 @@ class RerunLogger:
             if nid not in var_labels:
                 var_ids.append(nid)
             var_labels[nid] = label
-        factors = [(str(fid), str(kind), [str(v) for v in vs]) for fid, kind, vs in edges]
-        for _, _, vs in factors:
+        factors = []
+        for edge in edges:
+            fid, kind, vs = edge[:3]
+            label = str(kind) if len(edge) < 4 else f"{kind} {float(edge[3]):.3g}"
+            factors.append((str(fid), str(kind), [str(v) for v in vs], label))
+        for _, _, vs, _ in factors:
             for v in vs:
                 if v not in var_labels:
                     var_ids.append(v)
@@ -431,7 +450,7 @@ class RerunLogger:
             positions.append(pos[v])
         # factors sharing the same variables are fanned out so they do not sit on each other
         seen: Dict[Tuple[str, ...], int] = {}
-        for fid, kind, vs in factors:
+        for fid, kind, vs, label in factors:
             if fid in var_labels:
                 raise DataError(f"factor id {fid!r} is also a variable id")
             sig = tuple(sorted(vs))
@@ -441,7 +460,7 @@ class RerunLogger:
             offset = np.array([18.0 * k, 55.0 + 18.0 * k]) if len(vs) == 1 else \
                 np.array([0.0, 30.0 + 18.0 * k])
             ids.append(fid)
-            labels.append(kind)
+            labels.append(label)
             colours.append(self._type_colour(kind))
             radii.append(6.0)
             positions.append(centre + offset)

@@ -329,7 +329,9 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
             changed = sorted(set(keyframes_moved_by(stages)) | set(changed))
             # the incremental backend's iSAM2 holds the marginals itself (no Marginals rebuild)
             update_uncertainty(slam.kmap, final, changed, marginals=stages[-1].marginals)
-            nodes, edges = graph_elements(final, [final.kind(i) for i in range(final.size())])
+            # each factor with its error at the update's result (cached by the dense factors)
+            nodes, edges = graph_elements(final, [final.kind(i) for i in range(final.size())],
+                                          slam.kmap.values)
             logger.log_graph(nodes, edges)
         for i in changed:
             log_keyframe(slam, i)

@@ -80,7 +80,7 @@ def test_graph_nodes_and_edges_are_bipartite(tmp_path):
     graph.add(gtsam.PriorFactorVector(D(1), np.zeros(4), gtsam.noiseModel.Isotropic.Sigma(4, 1)))
     nodes, factors = graph_elements(graph, ["prior", "between", "zero_code"])
     assert nodes == ["x0", "x1", "d1"]
-    assert factors[1] == ("f1", "between", ["x0", "x1"])
+    assert factors[1] == ("between(x0,x1)", "between", ["x0", "x1"])
     log = RerunLogger(f"save:{target}")
     log.log_graph(nodes + [str("s1")], factors)
     assert log.close() == target
@@ -89,10 +89,40 @@ def test_graph_nodes_and_edges_are_bipartite(tmp_path):
     node_ids = rb.column("GraphNodes:node_ids").to_pylist()[0]
     labels = rb.column("GraphNodes:labels").to_pylist()[0]
     edges = rb.column("GraphEdges:edges").to_pylist()[0]
-    assert node_ids == ["x0", "x1", "d1", "s1", "f0", "f1", "f2"]
+    assert node_ids == ["x0", "x1", "d1", "s1", "prior(x0)", "between(x0,x1)", "zero_code(d1)"]
     assert labels[4:] == ["prior", "between", "zero_code"]
     pairs = {(e["first"], e["second"]) for e in edges}
-    assert pairs == {("f0", "x0"), ("f1", "x0"), ("f1", "x1"), ("f2", "d1")}
+    assert pairs == {("prior(x0)", "x0"), ("between(x0,x1)", "x0"), ("between(x0,x1)", "x1"),
+                     ("zero_code(d1)", "d1")}
+
+
+def test_graph_factors_carry_their_errors_and_keep_their_ids_across_graphs(tmp_path):
+    from rerun.chunk import RrdReader
+    unit = gtsam.noiseModel.Isotropic.Sigma(4, 1.0)
+
+    def graph_of(n_priors):
+        g = gtsam.NonlinearFactorGraph()
+        for _ in range(n_priors):  # the same factor twice: told apart by '#2'
+            g.add(gtsam.PriorFactorVector(D(1), np.zeros(4), unit))
+        g.add(gtsam.PriorFactorVector(D(2), np.ones(4), unit))
+        return g
+    values = gtsam.Values()
+    values.insert(D(1), np.full(4, 2.0))
+    values.insert(D(2), np.ones(4))
+    _, one = graph_elements(graph_of(1), values=values)
+    _, two = graph_elements(graph_of(2), ["code_prior"] * 3, values)
+    assert [f[0] for f in two] == ["code_prior(d1)", "code_prior(d1)#2", "code_prior(d2)"]
+    assert one[-1][0] == "PriorFactorVector(d2)"  # the class name without types
+    # gtsam's error 0.5 |r|^2: r = 2 in each of 4 rows -> 8; the prior at its value -> 0
+    assert [f[3] for f in two] == pytest.approx([8.0, 8.0, 0.0])
+    target = tmp_path / "e.rrd"
+    log = RerunLogger(f"save:{target}")
+    log.log_graph([], two)
+    log.close()
+    rb = [c for c in RrdReader(str(target)).stream()
+          if c.entity_path == "/factor_graph"][0].to_record_batch()
+    labels = rb.column("GraphNodes:labels").to_pylist()[0]
+    assert labels == ["d1", "d2", "code_prior 8", "code_prior 8", "code_prior 0"]
 
 
 def test_disabled_and_bad_targets(tmp_path):

@@ -51,6 +51,19 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
             frames[chunk.entity_path] |= set(chunk.to_record_batch().column("frame").to_pylist())
     assert None not in frames["/factor_errors/joint/total"]
     assert frames["/factor_errors/joint/total"] == frames["/factor_graph"] != set()
+    # the graph view labels each factor with its error at the update's result: at the last
+    # update they add up to the joint stage's final error (labels have 3 significant digits)
+    graph_chunks = [c.to_record_batch() for c in RrdReader(str(rrd)).stream()
+                    if c.entity_path == "/factor_graph"]
+    last = graph_chunks[-1]
+    labels = [lab for lab in last.column("GraphNodes:labels").to_pylist()[-1] if " " in lab]
+    kinds = {lab.split(" ")[0] for lab in labels}
+    assert {"photometric", "geometric", "semantic", "code_prior"} <= kinds, kinds
+    joint = [c.to_record_batch() for c in RrdReader(str(rrd)).stream()
+             if c.entity_path == "/factor_errors/joint/total"]
+    final_error = joint[-1].column("Scalars:scalars").to_pylist()[-1][0]
+    assert sum(float(lab.split(" ")[1]) for lab in labels) == pytest.approx(final_error,
+                                                                           rel=1e-2)
     assert not list(tmp_path.glob(".*")), "no temporary files left behind"
     # nor where the atomic writers put theirs, beside their files; the lock file and the
     # run's marker stay
