@@ -470,6 +470,28 @@ class RerunLogger:
                                    positions=np.asarray(positions, np.float32), show_labels=True),
                      rr.GraphEdges(links, graph_type="undirected"))
 
+    def log_factor_graph(self, graph: gtsam.NonlinearFactorGraph,
+                         values: Optional[gtsam.Values] = None) -> None:
+        """``graph`` drawn by ``log_graph``, its factors named by type where the graph records
+        them (graph_builder.KeyframeGraph), each with its error at ``values`` if given."""
+        if self.rec is None:  # the errors are not computed for nothing
+            return
+        kinds = ([graph.kind(i) for i in range(graph.size())] if hasattr(graph, "kind")
+                 else None)
+        self.log_graph(*graph_elements(graph, kinds, values))
+
+    def log_stage_errors(self, stage: str, iteration: int, values: gtsam.Values, error: float,
+                         graph: gtsam.NonlinearFactorGraph) -> None:
+        """A mapping.StageCallback: the stage's error at one optimiser iteration, in all and by
+        factor type (``factor_errors/STAGE/total``, ``factor_errors/STAGE/KIND``), at the next
+        step of the run's one iteration counter (not the stage's own ``iteration``)."""
+        if self.rec is None:
+            return
+        from .graph_builder import errors_by_kind
+        parts = errors_by_kind(graph, values)
+        self.log_factor_errors(None, {f"{stage}/total": error,
+                                      **{f"{stage}/{k}": e for k, e in parts.items()}})
+
     def log_factor_errors(self, iteration: Optional[int], errors: Mapping[str, float]) -> None:
         """Each factor's error at an optimiser iteration (None: the next of a global counter)."""
         if self.rec is None:

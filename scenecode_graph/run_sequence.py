@@ -291,17 +291,10 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
     """run_into's work, logging to ``logger``."""
     from .evaluation import evaluate_run_explained
-    from .graph_builder import errors_by_kind
-    from .rerun_log import graph_elements
     from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
 
     frames_by_index = {}
-
-    def on_stage(stage, it, values, err, graph):
-        parts = errors_by_kind(graph, values) if logger.enabled else {}
-        logger.log_factor_errors(None, {f"{stage}/total": err,
-                                        **{f"{stage}/{k}": e for k, e in parts.items()}})
 
     def on_frame(slam, report):
         frame = frames_by_index[report.index]
@@ -330,16 +323,15 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
             # the incremental backend's iSAM2 holds the marginals itself (no Marginals rebuild)
             update_uncertainty(slam.kmap, final, changed, marginals=stages[-1].marginals)
             # each factor with its error at the update's result (cached by the dense factors)
-            nodes, edges = graph_elements(final, [final.kind(i) for i in range(final.size())],
-                                          slam.kmap.values)
-            logger.log_graph(nodes, edges)
+            logger.log_factor_graph(final, slam.kmap.values)
         for i in changed:
             log_keyframe(slam, i)
         write_outputs(out, slam, frames_by_index, keyframes=changed)
         # the frames as tracked are the white strip (log_frame); this one follows the map
         logger.log_trajectory("optimised", [p for _, _, p in slam.trajectory])
 
-    slam = SemanticSlam(decoder, config, on_frame=on_frame, stage_callback=on_stage)
+    slam = SemanticSlam(decoder, config, on_frame=on_frame,
+                        stage_callback=logger.log_stage_errors)
     progress = None
     if not args.quiet:
         from tqdm import tqdm

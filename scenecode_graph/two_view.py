@@ -12,6 +12,11 @@ than ``min_overlap`` of either view lands in the other are reported in ``faults`
 ``two_view.json``), with a warning, not hidden.
 
     python -m scenecode_graph.two_view IMAGE_A IMAGE_B [--hfov 60] [--out DIR]
+                                       [--rerun save:FILE.rrd|spawn|connect[:URL]|off]
+
+The rerun recording (by default ``OUT/two_view.rrd``) holds both views as keyframes 0 and 1
+(image, pose, optimised depth and labels), each stage's error per iteration in all and by
+factor type, and the last stage's factor graph with each factor's error, as run_sequence's.
 """
 from __future__ import annotations
 
@@ -32,8 +37,8 @@ from .errors import DataError, run_cli, show_defaults
 from .geometry import PinholeCamera, rotation_angle_deg
 from .graph_builder import overlap
 from .keyframes import KeyframeMap
-from .mapping import MappingConfig, StageReport, optimise_map
-from .outputs import summary_has
+from .mapping import MappingConfig, StageCallback, StageReport, optimise_map
+from .outputs import partial_recording_path, summary_has
 from .tracking import Tracker, TrackingConfig
 
 
@@ -53,8 +58,10 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
                  config: MappingConfig = MappingConfig(),
                  initial_T_ba: Optional[gtsam.Pose3] = None,
                  pose_a: Optional[gtsam.Pose3] = None,
-                 align: bool = True) -> TwoViewResult:
-    """Estimate T_BA, both depth codes and both semantic codes from two frames.
+                 align: bool = True,
+                 callback: Optional[StageCallback] = None) -> TwoViewResult:
+    """Estimate T_BA, both depth codes and both semantic codes from two frames (``callback``:
+    optimise_map's, called at every iteration of every stage).
 
     With ``align`` (the default) the starting motion (identity, or ``initial_T_ba``) is first
     refined coarse to fine by the tracker (photometric, on A's zero-code depth), as SLAM's
@@ -82,7 +89,7 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
     kmap = KeyframeMap()
     kmap.add(frame_a, decodings[0], pose_a, index=0)
     kmap.add(frame_b, decodings[1], pose_b, index=1)
-    reports = optimise_map(kmap, [(0, 1), (1, 0)], config, gauge=0)
+    reports = optimise_map(kmap, [(0, 1), (1, 0)], config, gauge=0, callback=callback)
     faults += [f"{r.stage}: {f}" for r in reports for f in r.faults]
     seen = min(overlap(kmap, 0, 1), overlap(kmap, 1, 0))
     if seen < config.graph.min_overlap:
@@ -111,7 +118,9 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.image_io import read_rgb
-    from .outputs import clear_previous_outputs, output_folder_lock, previous_outputs
+    from .outputs import (check_out_folder, clear_previous_outputs, output_folder_lock,
+                          previous_outputs)
+    from .rerun_log import RerunLogger, check_target
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -125,6 +134,9 @@ def _main(argv=None) -> int:
                         help="intrinsics of the input images (instead of --hfov)")
     p.add_argument("--solver", choices=("lm", "isam2"), default="lm")
     p.add_argument("--out", default="outputs/two_view")
+    p.add_argument("--rerun", default=None, metavar="TARGET",
+                   help=f"save:FILE.rrd | spawn | connect[:URL] | off "
+                        f"(default: save:OUT/{RECORDING})")
     args = show_defaults(p).parse_args(argv)
     model = load_model(args.model)
     frames, sizes = [], []
@@ -141,19 +153,44 @@ def _main(argv=None) -> int:
                       .resized(model.config.width, model.config.height))
     config = MappingConfig()
     config.solver.method = args.solver
-    # the folder is checked (and held) before the work: a bad --out costs no optimisation
+    # the folder and the rerun target (inside it by default) are checked, and the folder held,
+    # before the work: a bad --out or --rerun costs no optimisation
+    check_out_folder(args.out)
+    target = (None if args.rerun == "off" else
+              args.rerun or f"save:{Path(args.out) / RECORDING}")
+    if target is not None:
+        check_target(target)
     with output_folder_lock(args.out, "two_view") as out:
         previous_outputs(out, "two_view", OUTPUTS, **MINE)  # someone else's: refused now
-        result = two_view_sfm(model, frames[0], frames[1], config)
-        # the last run's files go only now, and all of them: its two_view.json beside this
-        # run's PNGs would look complete if the writing stopped part way
-        clear_previous_outputs(out, "two_view", OUTPUTS, **MINE)
-        write_two_view_outputs(out, result)
+        # a save target's recording is moved into place complete when the run ends (kept as
+        # two_view.partial.rrd if it fails)
+        with RerunLogger(target, app_id="scenecode_graph.two_view") as logger:
+            logger.set_frame(0)
+            result = two_view_sfm(model, frames[0], frames[1], config,
+                                  callback=logger.log_stage_errors)
+            # the last run's files go only now, and all of them: its two_view.json beside
+            # this run's PNGs would look complete if the writing stopped part way
+            clear_previous_outputs(out, "two_view", OUTPUTS, keep=logger.temp_file, **MINE)
+            write_two_view_outputs(out, result)
+            log_two_view(logger, result)
     return 0
 
 
+def log_two_view(logger, result: TwoViewResult) -> None:
+    """Both views as keyframes 0 and 1 (image, pose, optimised depth and labels) and the last
+    stage's factor graph with each factor's error at the result."""
+    for i in (0, 1):
+        frame = result.kmap[i].frame
+        logger.log_keyframe(i, frame.rgb, frame.camera, result.kmap.pose(i),
+                            result.kmap.depth(i), result.kmap.labels(i))
+    if result.reports:
+        logger.log_factor_graph(result.reports[-1].graph, result.kmap.values)
+
+
 # what a run writes into --out (and the next run into it removes first)
-OUTPUTS = ("two_view.json", "depth_[ab].png", "labels_[ab].png", "labels_[ab]_colour.png")
+RECORDING = "two_view.rrd"
+OUTPUTS = ("two_view.json", "depth_[ab].png", "labels_[ab].png", "labels_[ab]_colour.png",
+           RECORDING, partial_recording_path(Path(RECORDING)).name)
 # a run from before the markers is known by its summary
 MINE = dict(ours=lambda out: summary_has(out / "two_view.json",
                                           ("T_ba_matrix", "codes", "stages")),

@@ -185,6 +185,25 @@ def test_two_view_cli_from_two_image_files(tmp_path, untrained_model_path):
     assert any(v != 0 for v in summary["codes"]["a"]["depth"])  # optimised from zero
     for name in ("depth_a.png", "depth_b.png", "labels_a.png", "labels_b.png"):
         assert (out / name).is_file()
+    # the recording: both views, every stage's errors, the graph with its factors' errors
+    from rerun.chunk import RrdReader
+    from scenecode_graph.rerun_log import read_rrd_entities
+    entities = read_rrd_entities(out / "two_view.rrd")
+    for path in ("/world/keyframes/kf_0/image/rgb", "/world/keyframes/kf_1/image/depth",
+                 "/world/keyframes/kf_1/image/labels", "/factor_graph",
+                 "/factor_errors/geometry/photometric", "/factor_errors/semantics/total",
+                 "/factor_errors/joint/semantic"):
+        assert path in entities, (path, sorted(entities))
+    graph = [c.to_record_batch() for c in RrdReader(str(out / "two_view.rrd")).stream()
+             if c.entity_path == "/factor_graph"][-1]
+    labels = [lab for lab in graph.column("GraphNodes:labels").to_pylist()[-1] if " " in lab]
+    joint = summary["stages"]["joint"]
+    assert sum(float(lab.split(" ")[1]) for lab in labels) == pytest.approx(joint[-1], rel=1e-2)
+    assert not list(out.glob(".*.tmp")) and not (out / "two_view.partial.rrd").exists()
+    off = tmp_path / "off"
+    assert two_view.main(paths + ["--model", str(untrained_model_path), "--out", str(off),
+                                  "--rerun", "off"]) == 0
+    assert not list(off.glob("*.rrd")) and (off / "two_view.json").is_file()
 
 
 def test_two_view_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
@@ -275,6 +294,14 @@ def test_two_view_refuses_an_out_that_is_a_file_before_any_work(tmp_path, untrai
     with pytest.raises(SystemExit):  # one camera model or the other, not both
         two_view.main([str(a), str(a), "--hfov", "50", "--intrinsics", "1", "1", "1", "1"])
     assert "not allowed with argument" in capsys.readouterr().err
+    # a rerun target that cannot be written: refused before the work, and nothing made
+    (tmp_path / "old").mkdir()
+    for target, named in (("bogus", "unknown rerun target"),
+                          (f"save:{tmp_path / 'afile' / 'x.rrd'}", "not a folder")):
+        rc = two_view.main([str(a), str(a), "--model", str(untrained_model_path), "--out",
+                            str(tmp_path / "old"), "--rerun", target])
+        assert rc == 2 and named in capsys.readouterr().err
+    assert not list((tmp_path / "old").iterdir())
 
 
 def test_fuse_labels_refuses_a_path_without_its_dataset(tmp_path, capsys):
