@@ -18,14 +18,14 @@ import warnings
 from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
 from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
 from scenecode_graph.errors import DataError, SceneCodeError, int_at_least
 from scenecode_graph.evaluation import evaluate_run
-from scenecode_graph.graph_builder import overlapping_pairs
+from scenecode_graph.graph_builder import STAGES, overlapping_pairs
 from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
 from scenecode_graph.metrics import (DepthAccumulator, SemanticAccumulator, median_scaled,
                                      trajectory_length)
@@ -44,13 +44,15 @@ REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_ab
 
 def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
                 backend: str = "window",
-                semantic_prior_sigma: Optional[float] = None) -> SlamConfig:
+                semantic_prior_sigma: Optional[float] = None,
+                stages: Optional[Sequence[str]] = None) -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
     default, see benchmarks/README); ``backend``: SlamConfig.backend;
     ``semantic_prior_sigma``: the mapping's zero-code prior on the semantic codes
-    (GraphConfig.semantic_prior_sigma; None: the default)."""
+    (GraphConfig.semantic_prior_sigma; None: the default); ``stages``: the mapping schedule
+    (MappingConfig.stages; None: the paper's, geometry, semantics, joint)."""
     config = SlamConfig(rgbd=rgbd, backend=backend)
     graph = config.mapping.graph
     if photometric_occlusion is not None:
@@ -58,18 +60,22 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
             occlusion_threshold=photometric_occlusion))
     if semantic_prior_sigma is not None:
         graph = replace(graph, semantic_prior_sigma=semantic_prior_sigma)
-    return replace(config, mapping=replace(config.mapping, graph=graph))
+    mapping = replace(config.mapping, graph=graph)
+    if stages is not None:
+        mapping = replace(mapping, stages=tuple(stages))
+    return replace(config, mapping=mapping)
 
 
 def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                  photometric_occlusion: Optional[float] = None, backend: str = "window",
-                 semantic_prior_sigma: Optional[float] = None):
+                 semantic_prior_sigma: Optional[float] = None,
+                 stages: Optional[Sequence[str]] = None):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
     slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend,
-                                           semantic_prior_sigma))
+                                           semantic_prior_sigma, stages))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -241,7 +247,8 @@ def plot(results, path: Path):
 
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
-              "photometric_occlusion": None, "semantic_prior_sigma": None, "model": "shipped"}
+              "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
+              "model": "shipped"}
 
 
 def read_part(path: Path) -> dict:
@@ -327,6 +334,9 @@ def _main(argv):
     p.add_argument("--semantic-prior-sigma", type=float, default=None, metavar="SIGMA",
                    help="the mapping's zero-code prior sigma on the semantic codes "
                         "(GraphConfig.semantic_prior_sigma; default: the library's)")
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=None,
+                   help="the mapping schedule, in order (MappingConfig.stages; default: the "
+                        "paper's, geometry semantics joint)")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -339,7 +349,7 @@ def _main(argv):
     try:  # the mapping config of every mode, checked before the model is loaded
         for mode in args.modes:
             slam_config(mode == "rgbd", args.photometric_occlusion, args.backend,
-                        args.semantic_prior_sigma)
+                        args.semantic_prior_sigma, args.stages)
     except SceneCodeError as exc:
         given = [f"{flag} {value}" for flag, value in (
             ("--photometric-occlusion", args.photometric_occlusion),
@@ -356,7 +366,8 @@ def _main(argv):
                              mode == "rgbd", refine=args.final_refinement,
                              photometric_occlusion=args.photometric_occlusion,
                              backend=args.backend,
-                             semantic_prior_sigma=args.semantic_prior_sigma)
+                             semantic_prior_sigma=args.semantic_prior_sigma,
+                             stages=args.stages)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -372,7 +383,7 @@ def _main(argv):
     out = {"modes": results, "frames": args.frames, "baseline": args.baseline,
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
-           "semantic_prior_sigma": args.semantic_prior_sigma,
+           "semantic_prior_sigma": args.semantic_prior_sigma, "stages": args.stages,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

@@ -74,6 +74,7 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     (lambda b: b.update(backend="isam2"), "differ in backend"),  # a: before the key, window
     (lambda b: b.update(photometric_occlusion=0.1), "differ in photometric_occlusion"),
     (lambda b: b.update(semantic_prior_sigma=0.2), "differ in semantic_prior_sigma"),
+    (lambda b: b.update(stages=["geometry"]), "differ in stages"),
     (lambda b: b.update(model="runs/x/model.pt"), "differ in model"),
     (lambda b: b["modes"]["mono"]["sequences"][0].pop("seed"), "do not all record their seed"),
 ])
@@ -103,6 +104,10 @@ def test_semantic_prior_sigma_option_reaches_the_mapping_config_and_nothing_else
     assert replace(config.mapping.graph, semantic_prior_sigma=0.05) == default.mapping.graph
     both = slam.slam_config(False, 0.1, "window", 0.2).mapping.graph  # the two options combine
     assert both.photometric.occlusion_threshold == 0.1 and both.semantic_prior_sigma == 0.2
+    assert default.mapping.stages == ("geometry", "semantics", "joint")
+    two = slam.slam_config(True, None, "window", None, ["geometry", "semantics"])
+    assert two.mapping.stages == ("geometry", "semantics")
+    assert replace(two.mapping, stages=default.mapping.stages) == default.mapping
 
 
 def test_backend_option_reaches_the_slam_config_and_is_the_window_by_default():
