@@ -45,15 +45,20 @@ REFINED_KEYS = ("ate_percent_of_length", "ate_sim3_percent_of_length", "depth_ab
 def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
                 backend: str = "window",
                 semantic_prior_sigma: Optional[float] = None,
-                stages: Optional[Sequence[str]] = None) -> SlamConfig:
+                stages: Optional[Sequence[str]] = None,
+                out_of_view_cost: Optional[float] = None) -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
     default, see benchmarks/README); ``backend``: SlamConfig.backend;
     ``semantic_prior_sigma``: the mapping's zero-code prior on the semantic codes
     (GraphConfig.semantic_prior_sigma; None: the default); ``stages``: the mapping schedule
-    (MappingConfig.stages; None: the paper's, geometry, semantics, joint)."""
+    (MappingConfig.stages; None: the paper's, geometry, semantics, joint);
+    ``out_of_view_cost``: TrackingConfig.out_of_view_cost (None: the default)."""
     config = SlamConfig(rgbd=rgbd, backend=backend)
+    if out_of_view_cost is not None:
+        config = replace(config, tracking=replace(config.tracking,
+                                                  out_of_view_cost=out_of_view_cost))
     graph = config.mapping.graph
     if photometric_occlusion is not None:
         graph = replace(graph, photometric=graph.photometric.with_(
@@ -69,13 +74,14 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
 def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                  photometric_occlusion: Optional[float] = None, backend: str = "window",
                  semantic_prior_sigma: Optional[float] = None,
-                 stages: Optional[Sequence[str]] = None):
+                 stages: Optional[Sequence[str]] = None,
+                 out_of_view_cost: Optional[float] = None):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
     slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend,
-                                           semantic_prior_sigma, stages))
+                                           semantic_prior_sigma, stages, out_of_view_cost))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -248,7 +254,7 @@ def plot(results, path: Path):
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
               "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
-              "model": "shipped"}
+              "out_of_view_cost": None, "model": "shipped"}
 
 
 def read_part(path: Path) -> dict:
@@ -337,6 +343,9 @@ def _main(argv):
     p.add_argument("--stages", nargs="+", choices=STAGES, default=None,
                    help="the mapping schedule, in order (MappingConfig.stages; default: the "
                         "paper's, geometry semantics joint)")
+    p.add_argument("--out-of-view-cost", type=float, default=None, metavar="COST",
+                   help="tracking's cost of a keyframe point that does not land in the frame "
+                        "(TrackingConfig.out_of_view_cost; default: the library's)")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -349,11 +358,12 @@ def _main(argv):
     try:  # the mapping config of every mode, checked before the model is loaded
         for mode in args.modes:
             slam_config(mode == "rgbd", args.photometric_occlusion, args.backend,
-                        args.semantic_prior_sigma, args.stages)
+                        args.semantic_prior_sigma, args.stages, args.out_of_view_cost)
     except SceneCodeError as exc:
         given = [f"{flag} {value}" for flag, value in (
             ("--photometric-occlusion", args.photometric_occlusion),
-            ("--semantic-prior-sigma", args.semantic_prior_sigma)) if value is not None]
+            ("--semantic-prior-sigma", args.semantic_prior_sigma),
+            ("--out-of-view-cost", args.out_of_view_cost)) if value is not None]
         p.error(f"{', '.join(given) or 'the default config'}: {exc}")
     from networks import load_model
     model = load_model(args.model)
@@ -367,7 +377,7 @@ def _main(argv):
                              photometric_occlusion=args.photometric_occlusion,
                              backend=args.backend,
                              semantic_prior_sigma=args.semantic_prior_sigma,
-                             stages=args.stages)
+                             stages=args.stages, out_of_view_cost=args.out_of_view_cost)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -384,6 +394,7 @@ def _main(argv):
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
            "semantic_prior_sigma": args.semantic_prior_sigma, "stages": args.stages,
+           "out_of_view_cost": args.out_of_view_cost,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

@@ -55,12 +55,22 @@ class TrackingConfig:
     step_tolerance: float = 1e-5
     # largest accepted LM step (tangent norm, rad and m): frame-to-keyframe motion is far smaller
     max_step: float = 0.5
+    # what a keyframe point that does not land in the frame costs when LM compares two poses.
+    # With 0 it costs nothing, and where the scene has little texture (a turn at a plain wall
+    # and floor) pushing the few textured points out of view lowers the summed cost: started at
+    # the true pose with the true depth, 20 such tracks walked up to 8 degrees and 0.7 m away.
+    # 2.0 is the robust cost of a residual at the photometric Huber threshold (0.5 * 2^2)
+    out_of_view_cost: float = 0.0
 
     def __post_init__(self):
         value = self.min_zncc
         check_config("TrackingConfig", "min_zncc", value,
                      isinstance(value, Real) and bool(np.isfinite(value) and -1 <= value <= 1),
                      "a number between -1 and 1")
+        value = self.out_of_view_cost
+        check_config("TrackingConfig", "out_of_view_cost", value,
+                     isinstance(value, Real) and bool(np.isfinite(value) and value >= 0),
+                     "finite and >= 0")
 
 
 @dataclass
@@ -114,12 +124,24 @@ class Tracker:
             elif zncc < cfg.min_zncc:
                 reason = (f"the frame warped to the keyframe correlates {zncc:.2f} with it "
                           f"(ZNCC; at least {cfg.min_zncc} needed)")
-        return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, stats.cost,
+        # the cost LM minimised (out_of_view_cost included): SemanticSlam compares a retry's
+        cost = stats.cost + cfg.out_of_view_cost * (stats.num_points - stats.num_valid)
+        return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, cost,
                               total_it, reason, zncc)
+
+    def _evaluate(self, residual, pose):
+        """(H, g, cost) at ``pose``: the photometric normal equations, and the cost LM
+        compares, with ``out_of_view_cost`` for each point that does not take part (those
+        invalid at every pose, e.g. holes in the depth, add the same at every pose)."""
+        H, g, cost = residual.normal_equations(pose)
+        if self.config.out_of_view_cost:  # the same evaluation's counts (the residual caches it)
+            stats = residual.linearization(residual.check_variables([pose]), False).stats
+            cost += self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
+        return H, g, cost
 
     def _align(self, residual, pose):
         lam = 1e-4
-        H, g, cost = residual.normal_equations(pose)
+        H, g, cost = self._evaluate(residual, pose)
         it = 0
         for it in range(1, self.config.iterations + 1):
             Hb, gb = H, g
@@ -132,7 +154,7 @@ class Tracker:
             sane = bool(np.all(np.isfinite(step))) and np.linalg.norm(step) <= self.config.max_step
             if sane:
                 candidate = pose.retract(step)
-                H2, g2, cost2 = residual.normal_equations(candidate)
+                H2, g2, cost2 = self._evaluate(residual, candidate)
             if sane and cost2 < cost:
                 pose, H, g, cost = candidate, H2, g2, cost2
                 lam = max(lam / 10, 1e-7)

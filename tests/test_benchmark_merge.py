@@ -75,6 +75,7 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     (lambda b: b.update(photometric_occlusion=0.1), "differ in photometric_occlusion"),
     (lambda b: b.update(semantic_prior_sigma=0.2), "differ in semantic_prior_sigma"),
     (lambda b: b.update(stages=["geometry"]), "differ in stages"),
+    (lambda b: b.update(out_of_view_cost=2.0), "differ in out_of_view_cost"),
     (lambda b: b.update(model="runs/x/model.pt"), "differ in model"),
     (lambda b: b["modes"]["mono"]["sequences"][0].pop("seed"), "do not all record their seed"),
 ])
@@ -108,6 +109,10 @@ def test_semantic_prior_sigma_option_reaches_the_mapping_config_and_nothing_else
     two = slam.slam_config(True, None, "window", None, ["geometry", "semantics"])
     assert two.mapping.stages == ("geometry", "semantics")
     assert replace(two.mapping, stages=default.mapping.stages) == default.mapping
+    charged = slam.slam_config(False, None, "window", None, None, 2.0)
+    assert charged.tracking.out_of_view_cost == 2.0
+    assert replace(charged.tracking, out_of_view_cost=default.tracking.out_of_view_cost) == \
+        default.tracking and charged.mapping == default.mapping
 
 
 def test_backend_option_reaches_the_slam_config_and_is_the_window_by_default():

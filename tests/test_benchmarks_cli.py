@@ -70,6 +70,8 @@ def test_the_command_line_exits_with_status_2_and_no_traceback(tmp_path):
     (slam, ["--photometric-occlusion", "-1"], "--photometric-occlusion -1.0"),
     (slam, ["--semantic-prior-sigma", "0"], "--semantic-prior-sigma 0.0: GraphConfig: "
                                             "semantic_prior_sigma must be finite and positive"),
+    (slam, ["--out-of-view-cost", "-1"], "--out-of-view-cost -1.0: TrackingConfig: "
+                                         "out_of_view_cost must be finite and >= 0"),
     (precompute_speed, ["--threads", "0"], "argument --threads: must be >= 1, got 0"),
     (precompute_speed, ["--frames", "1", "--batch-size", "2"], "--frames 1 is fewer than "
                                                                "--batch-size 2"),

@@ -155,8 +155,9 @@ class _NearSingularResidual:
             assert np.all(np.isfinite(v.matrix())), "a non-finite pose reached the residual"
         return variables
 
-    def linearization(self, variables, jacobians):
-        return type("Lin", (), {"stats": None})()
+    def linearization(self, variables, jacobians):  # every point in view at every pose
+        from factors.base import FactorStats
+        return type("Lin", (), {"stats": FactorStats("stand-in", 0.0, 1, 1, 1.0)})()
 
 
 @pytest.mark.parametrize("size", [np.inf, 1e100, 10.0])
@@ -173,3 +174,38 @@ def test_a_sane_step_is_still_taken():
     start = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([0.1, 0.2, 0.3]))
     pose, _, _ = Tracker()._align(_NearSingularResidual(0.1), start)
     assert not pose.equals(start, 1e-6)
+
+
+@pytest.mark.parametrize("value", [-1.0, float("inf"), float("nan"), "2", None])
+def test_out_of_view_cost_must_be_finite_and_not_negative(value):
+    with pytest.raises(ConfigError,
+                       match="TrackingConfig: out_of_view_cost must be finite and >= 0"):
+        TrackingConfig(out_of_view_cost=value)
+
+
+def test_points_pushed_out_of_view_are_not_free():
+    """A turn at a plain wall and floor (room 500114, frames 73 -> 74, true depth), started at
+    the true pose: when a point that leaves the frame costs nothing, LM walks away from the
+    truth, pushing the few textured points out of view; charged as a residual at the Huber
+    threshold, it stays."""
+    from scenecode_graph.oracle import OracleDecoder
+    seq = SyntheticSequence(seed=500114, num_frames=100, width=128, height=96, baseline="small")
+    frames = [seq[73], seq[74]]  # (the trajectory depends on the sequence's length)
+    levels = OracleDecoder(levels=4)(frames[0])
+    code = np.zeros(levels[0].depth_code_size)
+    truth = frames[1].pose
+
+    def error_deg(cost):
+        tracker = Tracker(TrackingConfig(out_of_view_cost=cost))
+        result = tracker.track(levels, frames[0].pose, code, frames[1], truth)
+        assert result.ok  # accepted either way: the ZNCC test cannot tell (0.99)
+        return rotation_angle_deg(truth.between(result.pose).rotation()), result
+    free, plain = error_deg(0.0)
+    charged, result = error_deg(2.0)
+    assert free > 3.0 and charged < 1.0
+    # the result's cost is what LM compared: the robust cost plus the charge per lost point
+    residual = TrackingResidual(levels[0], ImageView(levels[0].camera, frames[1].gray),
+                                frames[0].pose, code)
+    stats = residual.linearization(residual.check_variables([result.pose]), False).stats
+    assert result.cost == pytest.approx(stats.cost + 2.0 * (stats.num_points - stats.num_valid))
+    assert stats.num_valid < stats.num_points  # some points do leave the frame
