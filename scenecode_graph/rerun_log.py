@@ -34,8 +34,9 @@ and can be compared by eye (the benchmarks' ATE aligns them properly)::
                                       keyframe's DepthImage is drawn back-projected in 3-D)
   factor_graph                        GraphNodes + GraphEdges (see ``log_graph``)
   factor_errors/NAME                  Scalars, one series per NAME  [optimiser_iteration]
-                                      (run_sequence: STAGE/total and STAGE/KIND, each
-                                      stage's error in all and by factor type)
+                                      (run_sequence and two_view: STAGE/total and
+                                      STAGE/KIND, each stage's error in all and by factor
+                                      type, ``log_stage_errors``)
   scalars/NAME                        Scalars (tracking quality, timings, ...)
 
 Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only
@@ -82,7 +83,7 @@ Factor = Union[Tuple[str, str, Sequence[str]], Tuple[str, str, Sequence[str], fl
 
 
 def _entity_path(name) -> str:
-    """'geometry/total' -> entity parts 'geometry', 'total', each escaped ('f1 photometric'
+    """'geometry/total' -> entity parts 'geometry', 'total', each escaped ('joint photometric'
     stays one part)."""
     return "/".join(rr.escape_entity_path_part(p) for p in str(name).split("/") if p)
 
@@ -102,10 +103,12 @@ def graph_elements(graph: gtsam.NonlinearFactorGraph,
     ``factor_types[i]`` names factor i's type (CustomFactors all share one C++ class, so the
     builder that made them knows their type best); default: the factor's class name. A
     factor's id is its type and variables, e.g. 'photometric(x3,x5,d3)' (a pairwise dense
-    factor's depth code is that of the keyframe it warps from), '#2' on for a second such
-    factor: the same factor keeps its id from one update's graph to the next. With ``values``
-    each factor also carries its error there (gtsam's 0.5 |whitened r|^2, robust loss
-    applied), which ``log_graph`` shows in its label.
+    factor's depth code is that of the keyframe it warps from), so the same factor keeps its
+    id from one update's graph to the next; a second factor of the same type and variables
+    gets '#2' appended (then the ids of such twins follow their order in the graph). With
+    ``values`` each factor also carries its error there (gtsam's 0.5 |whitened r|^2, robust
+    loss applied), which ``log_graph`` shows in its label; a factor with a variable that
+    ``values`` lacks carries none (logging must not stop a run).
     """
     nodes: Dict[str, None] = {}
     factors: List[Factor] = []
@@ -122,8 +125,9 @@ def graph_elements(graph: gtsam.NonlinearFactorGraph,
         seen[fid] = seen.get(fid, 0) + 1
         if seen[fid] > 1:
             fid += f"#{seen[fid]}"
-        factors.append((fid, kind, names) if values is None else
-                       (fid, kind, names, float(f.error(values))))
+        known = values is not None and all(values.exists(k) for k in f.keys())
+        factors.append((fid, kind, names, float(f.error(values))) if known else
+                       (fid, kind, names))
     return list(nodes), factors
 
 
@@ -137,6 +141,14 @@ def read_rrd_entities(path: Union[str, Path]) -> Dict[str, set]:
         cols = set(chunk.to_record_batch().schema.names)
         out.setdefault(chunk.entity_path, set()).update(cols)
     return out
+
+
+def command_target(option: Optional[str], default_file: Union[str, Path]) -> Optional[str]:
+    """A command's ``--rerun``: not given -> ``save:default_file`` (a recording beside the
+    command's other outputs); ``off`` -> None (no recording); anything else as given."""
+    if option is None:
+        return f"save:{Path(default_file)}"
+    return None if option == "off" else option
 
 
 def parse_target(target: str) -> Tuple[str, Optional[str]]:

@@ -230,9 +230,8 @@ def check_oracle_input(source, indices, where=None) -> None:
 
 def rerun_target(args):
     """The rerun target: by default a recording beside the other outputs; ``off``: none."""
-    if args.rerun is None:
-        return f"save:{Path(args.out) / RECORDING}"
-    return None if args.rerun == "off" else args.rerun
+    from .rerun_log import command_target
+    return command_target(args.rerun, Path(args.out) / RECORDING)
 
 
 def slam_config(args):

@@ -58,7 +58,8 @@ class TrackingConfig:
     # what a keyframe point that does not land in the frame costs when LM compares two poses.
     # With 0 it costs nothing, and where the scene has little texture (a turn at a plain wall
     # and floor) pushing the few textured points out of view lowers the summed cost: started at
-    # the true pose with the true depth, 20 such tracks walked up to 8 degrees and 0.7 m away.
+    # the true pose with the true depth, 20 such tracks (room 500114, frames 60-80) ended 4.2
+    # degrees off on average, up to 27 (with 2.0: 0.95, up to 6.9; 2 of the 20 still > 5).
     # 2.0 is the robust cost of a residual at the photometric Huber threshold (0.5 * 2^2)
     out_of_view_cost: float = 0.0
 
@@ -86,7 +87,8 @@ class TrackingResult:
     # (NaN: nothing to correlate, or a pose already rejected by a test before it: not computed)
     zncc: float = float("nan")
     # tracker runs this frame took: 2 when SemanticSlam retried from the last good pose after
-    # the first start was refused (the result is then the retry's, accepted or not)
+    # the first start was refused (the result is then the retry's if it was accepted or costs
+    # less, else the first's)
     attempts: int = 1
 
 
@@ -124,10 +126,10 @@ class Tracker:
             elif zncc < cfg.min_zncc:
                 reason = (f"the frame warped to the keyframe correlates {zncc:.2f} with it "
                           f"(ZNCC; at least {cfg.min_zncc} needed)")
-        # the cost LM minimised (out_of_view_cost included): SemanticSlam compares a retry's
-        cost = stats.cost + cfg.out_of_view_cost * (stats.num_points - stats.num_valid)
-        return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio, cost,
-                              total_it, reason, zncc)
+        # the cost LM compared (out_of_view_cost included): SemanticSlam compares a retry's
+        # with the first try's by it
+        return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio,
+                              self._charged(stats), total_it, reason, zncc)
 
     def _evaluate(self, residual, pose):
         """(H, g, cost) at ``pose``: the photometric normal equations, and the cost LM
@@ -135,9 +137,13 @@ class Tracker:
         invalid at every pose, e.g. holes in the depth, add the same at every pose)."""
         H, g, cost = residual.normal_equations(pose)
         if self.config.out_of_view_cost:  # the same evaluation's counts (the residual caches it)
-            stats = residual.linearization(residual.check_variables([pose]), False).stats
-            cost += self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
+            cost = self._charged(residual.linearization(residual.check_variables([pose]),
+                                                        False).stats)
         return H, g, cost
+
+    def _charged(self, stats) -> float:
+        """The robust cost plus ``out_of_view_cost`` per point that does not take part."""
+        return stats.cost + self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
 
     def _align(self, residual, pose):
         lam = 1e-4
@@ -150,7 +156,8 @@ class Tracker:
             step = np.linalg.solve(Hb + lam * (np.diag(np.diag(Hb)) + 1e-9 * np.eye(6)), -gb)
             # A near-singular system (few valid points, a textureless wall) can ask for a huge or
             # non-finite step, and the cost test alone does not refuse it (points pushed out of
-            # view cost nothing). Such a step is damped instead of taken.
+            # view cost nothing unless out_of_view_cost charges them). Such a step is damped
+            # instead of taken.
             sane = bool(np.all(np.isfinite(step))) and np.linalg.norm(step) <= self.config.max_step
             if sane:
                 candidate = pose.retract(step)

@@ -120,7 +120,7 @@ def _main(argv=None) -> int:
     from .data.image_io import read_rgb
     from .outputs import (check_out_folder, clear_previous_outputs, output_folder_lock,
                           previous_outputs)
-    from .rerun_log import RerunLogger, check_target
+    from .rerun_log import RerunLogger, check_target, command_target
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.two_view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -156,14 +156,13 @@ def _main(argv=None) -> int:
     # the folder and the rerun target (inside it by default) are checked, and the folder held,
     # before the work: a bad --out or --rerun costs no optimisation
     check_out_folder(args.out)
-    target = (None if args.rerun == "off" else
-              args.rerun or f"save:{Path(args.out) / RECORDING}")
+    target = command_target(args.rerun, Path(args.out) / RECORDING)
     if target is not None:
         check_target(target)
     with output_folder_lock(args.out, "two_view") as out:
         previous_outputs(out, "two_view", OUTPUTS, **MINE)  # someone else's: refused now
         # a save target's recording is moved into place complete when the run ends (kept as
-        # two_view.partial.rrd if it fails)
+        # FILE.partial.rrd if it fails)
         with RerunLogger(target, app_id="scenecode_graph.two_view") as logger:
             logger.set_frame(0)
             result = two_view_sfm(model, frames[0], frames[1], config,

@@ -97,7 +97,7 @@ def test_photometric_occlusion_option_reaches_the_mapping_config_and_is_off_by_d
     assert config.rgbd and photometric.stride == slam.SlamConfig().mapping.graph.photometric.stride
 
 
-def test_semantic_prior_sigma_option_reaches_the_mapping_config_and_nothing_else():
+def test_semantic_prior_stages_and_out_of_view_options_reach_their_configs_alone():
     default = slam.SlamConfig()
     assert slam.slam_config(True) == slam.SlamConfig(rgbd=True)
     config = slam.slam_config(True, None, "window", 0.2)

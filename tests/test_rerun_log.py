@@ -109,10 +109,16 @@ def test_graph_factors_carry_their_errors_and_keep_their_ids_across_graphs(tmp_p
     values = gtsam.Values()
     values.insert(D(1), np.full(4, 2.0))
     values.insert(D(2), np.ones(4))
-    _, one = graph_elements(graph_of(1), values=values)
+    _, one = graph_elements(graph_of(1), ["code_prior"] * 2, values)
     _, two = graph_elements(graph_of(2), ["code_prior"] * 3, values)
     assert [f[0] for f in two] == ["code_prior(d1)", "code_prior(d1)#2", "code_prior(d2)"]
-    assert one[-1][0] == "PriorFactorVector(d2)"  # the class name without types
+    assert one[-1][0] == two[-1][0] == "code_prior(d2)"  # its index moved, its id did not
+    assert graph_elements(graph_of(1))[1][-1][0] == "PriorFactorVector(d2)"  # the class name
+    # a variable missing from the values: the factor is drawn without an error, not a crash
+    partial = gtsam.Values()
+    partial.insert(D(2), np.ones(4))
+    _, drawn = graph_elements(graph_of(1), values=partial)
+    assert [len(f) for f in drawn] == [3, 4] and drawn[1][3] == 0.0
     # gtsam's error 0.5 |r|^2: r = 2 in each of 4 rows -> 8; the prior at its value -> 0
     assert [f[3] for f in two] == pytest.approx([8.0, 8.0, 0.0])
     target = tmp_path / "e.rrd"

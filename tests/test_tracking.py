@@ -191,7 +191,7 @@ def test_points_pushed_out_of_view_are_not_free():
     from scenecode_graph.oracle import OracleDecoder
     seq = SyntheticSequence(seed=500114, num_frames=100, width=128, height=96, baseline="small")
     frames = [seq[73], seq[74]]  # (the trajectory depends on the sequence's length)
-    levels = OracleDecoder(levels=4)(frames[0])
+    levels = OracleDecoder(levels=4, code_std=0.0)(frames[0])  # true codes 0: true depth
     code = np.zeros(levels[0].depth_code_size)
     truth = frames[1].pose
 
@@ -200,7 +200,7 @@ def test_points_pushed_out_of_view_are_not_free():
         result = tracker.track(levels, frames[0].pose, code, frames[1], truth)
         assert result.ok  # accepted either way: the ZNCC test cannot tell (0.99)
         return rotation_angle_deg(truth.between(result.pose).rotation()), result
-    free, plain = error_deg(0.0)
+    free, _ = error_deg(0.0)
     charged, result = error_deg(2.0)
     assert free > 3.0 and charged < 1.0
     # the result's cost is what LM compared: the robust cost plus the charge per lost point
