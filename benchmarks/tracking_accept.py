@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
+from typing import Optional
 
 import gtsam
 import numpy as np
@@ -63,15 +65,19 @@ def _unit(rng):
 
 
 def tracks(seeds: int, rotations=None, translations=None, width: int = 128, height: int = 96,
-           code_scale: float = 1.0):
+           code_scale: float = 1.0, out_of_view_cost: Optional[float] = None):
     """One record per track: start perturbation, true motion, whether the landing and inlier
     tests accept it, its ZNCC, inlier ratio and error against the truth, and the keyframe
     depth's abs-rel. ``rotations`` (degrees) and ``translations`` (m): the starts, by default
     START_ROTATIONS_DEG x START_TRANSLATIONS_M; ``code_scale``: the tracked code is this times
-    the true one (1: the true depth)."""
+    the true one (1: the true depth); ``out_of_view_cost``: TrackingConfig's (None: its
+    default)."""
     rotations = START_ROTATIONS_DEG if rotations is None else rotations
     translations = START_TRANSLATIONS_M if translations is None else translations
-    tracker = Tracker(TrackingConfig(min_zncc=-1.0))  # ZNCC recorded, not tested
+    config = TrackingConfig(min_zncc=-1.0)  # ZNCC recorded, not tested
+    if out_of_view_cost is not None:
+        config = replace(config, out_of_view_cost=out_of_view_cost)
+    tracker = Tracker(config)
     out = []
     for seed in range(seeds):
         for b, baseline in enumerate(BASELINES):
@@ -192,14 +198,19 @@ def _main(argv):
     p.add_argument("--code-scale", type=finite_float(float("-inf")), default=1.0,
                    help="track with this times the true code: a wrong keyframe depth (0: the "
                         "zero code, -1: twice its error; 1: the true depth)")
+    p.add_argument("--out-of-view-cost", type=finite_float(0.0), default=None, metavar="COST",
+                   help="TrackingConfig.out_of_view_cost (default: the library's)")
     add_result_name(p, "tracking_accept")
     args = p.parse_args(argv)
     t0 = time.time()
-    records = tracks(args.seeds, code_scale=args.code_scale)
+    records = tracks(args.seeds, code_scale=args.code_scale,
+                     out_of_view_cost=args.out_of_view_cost)
     min_zncc = TrackingConfig().min_zncc
     table = summarise(records, min_zncc)
     result = {"table": table, "min_zncc": min_zncc, "seeds": args.seeds,
               "code_scale": args.code_scale,
+              "out_of_view_cost": (TrackingConfig().out_of_view_cost
+                                   if args.out_of_view_cost is None else args.out_of_view_cost),
               # the tracked keyframe depth's abs-rel, averaged over the keyframes
               "depth_abs_rel_mean": float(np.mean(list(
                   {(t["seed"], t["baseline"]): t["depth_abs_rel"] for t in records}.values()))),

@@ -128,6 +128,22 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     assert data["min_zncc"] == 0.6 and data["table"]["all"]["total"]["tracks"] == 6
     assert set(data["threshold_sweep"]["zncc"]) == {"0.4", "0.5", "0.6", "0.7", "0.8"}
     assert 0 < data["speed"]["zncc_ms"] < data["speed"]["track_ms"]
+    assert data["out_of_view_cost"] == ta.TrackingConfig().out_of_view_cost  # the default's
+    ta.main(["--seeds", "1", "--out-of-view-cost", "7", "--result-name", "acc7"])
+    assert json.loads((tmp_path / "acc7.json").read_text())["out_of_view_cost"] == 7.0
+
+
+def test_tracking_accept_passes_the_out_of_view_cost_to_the_tracker(monkeypatch):
+    from benchmarks import tracking_accept as ta
+    seen = []
+    real = ta.Tracker.__init__
+
+    def spy(self, config=ta.TrackingConfig()):
+        seen.append(config.out_of_view_cost)
+        real(self, config)
+    monkeypatch.setattr(ta.Tracker, "__init__", spy)
+    ta.tracks(1, rotations=(0,), translations=(0.0,), out_of_view_cost=3.5)
+    assert seen == [3.5]
 
 
 def test_slam_elementwise_baseline_fuses_overlapping_keyframes_on_truth():
