@@ -174,6 +174,34 @@ def zncc_cost_ms(repeats: int = 20) -> dict:
             "zncc_ms": 1000 * float(np.median(zncc_s))}
 
 
+def charge_cost_ms(rounds: int = 3) -> dict:
+    """What ``TrackingConfig.out_of_view_cost`` costs a track: the frames 1-7 after each of three
+    keyframes (seed 0, small baseline, true depth) tracked from the previous frame's true pose,
+    as SLAM's motion model starts near it, with the charge (the default) and without, the two
+    interleaved round by round; median time and mean LM iterations of each."""
+    frames = list(SyntheticSequence(seed=0, num_frames=30, width=128, height=96))
+    rng = np.random.default_rng(0)
+    keyframes = {k: oracle_decoding(frames[k], rng, np.zeros(8), levels=4) for k in (0, 10, 20)}
+    configs = {"with": TrackingConfig(), "without": TrackingConfig(out_of_view_cost=0.0)}
+    seconds = {name: [] for name in configs}
+    iterations = {name: [] for name in configs}
+    for _ in range(rounds):
+        for name, config in configs.items():
+            tracker = Tracker(config)
+            for k, levels in keyframes.items():
+                for j in range(k + 1, k + 8):
+                    t0 = time.perf_counter()
+                    r = tracker.track(levels, frames[k].pose, np.zeros(8), frames[j],
+                                      frames[j - 1].pose)
+                    seconds[name].append(time.perf_counter() - t0)
+                    iterations[name].append(r.iterations)
+    out = {"out_of_view_cost": TrackingConfig().out_of_view_cost}
+    for name in configs:
+        out[f"track_ms_{name}_charge"] = 1000 * float(np.median(seconds[name]))
+        out[f"iterations_{name}_charge"] = float(np.mean(iterations[name]))
+    return out
+
+
 def markdown_table(table) -> str:
     lines = ["| pairs | start deg | tracks | accepted | right | wrong (gross) | with ZNCC: "
              "accepted | right | wrong (gross) |", "|---|---|---|---|---|---|---|---|---|"]
@@ -217,10 +245,11 @@ def _main(argv):
               "threshold_sweep": threshold_sweep(records),
               "thresholds": {"right": RIGHT, "wrong": WRONG, "gross": GROSS,
                              "keyframe_motion": KEYFRAME_MOTION},
-              "speed": zncc_cost_ms(), "seconds": time.time() - t0}
+              "speed": zncc_cost_ms(), "charge_cost": charge_cost_ms(),
+              "seconds": time.time() - t0}
     path = write_result(args.result_name, result)
     print(markdown_table(table))
-    print(result["threshold_sweep"], result["speed"])
+    print(result["threshold_sweep"], result["speed"], result["charge_cost"])
     print(f"wrote {path}")
     return result
 

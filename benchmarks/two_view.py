@@ -21,10 +21,11 @@ import gtsam
 import numpy as np
 
 from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
-from scenecode_graph.errors import int_at_least
+from scenecode_graph.errors import finite_float, int_at_least
 from scenecode_graph.geometry import rotation_angle_deg
 from scenecode_graph.mapping import MappingConfig
 from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator, median_scaled
+from scenecode_graph.tracking import TrackingConfig
 from scenecode_graph.two_view import two_view_sfm
 
 from .common import add_result_name, run_main, write_result
@@ -59,6 +60,12 @@ def _main(argv):
     p.add_argument("--gap", type=int_at_least(1), default=2, help="frames between the two views")
     p.add_argument("--baseline", choices=sorted(BASELINES), default="small")
     p.add_argument("--model", default=None)
+    p.add_argument("--first-seed", type=int_at_least(0), default=held_out_seed(SCENE_OFFSET),
+                   help="seed of the first pair's room (default: the held-out benchmark rooms; "
+                        "seeds below 1000000 are the training range, for decisions)")
+    p.add_argument("--out-of-view-cost", type=finite_float(0.0), default=None, metavar="COST",
+                   help="the alignment's TrackingConfig.out_of_view_cost (default: "
+                        "two_view_sfm's)")
     add_result_name(p, "two_view")
     args = p.parse_args(argv)
     from networks import load_model
@@ -68,12 +75,14 @@ def _main(argv):
     depth = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
     depth_ms = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
     sem = {"zero_code": SemanticAccumulator(), "optimised": SemanticAccumulator()}
+    tracking = (None if args.out_of_view_cost is None
+                else TrackingConfig(out_of_view_cost=args.out_of_view_cost))
     t0 = time.time()
     for i in range(args.pairs):
-        seq = SyntheticSequence(seed=held_out_seed(SCENE_OFFSET + i), num_frames=args.gap + 1,
+        seq = SyntheticSequence(seed=args.first_seed + i, num_frames=args.gap + 1,
                                 width=W, height=H, baseline=args.baseline)
         a, b = seq[0], seq[args.gap]
-        result = two_view_sfm(model, a, b, MappingConfig())
+        result = two_view_sfm(model, a, b, MappingConfig(), tracking=tracking)
         true_T_ba = b.pose.between(a.pose)
         errors.append(motion_errors(result.T_ba, true_T_ba))
         motion.append(np.linalg.norm(true_T_ba.translation()))
@@ -92,6 +101,7 @@ def _main(argv):
     print()
     out = {
         "pairs": args.pairs, "gap": args.gap, "baseline": args.baseline, "resolution": f"{W}x{H}",
+        "first_seed": args.first_seed, "out_of_view_cost": args.out_of_view_cost,
         "rotation_error_deg": _stats([e["rotation_deg"] for e in errors]),
         "translation_error_m": _stats([e["translation_m"] for e in errors]),
         "translation_direction_error_deg": _stats([e["direction_deg"] for e in errors]),

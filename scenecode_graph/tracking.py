@@ -60,8 +60,11 @@ class TrackingConfig:
     # and floor) pushing the few textured points out of view lowers the summed cost: started at
     # the true pose with the true depth, 20 such tracks (room 500114, frames 60-80) ended 4.2
     # degrees off on average, up to 27 (with 2.0: 0.95, up to 6.9; 2 of the 20 still > 5).
-    # 2.0 is the robust cost of a residual at the photometric Huber threshold (0.5 * 2^2)
-    out_of_view_cost: float = 0.0
+    # 2.0 is the robust cost of a residual at the photometric Huber threshold (0.5 * 2^2).
+    # Adopted in session 21 by a rule written first: on 10 training rooms (500110+) SE3 ATE
+    # 6.72 -> 5.96 % (mono) and 4.61 -> 1.56 % (RGB-D), fused mIoU -0.23 / +0.18 points
+    # (benchmarks/README.md, the tracking section); 0 gives the tracker of sessions 1-20
+    out_of_view_cost: float = 2.0
 
     def __post_init__(self):
         value = self.min_zncc

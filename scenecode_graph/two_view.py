@@ -59,16 +59,18 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
                  initial_T_ba: Optional[gtsam.Pose3] = None,
                  pose_a: Optional[gtsam.Pose3] = None,
                  align: bool = True,
-                 callback: Optional[StageCallback] = None) -> TwoViewResult:
+                 callback: Optional[StageCallback] = None,
+                 tracking: Optional[TrackingConfig] = None) -> TwoViewResult:
     """Estimate T_BA, both depth codes and both semantic codes from two frames (``callback``:
-    optimise_map's, called at every iteration of every stage).
+    optimise_map's, called at every iteration of every stage; ``tracking``: the alignment's
+    config, by default ``ALIGNMENT``).
 
     With ``align`` (the default) the starting motion (identity, or ``initial_T_ba``) is first
     refined coarse to fine by the tracker (photometric, on A's zero-code depth), as SLAM's
     tracking front-end does before mapping: the staged schedule works at one pyramid level and
     from the identity alone it can converge to a wrong motion."""
     from networks import precompute
-    tracking = TrackingConfig()
+    tracking = ALIGNMENT if tracking is None else tracking
     levels = max(3, config.graph.level + 1, max(tracking.levels) + 1 if align else 0)
     decodings = precompute(model, [frame_a, frame_b], levels=levels)
     pose_a = gtsam.Pose3() if pose_a is None else pose_a
@@ -97,6 +99,13 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
                             f"other (min_overlap {100 * config.graph.min_overlap:.0f} %): the "
                             f"images may not overlap, and the motion is not to be trusted"))
     return TwoViewResult(kmap, reports, faults)
+
+
+# the alignment's tracker: SLAM's, but with points leaving the view free (out_of_view_cost 0).
+# Its start is the identity, not a motion model's guess, and there the charge did worse: on 40
+# training-range pairs (500200+, benchmarks.two_view) rotation error median / mean 0.86 / 1.16
+# deg without it, 0.97 / 1.55 with it (session 21; session 19 saw the same on perturbed starts)
+ALIGNMENT = TrackingConfig(out_of_view_cost=0.0)
 
 
 def _warn(fault: str) -> str:

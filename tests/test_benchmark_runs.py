@@ -129,6 +129,10 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     assert set(data["threshold_sweep"]["zncc"]) == {"0.4", "0.5", "0.6", "0.7", "0.8"}
     assert 0 < data["speed"]["zncc_ms"] < data["speed"]["track_ms"]
     assert data["out_of_view_cost"] == ta.TrackingConfig().out_of_view_cost  # the default's
+    cost = data["charge_cost"]  # the same tracks with and without the charge
+    assert cost["out_of_view_cost"] == data["out_of_view_cost"]
+    assert cost["track_ms_with_charge"] > 0 and cost["track_ms_without_charge"] > 0
+    assert cost["iterations_with_charge"] >= 1 and cost["iterations_without_charge"] >= 1
     ta.main(["--seeds", "1", "--out-of-view-cost", "7", "--result-name", "acc7"])
     assert json.loads((tmp_path / "acc7.json").read_text())["out_of_view_cost"] == 7.0
 

@@ -1,6 +1,7 @@
 """fuse_labels and two_view CLIs: outputs and clear errors (an untrained model: shapes, not
 quality)."""
 import json
+import warnings
 
 import cv2
 import gtsam
@@ -379,3 +380,27 @@ def test_two_view_warns_of_a_principal_point_far_from_the_centre():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a central one: no warning
         two_view.intrinsics_camera([262.5, 262.5, 159.5, 119.5], 320, 240, "a.png")
+
+
+def test_two_view_aligns_with_points_leaving_the_view_free_unless_told(monkeypatch,
+                                                                        untrained_model_path):
+    """The alignment starts from the identity, where the out-of-view charge did worse on
+    training-range pairs (benchmarks/README.md): two_view_sfm's default alignment has it off,
+    SLAM's tracker on; a caller's config is used as given."""
+    from networks import load_model
+    from scenecode_graph.tracking import Tracker, TrackingConfig
+    seen = []
+    real = Tracker.__init__
+
+    def spy(self, config=TrackingConfig()):
+        seen.append(config.out_of_view_cost)
+        real(self, config)
+    monkeypatch.setattr(Tracker, "__init__", spy)
+    model = load_model(untrained_model_path)
+    seq = SyntheticSequence(seed=4, num_frames=2, width=128, height=96, baseline="small")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the untrained model's alignment may fail
+        two_view.two_view_sfm(model, seq[0], seq[1])
+        two_view.two_view_sfm(model, seq[0], seq[1], tracking=TrackingConfig(max_step=0.4))
+    charged = TrackingConfig().out_of_view_cost
+    assert seen == [0.0, charged] and charged > 0
