@@ -174,15 +174,19 @@ def zncc_cost_ms(repeats: int = 20) -> dict:
             "zncc_ms": 1000 * float(np.median(zncc_s))}
 
 
+CHARGE = 2.0  # the out-of-view charge session 21 tried (the robust cost at the Huber threshold)
+
+
 def charge_cost_ms(rounds: int = 3) -> dict:
-    """What ``TrackingConfig.out_of_view_cost`` costs a track: the frames 1-7 after each of three
-    keyframes (seed 0, small baseline, true depth) tracked from the previous frame's true pose,
-    as SLAM's motion model starts near it, with the charge (the default) and without, the two
+    """What ``TrackingConfig.out_of_view_cost`` CHARGE costs a track: the frames 1-7 after each
+    of three keyframes (seed 0, small baseline, true depth) tracked from the previous frame's
+    true pose, as SLAM's motion model starts near it, with the charge and without, the two
     interleaved round by round; median time and mean LM iterations of each."""
     frames = list(SyntheticSequence(seed=0, num_frames=30, width=128, height=96))
     rng = np.random.default_rng(0)
     keyframes = {k: oracle_decoding(frames[k], rng, np.zeros(8), levels=4) for k in (0, 10, 20)}
-    configs = {"with": TrackingConfig(), "without": TrackingConfig(out_of_view_cost=0.0)}
+    configs = {"with": TrackingConfig(out_of_view_cost=CHARGE),
+               "without": TrackingConfig(out_of_view_cost=0.0)}
     seconds = {name: [] for name in configs}
     iterations = {name: [] for name in configs}
     for _ in range(rounds):
@@ -195,7 +199,7 @@ def charge_cost_ms(rounds: int = 3) -> dict:
                                       frames[j - 1].pose)
                     seconds[name].append(time.perf_counter() - t0)
                     iterations[name].append(r.iterations)
-    out = {"out_of_view_cost": TrackingConfig().out_of_view_cost}
+    out = {"out_of_view_cost": CHARGE}
     for name in configs:
         out[f"track_ms_{name}_charge"] = 1000 * float(np.median(seconds[name]))
         out[f"iterations_{name}_charge"] = float(np.mean(iterations[name]))

@@ -56,15 +56,16 @@ class TrackingConfig:
     # largest accepted LM step (tangent norm, rad and m): frame-to-keyframe motion is far smaller
     max_step: float = 0.5
     # what a keyframe point that does not land in the frame costs when LM compares two poses.
-    # With 0 it costs nothing, and where the scene has little texture (a turn at a plain wall
-    # and floor) pushing the few textured points out of view lowers the summed cost: started at
-    # the true pose with the true depth, 20 such tracks (room 500114, frames 60-80) ended 4.2
-    # degrees off on average, up to 27 (with 2.0: 0.95, up to 6.9; 2 of the 20 still > 5).
-    # 2.0 is the robust cost of a residual at the photometric Huber threshold (0.5 * 2^2).
-    # Adopted in session 21 by a rule written first: on 10 training rooms (500110+) SE3 ATE
-    # 6.72 -> 5.96 % (mono) and 4.61 -> 1.56 % (RGB-D), fused mIoU -0.23 / +0.18 points
-    # (benchmarks/README.md, the tracking section); 0 gives the tracker of sessions 1-20
-    out_of_view_cost: float = 2.0
+    # With 0 (the default) it costs nothing, and where the scene has little texture (a turn at
+    # a plain wall and floor) pushing the few textured points out of view lowers the summed
+    # cost: from the true pose with the true depth, 20 such tracks (room 500114, frames 60-80)
+    # ended 4.2 degrees off on average, up to 27 (with 2.0, the robust cost of a residual at
+    # the Huber threshold: 0.95, up to 6.9). Session 21 adopted 2.0 by a rule on 10 training
+    # rooms per mode, then reverted it: the charge biases the optimum against motion that
+    # really takes points out of view (a 15 degree pan tracked 3 degrees short; a low-contrast
+    # room's exact start walked 6.6 degrees away), the rule's gain came from one room, and
+    # most held-out sequences got slightly worse (benchmarks/README.md, the tracking section)
+    out_of_view_cost: float = 0.0
 
     def __post_init__(self):
         value = self.min_zncc
@@ -140,8 +141,8 @@ class Tracker:
         invalid at every pose, e.g. holes in the depth, add the same at every pose)."""
         H, g, cost = residual.normal_equations(pose)
         if self.config.out_of_view_cost:  # the same evaluation's counts (the residual caches it)
-            cost = self._charged(residual.linearization(residual.check_variables([pose]),
-                                                        False).stats)
+            stats = residual.linearization(residual.check_variables([pose]), False).stats
+            cost += self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
         return H, g, cost
 
     def _charged(self, stats) -> float:

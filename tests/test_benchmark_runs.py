@@ -130,7 +130,7 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     assert 0 < data["speed"]["zncc_ms"] < data["speed"]["track_ms"]
     assert data["out_of_view_cost"] == ta.TrackingConfig().out_of_view_cost  # the default's
     cost = data["charge_cost"]  # the same tracks with and without the charge
-    assert cost["out_of_view_cost"] == data["out_of_view_cost"]
+    assert cost["out_of_view_cost"] == ta.CHARGE > 0 == data["out_of_view_cost"]
     assert cost["track_ms_with_charge"] > 0 and cost["track_ms_without_charge"] > 0
     assert cost["iterations_with_charge"] >= 1 and cost["iterations_without_charge"] >= 1
     ta.main(["--seeds", "1", "--out-of-view-cost", "7", "--result-name", "acc7"])
@@ -210,3 +210,16 @@ def test_slam_elementwise_baseline_over_the_links_takes_only_near_keyframes(monk
     # per keyframe: all its overlapping keyframes, then those within 1, each for two methods
     assert [[ids[id(d)] for d in views] for views in fused[::2]] == [
         [0, 1, 2], [0, 1], [1, 0, 2], [1, 0, 2], [2, 0, 1], [2, 1]]
+
+
+def test_tracking_plain_wall_slides_without_the_charge_and_stays_with_it(tmp_path, monkeypatch):
+    """One pair of the plain-wall turn (frames 73 -> 74 of room 500114, true depth, true start):
+    the free tracker walks away, the charged one stays; the JSON holds both, per pair."""
+    from benchmarks import tracking_plain_wall as pw
+    monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
+    pw.main(["--first", "73", "--last", "74", "--result-name", "wall"])
+    data = json.loads((tmp_path / "wall.json").read_text())
+    free, charged = data["summary"]["0.0"], data["summary"]["2.0"]
+    assert free["pairs"] == charged["pairs"] == 1
+    assert free["rotation_error_deg_max"] > 3.0 > 1.0 > charged["rotation_error_deg_max"]
+    assert data["pairs"]["0.0"][0]["pair"] == [73, 74]

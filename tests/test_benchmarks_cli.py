@@ -14,7 +14,8 @@ import pytest
 
 import benchmarks.common
 from benchmarks import (code_capacity, factor_speed, label_fusion, precompute_speed,
-                        render_speed, slam, tracking_accept, train_speed, two_view)
+                        render_speed, slam, tracking_accept, tracking_plain_wall, train_speed,
+                        two_view)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -80,6 +81,7 @@ def test_the_command_line_exits_with_status_2_and_no_traceback(tmp_path):
     (train_speed, ["--width", "100"], "--width 100"),
     (render_speed, ["--frames", "2", "--seeds", "3"], "--frames 2 is fewer than --seeds 3"),
     (two_view, ["--result-name", "../two_view"], "argument --result-name: '../two_view'"),
+    (tracking_plain_wall, ["--first", "5", "--last", "3"], "--first 5 and --last 3 must"),
     (label_fusion, ["--result-name", "a/b"], "argument --result-name: 'a/b'"),
 ])
 def test_bad_values_are_refused_by_name(module, argv, named, results_dir, capsys):
@@ -174,7 +176,7 @@ def test_train_speed_result_name(results_dir):
 def test_two_view_result_name(results_dir, untrained_model_path, monkeypatch):
     """The run's plumbing, with the two-view optimisation (seconds a pair) replaced by its
     start: identity motion and the frames' own depth and labels."""
-    def start(model, a, b, config):
+    def start(model, a, b, config, tracking=None):
         frames = (a, b)
         kmap = SimpleNamespace(depth=lambda k, zero_code: frames[k].depth,
                                labels=lambda k, zero_code: frames[k].labels)
@@ -204,6 +206,7 @@ def test_code_capacity_result_name_and_its_figure_beside_the_json(results_dir,
     (two_view, "two_view"), (render_speed, "render_speed"), (slam, "slam"),
     (precompute_speed, "precompute_speed"), (train_speed, "train_speed"),
     (code_capacity, "code_capacity"), (tracking_accept, "tracking_accept"),
+    (tracking_plain_wall, "tracking_plain_wall"),
 ])
 def test_the_default_result_name_is_the_benchmarks_own(module, default, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -245,7 +248,7 @@ def test_two_view_errors_are_against_the_pairs_true_motion(results_dir, untraine
     same rotation and translation sizes as the truth, used to pass unnoticed)."""
     off = gtsam.Pose3(gtsam.Rot3.Rx(np.deg2rad(3.0)), np.array([0.02, 0.0, 0.0]))
 
-    def answer(model, a, b, config):
+    def answer(model, a, b, config, tracking=None):
         frames = (a, b)
         kmap = SimpleNamespace(depth=lambda k, zero_code: frames[k].depth,
                                labels=lambda k, zero_code: frames[k].labels)

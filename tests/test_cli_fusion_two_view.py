@@ -385,8 +385,8 @@ def test_two_view_warns_of_a_principal_point_far_from_the_centre():
 def test_two_view_aligns_with_points_leaving_the_view_free_unless_told(monkeypatch,
                                                                         untrained_model_path):
     """The alignment starts from the identity, where the out-of-view charge did worse on
-    training-range pairs (benchmarks/README.md): two_view_sfm's default alignment has it off,
-    SLAM's tracker on; a caller's config is used as given."""
+    training-range pairs (benchmarks/README.md): two_view_sfm's default alignment has it off
+    whatever TrackingConfig's default; a caller's config is used as given."""
     from networks import load_model
     from scenecode_graph.tracking import Tracker, TrackingConfig
     seen = []
@@ -401,6 +401,6 @@ def test_two_view_aligns_with_points_leaving_the_view_free_unless_told(monkeypat
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the untrained model's alignment may fail
         two_view.two_view_sfm(model, seq[0], seq[1])
-        two_view.two_view_sfm(model, seq[0], seq[1], tracking=TrackingConfig(max_step=0.4))
-    charged = TrackingConfig().out_of_view_cost
-    assert seen == [0.0, charged] and charged > 0
+        two_view.two_view_sfm(model, seq[0], seq[1],
+                              tracking=TrackingConfig(out_of_view_cost=2.0))
+    assert seen == [0.0, 2.0] and two_view.ALIGNMENT.out_of_view_cost == 0.0

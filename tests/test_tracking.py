@@ -209,3 +209,26 @@ def test_points_pushed_out_of_view_are_not_free():
     stats = residual.linearization(residual.check_variables([result.pose]), False).stats
     assert result.cost == pytest.approx(stats.cost + 2.0 * (stats.num_points - stats.num_valid))
     assert stats.num_valid < stats.num_points  # some points do leave the frame
+
+
+def test_the_charge_biases_the_optimum_against_motion_that_leaves_the_view():
+    """Why out_of_view_cost is off by default: at the true pose of a pan, points really leave
+    the view, so charging them pulls the optimum short. A 15 degree pan (held-out room 1, true
+    depth) tracked from the 12 degree pose: free, within 0.5 degrees; charged 2.0, over 2 short."""
+    from scenecode_graph.data.synthetic import held_out_seed
+    from scenecode_graph.oracle import OracleDecoder
+    seq = SyntheticSequence(seed=held_out_seed(1), num_frames=6, width=128, height=96,
+                            baseline="small")
+    p0 = seq.poses[0]
+    seq.poses = [p0.compose(gtsam.Pose3(gtsam.Rot3.Pitch(np.deg2rad(3.0 * i)), np.zeros(3)))
+                 for i in range(6)]
+    frames = [seq[0], seq[5]]
+    levels = OracleDecoder(levels=4, code_std=0.0)(frames[0])
+    code = np.zeros(levels[0].depth_code_size)
+    start = p0.compose(gtsam.Pose3(gtsam.Rot3.Pitch(np.deg2rad(12.0)), np.zeros(3)))
+
+    def error_deg(cost):
+        result = Tracker(TrackingConfig(out_of_view_cost=cost)).track(
+            levels, frames[0].pose, code, frames[1], start)
+        return rotation_angle_deg(frames[1].pose.between(result.pose).rotation())
+    assert error_deg(0.0) < 0.5 and error_deg(2.0) > 2.0
