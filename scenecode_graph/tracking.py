@@ -133,7 +133,7 @@ class Tracker:
         # the cost LM compared (out_of_view_cost included): SemanticSlam compares a retry's
         # with the first try's by it
         return TrackingResult(pose, not reason, valid_fraction, stats.inlier_ratio,
-                              self._charged(stats), total_it, reason, zncc)
+                              stats.cost + self._charge(stats), total_it, reason, zncc)
 
     def _evaluate(self, residual, pose):
         """(H, g, cost) at ``pose``: the photometric normal equations, and the cost LM
@@ -141,13 +141,13 @@ class Tracker:
         invalid at every pose, e.g. holes in the depth, add the same at every pose)."""
         H, g, cost = residual.normal_equations(pose)
         if self.config.out_of_view_cost:  # the same evaluation's counts (the residual caches it)
-            stats = residual.linearization(residual.check_variables([pose]), False).stats
-            cost += self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
+            cost += self._charge(residual.linearization(residual.check_variables([pose]),
+                                                        False).stats)
         return H, g, cost
 
-    def _charged(self, stats) -> float:
-        """The robust cost plus ``out_of_view_cost`` per point that does not take part."""
-        return stats.cost + self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
+    def _charge(self, stats) -> float:
+        """``out_of_view_cost`` per point that does not take part."""
+        return self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
 
     def _align(self, residual, pose):
         lam = 1e-4
