@@ -196,16 +196,21 @@ def _viewer_for(target: str) -> str:
     return viewer
 
 
-def check_target(target: str) -> None:
+def check_target(target: str, out: Optional[Union[str, Path]] = None,
+                 outputs: Sequence[str] = ()) -> None:
     """``parse_target``; for spawn a viewer to start; for save a folder that exists or can be
     made, and no folder in the way of the file: a DataError before the caller starts any work
-    or removes anything."""
+    or removes anything. ``outputs`` (fnmatch patterns relative to the command's ``out``
+    folder: its other outputs) are refused as the file too, with the folder's lock: the
+    recording is moved into place when the run ends, so it would replace one of them."""
     kind, where = parse_target(target)
     if kind == "spawn":
         _viewer_for(target)
     if kind != "save":
         return
     final = Path(where)
+    if out is not None:
+        _check_not_an_output(target, final, Path(out), outputs)
     if final.is_dir():
         raise DataError(f"rerun target {target!r}: {final} is a folder, not a file")
     if final.is_file() and final.stat().st_size and not is_recording(final):
@@ -215,6 +220,20 @@ def check_target(target: str) -> None:
     if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
         raise DataError(f"rerun target {target!r}: cannot write into {final.parent} "
                         f"({folder} is {'not a folder' if not folder.is_dir() else 'read-only'})")
+
+
+def _check_not_an_output(target: str, final: Path, out: Path, outputs: Sequence[str]) -> None:
+    from fnmatch import fnmatchcase
+    from .outputs import LOCK_NAME
+    try:
+        inside = final.resolve().relative_to(out.resolve()).as_posix()
+    except ValueError:
+        return  # not in the command's folder
+    for pattern in (*outputs, LOCK_NAME):
+        if fnmatchcase(inside, pattern):
+            raise DataError(f"rerun target {target!r}: {final} is one of this command's own "
+                            f"outputs in {out} ({pattern}); the recording would replace it: "
+                            f"choose another file, e.g. save:{out / 'recording.rrd'}")
 
 
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"

@@ -141,6 +141,8 @@ KEYFRAME_DIR = "keyframes"
 # removed by the next run (files of those names without it are someone else's, and refused)
 RUN_MARKER = marker_name("run_sequence")
 RUN_PATTERNS = RUN_FILES + (f"{KEYFRAME_DIR}/kf_[0-9]*_*.png",)
+# what a --rerun save file must not be: the recording would replace it
+NOT_THE_RECORDING = (TRAJECTORY, KEYFRAMES, METRICS, RUN_MARKER, RUN_PATTERNS[-1])
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -262,7 +264,8 @@ def run(args) -> dict:
     check_out_folder(args.out, subfolders=(KEYFRAME_DIR,))
     target = rerun_target(args)
     if target is not None:
-        check_target(target)  # a bad target is refused before the old run is cleared
+        # a bad target is refused before the old run is cleared
+        check_target(target, args.out, NOT_THE_RECORDING)
     # one run at a time per folder: a second would interleave its files with this one's
     with output_folder_lock(Path(args.out), "run_sequence") as out:
         return run_into(out, args, model, decoder, config, source, indices, target)

@@ -224,6 +224,15 @@ def test_two_view_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
     assert two_view.main(args) == 0  # its own files: replaced, its temp files removed
     assert (out / "two_view.json").read_bytes() == first  # (deterministic)
     assert not (out / ".two_view.json.abc.tmp").exists()
+    # a recording named as one of its own outputs would replace it at the end: refused first
+    for own in ("two_view.json", "labels_b_colour.png", ".scenecode_graph.lock"):
+        assert two_view.main(args + ["--rerun", f"save:{out / own}"]) == 2
+        assert "is one of this command's own outputs" in capsys.readouterr().err
+        assert (out / "two_view.json").read_bytes() == first
+    fresh = tmp_path / "fresh"  # also before the first run has written it
+    assert two_view.main(args[:-1] + [str(fresh), "--rerun",
+                                      f"save:{fresh / 'two_view.json'}"]) == 2
+    assert not (fresh / "two_view.json").exists()
 
 
 def test_two_view_reports_a_failed_alignment_and_views_that_do_not_overlap(

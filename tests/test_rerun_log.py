@@ -158,6 +158,16 @@ def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_pat
     with RerunLogger(f"save:{tmp_path / 'old.rrd'}") as log:
         _tiny_scene(log)
     check_target(f"save:{tmp_path / 'old.rrd'}")  # the last run's recording: replaced
+    # a command's own outputs (patterns in its folder), present or not, and its lock
+    out = tmp_path / "out"
+    for name in ("summary.json", "keyframes/kf_003_rgb.png", ".scenecode_graph.lock"):
+        with pytest.raises(DataError, match=f"one of this command's own outputs in {out}"):
+            check_target(f"save:{out / name}", out, ("summary.json", "keyframes/kf_*.png"))
+    relative = f"save:{tmp_path / 'out' / '..' / 'out' / 'summary.json'}"
+    with pytest.raises(DataError, match="own outputs"):
+        check_target(relative, out, ("summary.json",))
+    check_target(f"save:{out / 'run.rrd'}", out, ("summary.json", "keyframes/kf_*.png"))
+    check_target(f"save:{tmp_path / 'summary.json'}", out, ("summary.json",))  # elsewhere
 
 
 def test_an_unfinished_recording_is_kept_apart_and_the_last_one_stays(tmp_path):

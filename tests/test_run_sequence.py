@@ -422,6 +422,14 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
                             "--out", str(out), "--rerun", f"save:{mine}/run.rrd", "--quiet"])
     assert rc == 2 and all(p.exists() for p in stale)
     assert "not a folder" in capsys.readouterr().err
+    # ... and so is one of the run's own outputs, which the recording would replace when it
+    # is moved into place at the end (a keyframes.txt that does not exist yet, too)
+    for own in ("metrics.json", "keyframes.txt", "keyframes/kf_000_depth.png"):
+        rc = run_sequence.main(["--oracle", "--frames", "6", "--model",
+                                str(untrained_model_path), "--out", str(out), "--rerun",
+                                f"save:{out / own}", "--quiet"])
+        assert rc == 2 and all(p.exists() for p in stale)
+        assert "is one of this command's own outputs" in capsys.readouterr().err
     # ... and so is a viewer to spawn that is not there, or one that cannot start (it used to
     # fail only after the old run had been removed)
     from scenecode_graph import rerun_log
