@@ -11,6 +11,12 @@ label-space prior, ``code_label_prior``, and code fusion linking every pair of f
 entropy as PNGs, and ``fusion.json`` with the entropy before and after and, where the frames
 have ground-truth labels, pixel accuracy, class accuracy and mIoU per method. One run at a time
 per --out (``.scenecode_graph.lock``, shared with the other commands).
+
+The rerun recording (``--rerun``, by default ``OUT/fusion.rrd``) holds every frame as keyframe
+``kf_N`` (N its place in --frames: image, pose, the given depth and its zero-code labels), each
+method's labels and entropy in the reference view (``fusion/METHOD/...``), each code-fusion
+solve's error per LM iteration (``factor_errors/METHOD``), and code fusion's factor graph with
+each factor's error at its result.
 """
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ from .data.frame import Frame
 from .data.sources import LOADERS
 from .errors import DataError, finite_float, run_cli, show_defaults
 from .label_fusion import METHODS, FusionConfig, FusionView, fuse_all
-from .outputs import summary_has
+from .outputs import marker_name, partial_recording_path, summary_has
 
 
 def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[FusionView]:
@@ -53,7 +59,9 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from networks import load_model
     from .data.sources import cli_synthetic_options, open_sequence
-    from .outputs import clear_previous_outputs, output_folder_lock, previous_outputs
+    from .outputs import (check_out_folder, clear_previous_outputs, output_folder_lock,
+                          previous_outputs)
+    from .rerun_log import RerunLogger, check_target, command_target
 
     p = argparse.ArgumentParser(prog="python -m scenecode_graph.fuse_labels", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -75,6 +83,9 @@ def _main(argv=None) -> int:
                    help="Huber threshold of the semantic factors (and of the label-space "
                         "prior), in sigmas (sigma 0.2 of softmax difference); 0 for none")
     p.add_argument("--out", default="outputs/fuse_labels")
+    p.add_argument("--rerun", default=None, metavar="TARGET",
+                   help=f"save:FILE.rrd | spawn | connect[:URL] | off "
+                        f"(default: save:OUT/{RECORDING})")
     args = show_defaults(p).parse_args(argv)
     if len(args.frames) < 2:
         p.error("--frames needs at least two indices (reference and one more view)")
@@ -101,20 +112,59 @@ def _main(argv=None) -> int:
                         f"{len(source)} frames (0..{len(source) - 1})", args.path or "synthetic")
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)  # refuses frames without depth or pose
+    # the folder and the rerun target (inside it by default) are checked before the work
+    check_out_folder(args.out)
+    target = command_target(args.rerun, Path(args.out) / RECORDING)
+    if target is not None:
+        check_target(target, args.out, NOT_THE_RECORDING)
     with output_folder_lock(args.out, "fuse_labels") as out:  # one run at a time per folder
         previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)  # someone else's: refused now
-        fused = fuse_all(views, config)
-        # the last run's files go only now, and all of them: its fusion.json beside this run's
-        # PNGs would look complete if the writing stopped part way
-        clear_previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)
-        write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
+        # a save target's recording is moved into place complete when the run ends (kept as
+        # FILE.partial.rrd if it fails)
+        with RerunLogger(target, app_id="scenecode_graph.fuse_labels") as logger:
+            fused = fuse_all(views, config)
+            # the last run's files go only now, and all of them: its fusion.json beside this
+            # run's PNGs would look complete if the writing stopped part way
+            clear_previous_outputs(out, "fuse_labels", OUTPUTS, keep=logger.temp_file, **MINE)
+            write_fusion_outputs(out, args.frames, config, fused, frames[0].labels)
+            log_fusion(logger, frames, views, config, fused)
     return 0
+
+
+def log_fusion(logger, frames: Sequence[Frame], views: Sequence[FusionView],
+               config: FusionConfig, fused) -> None:
+    """The run in rerun (see the module docstring): the views, each method's result, each
+    code-fusion solve's errors and code fusion's graph at its result."""
+    if not logger.enabled:
+        return
+    import gtsam
+    from .keys import S
+    from .label_fusion import code_fusion_graph
+    from .metrics import entropy
+    for i, (frame, view) in enumerate(zip(frames, views)):
+        logger.log_keyframe(i, frame.rgb, frame.camera, view.pose, view.depth,
+                            view.levels[0].logits0.argmax(-1) + 1)  # its zero-code labels
+    for method, prob in fused.items():
+        logger.log_fused_labels(method, frames[0].rgb, prob.argmax(-1) + 1, entropy(prob))
+    for method, errors in fused.errors.items():
+        for it, error in enumerate(errors):
+            logger.log_factor_errors(it, {method: error})
+    if "code" in fused.codes:
+        graph, _ = code_fusion_graph(views, config)  # rebuilt: fuse_all keeps only codes
+        result = gtsam.Values()
+        for i, code in enumerate(fused.codes["code"]):
+            result.insert(S(i), np.asarray(code, float))
+        logger.log_factor_graph(graph, result)
 
 
 # what a run writes into --out (and the next run into it removes first): exact names, so that
 # another command's files in the same folder (two_view's labels_a.png) are never taken for ours
-OUTPUTS = ("fusion.json",) + tuple(name for m in METHODS for name in (
+RECORDING = "fusion.rrd"
+WRITTEN = ("fusion.json",) + tuple(name for m in METHODS for name in (
     f"labels_{m}.png", f"labels_{m}_colour.png", f"entropy_{m}.png"))
+OUTPUTS = WRITTEN + (RECORDING, partial_recording_path(Path(RECORDING)).name)
+# what a --rerun save file must not be: the recording would replace it
+NOT_THE_RECORDING = WRITTEN + (marker_name("fuse_labels"),)
 # a run from before the markers is known by its summary
 MINE = dict(ours=lambda out: summary_has(out / "fusion.json",
                                           ("frames", "config", "methods")),

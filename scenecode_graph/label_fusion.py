@@ -25,7 +25,7 @@ All methods start from the zero-code (monocular) predictions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import gtsam
 import numpy as np
@@ -37,6 +37,7 @@ from factors.semantic import softmax_jvp
 from .errors import check_config
 from .geometry import (bilinear, correspondences, downsample_depth, median_downsample_depth,
                        relative_pose)
+from .graph_builder import KeyframeGraph
 from .keys import S
 from .linear_decoding import LinearDecoding, softmax
 from .solver import SolverConfig, solve
@@ -181,14 +182,16 @@ def elementwise_fusion(views: Sequence[FusionView], method: str, tol: float = 0.
     return fused
 
 
-def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
-                use_prior: bool = True, label_prior: bool = False):
-    """Optimise the semantic codes of all views; returns (reference logits HxWxC at level 0,
-    list of optimised codes, solver result). ``label_prior`` adds a LabelPriorFactor
-    (``config.label_prior_sigma``) to every view."""
+def code_fusion_graph(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
+                      use_prior: bool = True, label_prior: bool = False
+                      ) -> Tuple[KeyframeGraph, gtsam.Values]:
+    """Code fusion's graph on the views' semantic codes S(0), S(1), ... and its start (every
+    code zero): semantic factors with the association fixed by the views' depths and poses
+    (``config.pairs``), the zero-code prior on every code unless ``use_prior`` is False, and
+    with ``label_prior`` a LabelPriorFactor (``config.label_prior_sigma``) on every view."""
     L = config.level
     depths = [config.level_depth(v.depth) for v in views]
-    graph = gtsam.NonlinearFactorGraph()
+    graph = KeyframeGraph()  # it records each factor's type, for inspection and rerun
     values = gtsam.Values()
     for i, v in enumerate(views):
         values.insert(S(i), np.zeros(v.levels[0].semantic_code_size))
@@ -201,6 +204,14 @@ def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig
         graph.add(FixedAssociationSemanticFactor(
             views[a].levels[L], views[b].levels[L], S(a), S(b), depths[a], views[a].pose,
             views[b].pose, depth_b=depths[b], config=config.semantic))
+    return graph, values
+
+
+def code_fusion(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
+                use_prior: bool = True, label_prior: bool = False):
+    """Optimise the semantic codes of all views; returns (reference logits HxWxC at level 0,
+    list of optimised codes, solver result). The graph is ``code_fusion_graph``'s."""
+    graph, values = code_fusion_graph(views, config, use_prior, label_prior)
     # with a zero-code prior on every code no direction can be undetermined: the check (one
     # more linearisation and elimination, 8 % of the benchmark's time) could not find one
     solver = config.solver if not use_prior else replace(config.solver, check_determinacy=False)
@@ -256,12 +267,16 @@ def fit_code(decoding: LinearDecoding, target: np.ndarray, mask: Optional[np.nda
 
 class FusedLabels(dict):
     """method -> reference-view probabilities (H x W x C), as ``fuse_all`` returns them, and
-    ``faults``: method -> the faults its code-fusion solve reported (methods without any are
-    left out), e.g. an undetermined code direction without the prior."""
+    for each code-fusion method: ``faults`` (the faults its solve reported; methods without
+    any are left out), e.g. an undetermined code direction without the prior, ``codes`` (every
+    view's optimised semantic code) and ``errors`` (the graph's error before and after each LM
+    iteration)."""
 
     def __init__(self):
         super().__init__()
         self.faults: Dict[str, List[str]] = {}
+        self.codes: Dict[str, List[np.ndarray]] = {}
+        self.errors: Dict[str, List[float]] = {}
 
 
 def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
@@ -278,8 +293,9 @@ def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
         out["average"] = elementwise_fusion(views, "average", tol)
 
     def by_code(method, cfg=config, **kw):
-        logits, _, result = code_fusion(views, cfg, **kw)
+        logits, codes, result = code_fusion(views, cfg, **kw)
         out[method] = softmax(logits)
+        out.codes[method], out.errors[method] = codes, list(result.errors)
         if result.faults:
             out.faults[method] = list(result.faults)
     if "code" in methods:
@@ -292,6 +308,8 @@ def fuse_all(views: Sequence[FusionView], config: FusionConfig = FusionConfig(),
         all_pairs = replace(config, pairing="all")
         if "code" in out and all_pairs.pairs(len(views)) == config.pairs(len(views)):
             out["code_all_pairs"] = out["code"]
+            out.codes["code_all_pairs"] = out.codes["code"]
+            out.errors["code_all_pairs"] = out.errors["code"]
             if "code" in out.faults:
                 out.faults["code_all_pairs"] = out.faults["code"]
         else:

@@ -36,8 +36,11 @@ and can be compared by eye (the benchmarks' ATE aligns them properly)::
   factor_errors/NAME                  Scalars, one series per NAME  [optimiser_iteration]
                                       (run_sequence and two_view: STAGE/total and
                                       STAGE/KIND, each stage's error in all and by factor
-                                      type, ``log_stage_errors``)
+                                      type, ``log_stage_errors``; fuse_labels: METHOD, each
+                                      code-fusion solve's error)
   scalars/NAME                        Scalars (tracking quality, timings, ...)
+  fusion/rgb, fusion/METHOD/labels    fuse_labels: the reference image, each method's labels
+  fusion/METHOD/entropy               over it, and its entropy (``log_fused_labels``)
 
 Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only
 for the factor errors, then disabled again so frame data does not carry a stale iteration).
@@ -273,6 +276,7 @@ class RerunLogger:
         # of the recording): the camera's Pinhole until it changes, each keyframe's image
         self._pinholes: Dict[str, PinholeCamera] = {}
         self._kf_images: set = set()
+        self._fusion_image = False  # label fusion's reference image (log_fused_labels)
         self._factor_colour: Dict[str, Tuple[int, int, int]] = {}
         if target is None:
             return
@@ -406,6 +410,22 @@ class RerunLogger:
             self.rec.log(f"maps/kf_{int(kf_id)}/depth_std",
                          rr.DepthImage(np.where(np.isfinite(s), s, 0).astype(np.float32),
                                        meter=1.0, colormap="inferno"))
+
+    def log_fused_labels(self, method: str, rgb: np.ndarray, labels: np.ndarray,
+                         entropy: np.ndarray) -> None:
+        """A label-fusion method's result in the reference view: ``fusion/rgb`` (the reference
+        image, logged once), ``fusion/METHOD/labels`` (class ids 1..13) drawn over it, and
+        ``fusion/METHOD/entropy`` (float32 nats, the values on hover)."""
+        if self.rec is None:
+            return
+        if not self._fusion_image:
+            self.rec.log("fusion/rgb", rr.Image(self._rgb8(rgb)))
+            self._fusion_image = True
+        name = _entity_path(method)
+        self.rec.log(f"fusion/{name}/labels",
+                     rr.SegmentationImage(np.asarray(labels, np.uint8), opacity=0.5))
+        self.rec.log(f"fusion/{name}/entropy",
+                     rr.Image(np.asarray(entropy, np.float32), color_model="L"))
 
     def log_keyframe_pose(self, kf_id: int, pose: gtsam.Pose3) -> None:
         """Update a keyframe's pose (and the keyframe trajectory), e.g. after mapping."""

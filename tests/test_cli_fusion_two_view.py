@@ -41,6 +41,42 @@ def test_fuse_labels_writes_every_method(tmp_path, untrained_model_path):
     assert set(summary["faults"]) <= set(METHODS)
 
 
+def test_fuse_labels_records_its_run_to_rerun(tmp_path, untrained_model_path, capsys):
+    """By default OUT/fusion.rrd: every view as a keyframe, each method's labels and entropy
+    in the reference view, each code-fusion solve's errors per iteration, and code fusion's
+    graph, whose factors' errors sum to the code solve's final error; --rerun off records
+    nothing, and one of the run's own outputs is refused as the target before any work."""
+    from rerun.chunk import RrdReader
+    from scenecode_graph.rerun_log import read_rrd_entities
+    out = tmp_path / "fusion"
+    args = ["--frames", "0", "2", "--model", str(untrained_model_path), "--out", str(out)]
+    assert fuse_labels.main(args) == 0
+    rrd = out / "fusion.rrd"
+    entities = read_rrd_entities(rrd)
+    for path in ("/world/keyframes/kf_0/image/rgb", "/world/keyframes/kf_1/image/depth",
+                 "/world/keyframes/kf_1/image/labels", "/fusion/rgb", "/fusion/code/labels",
+                 "/fusion/multiplication/entropy", "/fusion/single/labels",
+                 "/factor_errors/code", "/factor_errors/code_no_prior", "/factor_graph"):
+        assert path in entities, (path, sorted(entities))
+    chunks = list(RrdReader(str(rrd)).stream())
+    graph = [c.to_record_batch() for c in chunks if c.entity_path == "/factor_graph"][-1]
+    labels = [lab for lab in graph.column("GraphNodes:labels").to_pylist()[-1] if " " in lab]
+    assert sorted(lab.split(" ")[0] for lab in labels) == ["code_prior", "code_prior",
+                                                         "semantic_fixed", "semantic_fixed"]
+    errors = [c.to_record_batch() for c in chunks if c.entity_path == "/factor_errors/code"]
+    series = [v[0] for b in errors for v in b.column("Scalars:scalars").to_pylist()]
+    assert len(series) >= 2 and series[-1] < series[0]  # LM lowered it
+    assert sum(float(lab.split(" ")[1]) for lab in labels) == pytest.approx(series[-1],
+                                                                             rel=1e-2)
+    first = (out / "fusion.json").read_bytes()
+    assert fuse_labels.main(args + ["--rerun", f"save:{out / 'fusion.json'}"]) == 2
+    assert "is one of this command's own outputs" in capsys.readouterr().err
+    assert (out / "fusion.json").read_bytes() == first
+    off = tmp_path / "off"
+    assert fuse_labels.main(args[:-1] + [str(off), "--rerun", "off"]) == 0
+    assert not list(off.glob("*.rrd")) and (off / "fusion.json").is_file()
+
+
 def test_fuse_labels_records_each_code_fusion_solves_faults(tmp_path, untrained_model_path,
                                                            monkeypatch):
     from scenecode_graph import label_fusion
@@ -106,12 +142,15 @@ def test_fuse_labels_keeps_files_it_did_not_write_and_a_rerun_replaces_its_own(
             raise OSError("disk full")
         written.append(path)
     monkeypatch.setattr(outputs, "write_entropy_png", stops_after_one)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(OSError, match="disk full"), pytest.warns(
+            UserWarning, match="rerun recording not finished"):
         fuse_labels._main(args + ["--out", str(out)])
     assert not (out / "fusion.json").exists()  # incomplete, and it shows
+    assert (out / "fusion.partial.rrd").is_file() and not (out / "fusion.rrd").exists()
     monkeypatch.undo()
     assert fuse_labels.main(args + ["--out", str(out)]) == 0
     assert json.loads((out / "fusion.json").read_text())["frames"] == [0, 1]
+    assert (out / "fusion.rrd").is_file() and not (out / "fusion.partial.rrd").exists()
     # another command's files in the same folder are not taken for this one's
     (out / ".two_view").write_text("two_view's marker")
     for name in ("labels_a.png", "labels_a_colour.png", "two_view.json"):
