@@ -46,7 +46,8 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
                 backend: str = "window",
                 semantic_prior_sigma: Optional[float] = None,
                 stages: Optional[Sequence[str]] = None,
-                out_of_view_cost: Optional[float] = None) -> SlamConfig:
+                out_of_view_cost: Optional[float] = None,
+                keep_better_start: Optional[bool] = None) -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
@@ -54,11 +55,12 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
     ``semantic_prior_sigma``: the mapping's zero-code prior on the semantic codes
     (GraphConfig.semantic_prior_sigma; None: the default); ``stages``: the mapping schedule
     (MappingConfig.stages; None: the paper's, geometry, semantics, joint);
-    ``out_of_view_cost``: TrackingConfig.out_of_view_cost (None: the default)."""
+    ``out_of_view_cost``, ``keep_better_start``: TrackingConfig's (None: the default)."""
     config = SlamConfig(rgbd=rgbd, backend=backend)
-    if out_of_view_cost is not None:
-        config = replace(config, tracking=replace(config.tracking,
-                                                  out_of_view_cost=out_of_view_cost))
+    for name, value in (("out_of_view_cost", out_of_view_cost),
+                        ("keep_better_start", keep_better_start)):
+        if value is not None:
+            config = replace(config, tracking=replace(config.tracking, **{name: value}))
     graph = config.mapping.graph
     if photometric_occlusion is not None:
         graph = replace(graph, photometric=graph.photometric.with_(
@@ -75,13 +77,15 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                  photometric_occlusion: Optional[float] = None, backend: str = "window",
                  semantic_prior_sigma: Optional[float] = None,
                  stages: Optional[Sequence[str]] = None,
-                 out_of_view_cost: Optional[float] = None):
+                 out_of_view_cost: Optional[float] = None,
+                 keep_better_start: Optional[bool] = None):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
     slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend,
-                                           semantic_prior_sigma, stages, out_of_view_cost))
+                                           semantic_prior_sigma, stages, out_of_view_cost,
+                                           keep_better_start))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -254,7 +258,7 @@ def plot(results, path: Path):
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
               "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
-              "out_of_view_cost": None, "model": "shipped"}
+              "out_of_view_cost": None, "keep_better_start": None, "model": "shipped"}
 
 
 def read_part(path: Path) -> dict:
@@ -346,6 +350,10 @@ def _main(argv):
     p.add_argument("--out-of-view-cost", type=float, default=None, metavar="COST",
                    help="tracking's cost of a keyframe point that does not land in the frame "
                         "(TrackingConfig.out_of_view_cost; default: the library's)")
+    p.add_argument("--keep-better-start", choices=("yes", "no"), default=None,
+                   help="tracking starts each finer level from the coarser result or the "
+                        "initial pose, whichever costs less there "
+                        "(TrackingConfig.keep_better_start; default: the library's)")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -355,10 +363,13 @@ def _main(argv):
             p.error(f"--result-name {args.result_name} is one of the --merge runs: the merge "
                     "would overwrite it; name the merged result otherwise")
         return merge(args.merge, args.result_name)
+    keep_better_start = (None if args.keep_better_start is None
+                         else args.keep_better_start == "yes")
     try:  # the mapping config of every mode, checked before the model is loaded
         for mode in args.modes:
             slam_config(mode == "rgbd", args.photometric_occlusion, args.backend,
-                        args.semantic_prior_sigma, args.stages, args.out_of_view_cost)
+                        args.semantic_prior_sigma, args.stages, args.out_of_view_cost,
+                        keep_better_start)
     except SceneCodeError as exc:
         given = [f"{flag} {value}" for flag, value in (
             ("--photometric-occlusion", args.photometric_occlusion),
@@ -377,7 +388,8 @@ def _main(argv):
                              photometric_occlusion=args.photometric_occlusion,
                              backend=args.backend,
                              semantic_prior_sigma=args.semantic_prior_sigma,
-                             stages=args.stages, out_of_view_cost=args.out_of_view_cost)
+                             stages=args.stages, out_of_view_cost=args.out_of_view_cost,
+                             keep_better_start=keep_better_start)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -394,7 +406,7 @@ def _main(argv):
            "resolution": f"{model.config.width}x{model.config.height}", "seconds": time.time() - t0,
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
            "semantic_prior_sigma": args.semantic_prior_sigma, "stages": args.stages,
-           "out_of_view_cost": args.out_of_view_cost,
+           "out_of_view_cost": args.out_of_view_cost, "keep_better_start": keep_better_start,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

@@ -65,18 +65,21 @@ def _unit(rng):
 
 
 def tracks(seeds: int, rotations=None, translations=None, width: int = 128, height: int = 96,
-           code_scale: float = 1.0, out_of_view_cost: Optional[float] = None):
+           code_scale: float = 1.0, out_of_view_cost: Optional[float] = None,
+           keep_better_start: Optional[bool] = None):
     """One record per track: start perturbation, true motion, whether the landing and inlier
     tests accept it, its ZNCC, inlier ratio and error against the truth, and the keyframe
     depth's abs-rel. ``rotations`` (degrees) and ``translations`` (m): the starts, by default
     START_ROTATIONS_DEG x START_TRANSLATIONS_M; ``code_scale``: the tracked code is this times
-    the true one (1: the true depth); ``out_of_view_cost``: TrackingConfig's (None: its
-    default)."""
+    the true one (1: the true depth); ``out_of_view_cost``, ``keep_better_start``:
+    TrackingConfig's (None: its default)."""
     rotations = START_ROTATIONS_DEG if rotations is None else rotations
     translations = START_TRANSLATIONS_M if translations is None else translations
     config = TrackingConfig(min_zncc=-1.0)  # ZNCC recorded, not tested
-    if out_of_view_cost is not None:
-        config = replace(config, out_of_view_cost=out_of_view_cost)
+    for name, value in (("out_of_view_cost", out_of_view_cost),
+                        ("keep_better_start", keep_better_start)):
+        if value is not None:
+            config = replace(config, **{name: value})
     tracker = Tracker(config)
     out = []
     for seed in range(seeds):
@@ -232,17 +235,23 @@ def _main(argv):
                         "zero code, -1: twice its error; 1: the true depth)")
     p.add_argument("--out-of-view-cost", type=finite_float(0.0), default=None, metavar="COST",
                    help="TrackingConfig.out_of_view_cost (default: the library's)")
+    p.add_argument("--keep-better-start", choices=("yes", "no"), default=None,
+                   help="TrackingConfig.keep_better_start (default: the library's)")
     add_result_name(p, "tracking_accept")
     args = p.parse_args(argv)
     t0 = time.time()
+    keep_better_start = (TrackingConfig().keep_better_start if args.keep_better_start is None
+                         else args.keep_better_start == "yes")
     records = tracks(args.seeds, code_scale=args.code_scale,
-                     out_of_view_cost=args.out_of_view_cost)
+                     out_of_view_cost=args.out_of_view_cost,
+                     keep_better_start=keep_better_start)
     min_zncc = TrackingConfig().min_zncc
     table = summarise(records, min_zncc)
     result = {"table": table, "min_zncc": min_zncc, "seeds": args.seeds,
               "code_scale": args.code_scale,
               "out_of_view_cost": (TrackingConfig().out_of_view_cost
                                    if args.out_of_view_cost is None else args.out_of_view_cost),
+              "keep_better_start": keep_better_start,
               # the tracked keyframe depth's abs-rel, averaged over the keyframes
               "depth_abs_rel_mean": float(np.mean(list(
                   {(t["seed"], t["baseline"]): t["depth_abs_rel"] for t in records}.values()))),

@@ -1,14 +1,18 @@
-"""Tracking on a plain wall from the true pose, with and without the out-of-view charge.
+"""Tracking on a plain wall from the true pose: the plain tracker, the out-of-view charge, and
+the choice of each level's start.
 
     python -m benchmarks.tracking_plain_wall [--seed 500114] [--first 60] [--last 80]
 
 Known truth: in a synthetic room (training range; by default 500114, whose frames 69-77 turn
 3-7 degrees a frame at a plain wall above a plain floor, where SLAM lost its way) each frame k
 is a keyframe with oracle decodings at true code 0 (its true depth) and the frame k + 1 is
-tracked against it from its TRUE pose, with ``TrackingConfig.out_of_view_cost`` 0 (the
-default) and 2.0. A tracker whose optimum is the truth stays there; one that gains by
-pushing textured points out of view walks away. Per pair: the rotation (degrees) and
-translation (m) errors, whether the tests accepted it, and its ZNCC; summaries per setting.
+tracked against it from its TRUE pose, with each of SETTINGS: ``free`` (points leaving the
+view cost nothing, every level starts from the coarser one's result: the tracker of sessions
+1-21), ``charged`` (``out_of_view_cost`` 2.0, session 21), ``keep_better_start`` (each finer
+level starts from the coarser result or the initial pose, whichever costs less there; session
+22) and ``fine_levels_only`` (levels 1 and 0 alone: a diagnostic). A tracker that stays at the
+truth from the truth is what is wanted. Per pair: the rotation (degrees) and translation (m)
+errors, whether the tests accepted it, and its ZNCC; summaries per setting.
 """
 from __future__ import annotations
 
@@ -27,17 +31,25 @@ from .common import add_result_name, run_main, write_result
 FRAMES = 100  # the SLAM benchmark's sequence length: the trajectory depends on it
 
 
-def slides(seed: int, first: int, last: int, costs=(0.0, 2.0)) -> dict:
-    """{cost: [per-pair record]} for the pairs first -> first + 1 ... last - 1 -> last, with
-    each ``TrackingConfig.out_of_view_cost`` of ``costs`` (0: the default, points leaving
-    free; 2.0: the charge session 21 tried)."""
+# each spelt out in full, so that a changed library default does not change what they mean
+SETTINGS = {
+    "free": TrackingConfig(out_of_view_cost=0.0, keep_better_start=False),
+    "charged": TrackingConfig(out_of_view_cost=2.0, keep_better_start=False),
+    "keep_better_start": TrackingConfig(out_of_view_cost=0.0, keep_better_start=True),
+    "fine_levels_only": TrackingConfig(out_of_view_cost=0.0, keep_better_start=False,
+                                       levels=(1, 0)),
+}
+
+
+def slides(seed: int, first: int, last: int, settings=tuple(SETTINGS)) -> dict:
+    """{setting: [per-pair record]} for the pairs first -> first + 1 ... last - 1 -> last,
+    for each of ``settings`` (names in SETTINGS)."""
     seq = SyntheticSequence(seed=seed, num_frames=FRAMES, width=128, height=96,
                             baseline="small")
     decoder = OracleDecoder(levels=4, code_std=0.0)  # true codes 0: the true depth
     out = {}
-    for cost in costs:
-        config = TrackingConfig(out_of_view_cost=cost)
-        tracker, records = Tracker(config), []
+    for name in settings:
+        tracker, records = Tracker(SETTINGS[name]), []
         for k in range(first, last):
             levels = decoder(seq[k])
             truth = seq[k + 1].pose
@@ -47,7 +59,7 @@ def slides(seed: int, first: int, last: int, costs=(0.0, 2.0)) -> dict:
             records.append({"pair": [k, k + 1], "ok": bool(r.ok), "zncc": r.zncc,
                             "rotation_error_deg": rotation_angle_deg(error.rotation()),
                             "translation_error_m": float(np.linalg.norm(error.translation()))})
-        out[str(config.out_of_view_cost)] = records
+        out[name] = records
     return out
 
 
@@ -79,11 +91,11 @@ def _main(argv):
                         f"< {FRAMES}")
     per_pair = slides(args.seed, args.first, args.last)
     result = {"seed": args.seed, "first": args.first, "last": args.last,
-              "summary": {cost: summary(r) for cost, r in per_pair.items()},
+              "summary": {name: summary(r) for name, r in per_pair.items()},
               "pairs": per_pair}
     path = write_result(args.result_name, result)
-    for cost, s in result["summary"].items():
-        print(f"out_of_view_cost {cost}: {s}")
+    for name, s in result["summary"].items():
+        print(f"{name}: {s}")
     print(f"wrote {path}")
     return result
 

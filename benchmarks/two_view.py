@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -25,8 +26,7 @@ from scenecode_graph.errors import finite_float, int_at_least
 from scenecode_graph.geometry import rotation_angle_deg
 from scenecode_graph.mapping import MappingConfig
 from scenecode_graph.metrics import DepthAccumulator, SemanticAccumulator, median_scaled
-from scenecode_graph.tracking import TrackingConfig
-from scenecode_graph.two_view import two_view_sfm
+from scenecode_graph.two_view import ALIGNMENT, two_view_sfm
 
 from .common import add_result_name, run_main, write_result
 
@@ -66,6 +66,9 @@ def _main(argv):
     p.add_argument("--out-of-view-cost", type=finite_float(0.0), default=None, metavar="COST",
                    help="the alignment's TrackingConfig.out_of_view_cost (default: "
                         "two_view_sfm's)")
+    p.add_argument("--keep-better-start", choices=("yes", "no"), default=None,
+                   help="the alignment's TrackingConfig.keep_better_start (default: "
+                        "two_view_sfm's)")
     add_result_name(p, "two_view")
     args = p.parse_args(argv)
     from networks import load_model
@@ -75,8 +78,11 @@ def _main(argv):
     depth = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
     depth_ms = {"zero_code": DepthAccumulator(), "optimised": DepthAccumulator()}
     sem = {"zero_code": SemanticAccumulator(), "optimised": SemanticAccumulator()}
-    tracking = (None if args.out_of_view_cost is None
-                else TrackingConfig(out_of_view_cost=args.out_of_view_cost))
+    overrides = {name: value for name, value in (
+        ("out_of_view_cost", args.out_of_view_cost),
+        ("keep_better_start", None if args.keep_better_start is None
+         else args.keep_better_start == "yes")) if value is not None}
+    tracking = replace(ALIGNMENT, **overrides) if overrides else None
     t0 = time.time()
     for i in range(args.pairs):
         seq = SyntheticSequence(seed=args.first_seed + i, num_frames=args.gap + 1,
@@ -102,6 +108,7 @@ def _main(argv):
     out = {
         "pairs": args.pairs, "gap": args.gap, "baseline": args.baseline, "resolution": f"{W}x{H}",
         "first_seed": args.first_seed, "out_of_view_cost": args.out_of_view_cost,
+        "keep_better_start": overrides.get("keep_better_start"),
         "rotation_error_deg": _stats([e["rotation_deg"] for e in errors]),
         "translation_error_m": _stats([e["translation_m"] for e in errors]),
         "translation_direction_error_deg": _stats([e["direction_deg"] for e in errors]),

@@ -629,6 +629,27 @@ class DenseResidual:
         r = rows.r.reshape(self.num_points, self.rows_per_point) / self.config.sigma
         return (r * np.sqrt(weights)[:, None]).ravel()
 
+    def point_costs(self, variables: Sequence) -> Tuple[np.ndarray, np.ndarray]:
+        """(robust cost s_i rho_i of each point (N), whether it takes part: s_i > 0) at
+        ``variables``; the costs sum to E. For a caller that compares two estimates on the
+        points both take part in (``TrackingConfig.keep_better_start``)."""
+        cfg, m = self.config, self.rows_per_point
+        state = self.prepare(self.check_variables(variables), False)
+        costs = np.zeros(self.num_points)
+        weights = np.zeros(self.num_points)
+        chunk = max(1, cfg.chunk_rows // m)
+        for s in range(0, self.num_points, chunk):
+            sl = slice(s, min(s + chunk, self.num_points))
+            if self.fills:
+                r, s_w, _ = self.residuals(state, sl)
+            else:
+                rows = self.rows(state, sl, False)
+                r, s_w = rows.r, rows.weight
+            r = r.reshape(len(s_w), m)
+            rho, _ = huber(np.sqrt(np.einsum("ij,ij->i", r, r)) / cfg.sigma, cfg.huber)
+            costs[sl], weights[sl] = s_w * rho, s_w
+        return costs, weights > 0
+
     def point_weights(self, variables: Sequence) -> np.ndarray:
         """Total per-point weights s_i w_i at ``variables`` (the rows' squared scale)."""
         variables = self.check_variables(variables)

@@ -66,6 +66,11 @@ class TrackingConfig:
     # room's exact start walked 6.6 degrees away), the rule's gain came from one room, and
     # most held-out sequences got slightly worse (benchmarks/README.md, the tracking section)
     out_of_view_cost: float = 0.0
+    # at each level after the first, start LM from the coarser levels' result or from the
+    # initial pose, whichever costs less at this level (over the points both land): a coarse
+    # level with few textured points (a plain wall) can walk far, and the finer levels then
+    # stay in the wrong basin. The finest level's optimum is unchanged: only its start
+    keep_better_start: bool = False
 
     def __post_init__(self):
         value = self.min_zncc
@@ -113,6 +118,9 @@ class Tracker:
             kf = keyframe[lv]
             view = ImageView(kf.camera, grey[lv])
             residual = TrackingResidual(kf, view, keyframe_pose, depth_code, config=cfg.photometric)
+            if cfg.keep_better_start and stats is not None and self._lower_common_cost(
+                    residual, pose, initial_pose):
+                pose = initial_pose
             pose, it, stats = self._align(residual, pose)
             total_it += it
         valid_fraction = stats.num_valid / max(stats.num_points, 1)
@@ -148,6 +156,14 @@ class Tracker:
     def _charge(self, stats) -> float:
         """``out_of_view_cost`` per point that does not take part."""
         return self.config.out_of_view_cost * (stats.num_points - stats.num_valid)
+
+    @staticmethod
+    def _lower_common_cost(residual, pose, candidate) -> bool:
+        """Whether ``candidate`` costs less than ``pose`` over the points valid at both."""
+        c0, v0 = residual.point_costs([pose])
+        c1, v1 = residual.point_costs([candidate])
+        both = v0 & v1
+        return bool(both.any()) and float(c1[both].sum()) < float(c0[both].sum())
 
     def _align(self, residual, pose):
         lam = 1e-4

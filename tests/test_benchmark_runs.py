@@ -212,14 +212,17 @@ def test_slam_elementwise_baseline_over_the_links_takes_only_near_keyframes(monk
         [0, 1, 2], [0, 1], [1, 0, 2], [1, 0, 2], [2, 0, 1], [2, 1]]
 
 
-def test_tracking_plain_wall_slides_without_the_charge_and_stays_with_it(tmp_path, monkeypatch):
+def test_tracking_plain_wall_slides_with_the_plain_tracker_and_stays_otherwise(tmp_path,
+                                                                                monkeypatch):
     """One pair of the plain-wall turn (frames 73 -> 74 of room 500114, true depth, true start):
-    the free tracker walks away, the charged one stays; the JSON holds both, per pair."""
+    the free tracker walks away, the others stay; the JSON holds each setting, per pair."""
     from benchmarks import tracking_plain_wall as pw
     monkeypatch.setattr(benchmarks.common, "RESULTS_DIR", tmp_path)
     pw.main(["--first", "73", "--last", "74", "--result-name", "wall"])
     data = json.loads((tmp_path / "wall.json").read_text())
-    free, charged = data["summary"]["0.0"], data["summary"]["2.0"]
-    assert free["pairs"] == charged["pairs"] == 1
-    assert free["rotation_error_deg_max"] > 3.0 > 1.0 > charged["rotation_error_deg_max"]
-    assert data["pairs"]["0.0"][0]["pair"] == [73, 74]
+    assert set(data["summary"]) == set(pw.SETTINGS)
+    assert all(s["pairs"] == 1 for s in data["summary"].values())
+    free = data["summary"].pop("free")["rotation_error_deg_max"]
+    assert free > 3.0 and all(s["rotation_error_deg_max"] < 1.0
+                              for s in data["summary"].values())
+    assert data["pairs"]["free"][0]["pair"] == [73, 74]

@@ -190,6 +190,37 @@ def test_two_view_result_name(results_dir, untrained_model_path, monkeypatch):
     assert data["pairs"] == 1 and data["depth_abs_rel"]["optimised"] == pytest.approx(0)
 
 
+def test_the_tracking_options_reach_the_trackers(results_dir, untrained_model_path,
+                                                 monkeypatch):
+    """--keep-better-start and --out-of-view-cost: into the two-view alignment (from
+    two_view_sfm's own ALIGNMENT), SLAM's tracking config and tracking_accept's tracker, and
+    recorded; left out, the libraries' defaults are used."""
+    from benchmarks import tracking_accept
+    from scenecode_graph.two_view import ALIGNMENT
+    seen = []
+
+    def start(model, a, b, config, tracking=None):
+        seen.append(tracking)
+        kmap = SimpleNamespace(depth=lambda k, zero_code: (a, b)[k].depth,
+                               labels=lambda k, zero_code: (a, b)[k].labels)
+        return SimpleNamespace(T_ba=gtsam.Pose3(), kmap=kmap)
+    monkeypatch.setattr(two_view, "two_view_sfm", start)
+    base = ["--pairs", "1", "--gap", "1", "--model", str(untrained_model_path)]
+    two_view.main(base + ["--keep-better-start", "yes", "--out-of-view-cost", "1.5"])
+    assert seen[-1].keep_better_start and seen[-1].out_of_view_cost == 1.5
+    assert seen[-1].levels == ALIGNMENT.levels
+    data = json.loads((results_dir / "two_view.json").read_text())
+    assert data["keep_better_start"] is True and data["out_of_view_cost"] == 1.5
+    two_view.main(base)
+    assert seen[-1] is None  # two_view_sfm's own
+    assert slam.slam_config(False, keep_better_start=True).tracking.keep_better_start
+    assert not slam.slam_config(False, keep_better_start=False).tracking.keep_better_start
+    configs = []
+    monkeypatch.setattr(tracking_accept, "Tracker", configs.append)
+    tracking_accept.tracks(0, keep_better_start=True)  # no rooms: only the tracker is made
+    assert configs[-1].keep_better_start and configs[-1].min_zncc == -1.0
+
+
 def test_code_capacity_result_name_and_its_figure_beside_the_json(results_dir,
                                                                    untrained_model_path,
                                                                    monkeypatch):

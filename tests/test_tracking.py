@@ -227,8 +227,71 @@ def test_the_charge_biases_the_optimum_against_motion_that_leaves_the_view():
     code = np.zeros(levels[0].depth_code_size)
     start = p0.compose(gtsam.Pose3(gtsam.Rot3.Pitch(np.deg2rad(12.0)), np.zeros(3)))
 
-    def error_deg(cost):
-        result = Tracker(TrackingConfig(out_of_view_cost=cost)).track(
+    def error_deg(cost, keep=False):
+        result = Tracker(TrackingConfig(out_of_view_cost=cost, keep_better_start=keep)).track(
             levels, frames[0].pose, code, frames[1], start)
         return rotation_angle_deg(frames[1].pose.between(result.pose).rotation())
     assert error_deg(0.0) < 0.5 and error_deg(2.0) > 2.0
+    assert error_deg(0.0, keep=True) < 0.5  # choosing each level's start leaves it in place
+
+
+def test_point_costs_sum_to_the_cost_and_mark_the_points_that_take_part(scene):
+    frames, levels, code = scene
+    residual = _level0_residual(levels, frames[2], frames[0].pose, code)
+    pose = frames[2].pose.retract(np.r_[0.0, 0.05, 0.0, 0.03, 0.0, 0.0])
+    costs, valid = residual.point_costs([pose])
+    stats = residual.linearization(residual.check_variables([pose]), False).stats
+    assert costs.sum() == pytest.approx(stats.cost, rel=1e-12)
+    assert valid.sum() == stats.num_valid < stats.num_points  # some leave at this pose
+    assert np.all(costs[~valid] == 0) and np.all(costs >= 0)
+
+
+def _plain_wall_pair(k):
+    """Room 500114's frames k -> k + 1 (a turn at a plain wall and floor for k in 69..77),
+    with the keyframe's true depth (oracle codes 0)."""
+    from scenecode_graph.oracle import OracleDecoder
+    seq = SyntheticSequence(seed=500114, num_frames=100, width=128, height=96, baseline="small")
+    frames = [seq[k], seq[k + 1]]  # (the trajectory depends on the sequence's length)
+    levels = OracleDecoder(levels=4, code_std=0.0)(frames[0])
+    return frames, levels, np.zeros(levels[0].depth_code_size)
+
+
+@pytest.mark.parametrize("k", [72, 75])
+def test_a_coarse_level_that_walks_off_a_plain_wall_is_not_followed(k):
+    """Started at the true pose, the coarse levels (16x12, 32x24) see a few textured points
+    and walk off (7.6 and 27 degrees at these pairs), and the finer levels stay in the wrong
+    basin; with keep_better_start each finer level starts where it costs less, and the
+    track stays at the truth (levels 1 and 0 alone do too)."""
+    frames, levels, code = _plain_wall_pair(k)
+    truth = frames[1].pose
+
+    def error_deg(**options):
+        result = Tracker(TrackingConfig(**options)).track(levels, frames[0].pose, code,
+                                                          frames[1], truth)
+        assert result.ok  # accepted either way: the tests cannot tell
+        return rotation_angle_deg(truth.between(result.pose).rotation())
+    assert error_deg() > 5.0
+    assert error_deg(keep_better_start=True) < 1.0
+    assert error_deg(levels=(1, 0)) < 2.0
+
+
+def test_keep_better_start_still_follows_a_coarse_level_that_finds_the_basin(scene):
+    """From starts that need the coarse levels (a textured room, 6-8 degrees and 5-8 cm
+    off), the coarser result costs less at the finer levels, so it is kept: the track
+    reaches the truth as without the option."""
+    frames, levels, code = scene
+    rng = np.random.default_rng(3)
+    for k in (1, 3):
+        true = frames[k].pose
+        for deg, m in ((6.0, 0.05), (8.0, 0.08)):
+            axis, direction = rng.normal(size=3), rng.normal(size=3)
+            start = true.compose(gtsam.Pose3(
+                gtsam.Rot3.Expmap(np.deg2rad(deg) * axis / np.linalg.norm(axis)),
+                m * direction / np.linalg.norm(direction)))
+            for keep in (False, True):
+                result = Tracker(TrackingConfig(keep_better_start=keep)).track(
+                    levels, frames[0].pose, code, frames[k], start)
+                err = result.pose.between(true)
+                assert result.ok, (k, deg, keep, result.reason)
+                assert rotation_angle_deg(err.rotation()) < 0.5, (k, deg, keep)
+                assert np.linalg.norm(err.translation()) < 0.02, (k, deg, keep)
