@@ -180,16 +180,14 @@ def zncc_cost_ms(repeats: int = 20) -> dict:
 CHARGE = 2.0  # the out-of-view charge session 21 tried (the robust cost at the Huber threshold)
 
 
-def charge_cost_ms(rounds: int = 3) -> dict:
-    """What ``TrackingConfig.out_of_view_cost`` CHARGE costs a track: the frames 1-7 after each
-    of three keyframes (seed 0, small baseline, true depth) tracked from the previous frame's
-    true pose, as SLAM's motion model starts near it, with the charge and without, the two
-    interleaved round by round; median time and mean LM iterations of each."""
+def tracker_cost_ms(configs: dict, rounds: int = 3) -> dict:
+    """What a tracker setting costs a track: the frames 1-7 after each of three keyframes (seed
+    0, small baseline, true depth) tracked from the previous frame's true pose, as SLAM's
+    motion model starts near it, with each of ``configs`` (name -> TrackingConfig), the
+    settings interleaved round by round; {name: (median ms, mean LM iterations)}."""
     frames = list(SyntheticSequence(seed=0, num_frames=30, width=128, height=96))
     rng = np.random.default_rng(0)
     keyframes = {k: oracle_decoding(frames[k], rng, np.zeros(8), levels=4) for k in (0, 10, 20)}
-    configs = {"with": TrackingConfig(out_of_view_cost=CHARGE),
-               "without": TrackingConfig(out_of_view_cost=0.0)}
     seconds = {name: [] for name in configs}
     iterations = {name: [] for name in configs}
     for _ in range(rounds):
@@ -202,11 +200,26 @@ def charge_cost_ms(rounds: int = 3) -> dict:
                                       frames[j - 1].pose)
                     seconds[name].append(time.perf_counter() - t0)
                     iterations[name].append(r.iterations)
+    return {name: (1000 * float(np.median(seconds[name])), float(np.mean(iterations[name])))
+            for name in configs}
+
+
+def charge_cost_ms(rounds: int = 3) -> dict:
+    """What ``TrackingConfig.out_of_view_cost`` CHARGE costs a track (``tracker_cost_ms``)."""
+    cost = tracker_cost_ms({"with": TrackingConfig(out_of_view_cost=CHARGE),
+                            "without": TrackingConfig(out_of_view_cost=0.0)}, rounds)
     out = {"out_of_view_cost": CHARGE}
-    for name in configs:
-        out[f"track_ms_{name}_charge"] = 1000 * float(np.median(seconds[name]))
-        out[f"iterations_{name}_charge"] = float(np.mean(iterations[name]))
+    for name, (ms, iterations) in cost.items():
+        out[f"track_ms_{name}_charge"], out[f"iterations_{name}_charge"] = ms, iterations
     return out
+
+
+def keep_better_start_cost_ms(rounds: int = 3) -> dict:
+    """What ``TrackingConfig.keep_better_start`` costs a track (``tracker_cost_ms``)."""
+    cost = tracker_cost_ms({"with": TrackingConfig(keep_better_start=True),
+                            "without": TrackingConfig(keep_better_start=False)}, rounds)
+    return {f"{key}_{name}": value for name, pair in cost.items()
+            for key, value in zip(("track_ms", "iterations"), pair)}
 
 
 def markdown_table(table) -> str:
@@ -259,6 +272,7 @@ def _main(argv):
               "thresholds": {"right": RIGHT, "wrong": WRONG, "gross": GROSS,
                              "keyframe_motion": KEYFRAME_MOTION},
               "speed": zncc_cost_ms(), "charge_cost": charge_cost_ms(),
+              "keep_better_start_cost": keep_better_start_cost_ms(),
               "seconds": time.time() - t0}
     path = write_result(args.result_name, result)
     print(markdown_table(table))

@@ -133,6 +133,10 @@ def test_tracking_accept_writes_its_table(tmp_path, monkeypatch):
     assert cost["out_of_view_cost"] == ta.CHARGE > 0 == data["out_of_view_cost"]
     assert cost["track_ms_with_charge"] > 0 and cost["track_ms_without_charge"] > 0
     assert cost["iterations_with_charge"] >= 1 and cost["iterations_without_charge"] >= 1
+    kbs = data["keep_better_start_cost"]  # and with and without keep_better_start
+    assert kbs["track_ms_with"] > 0 and kbs["track_ms_without"] > 0
+    assert kbs["iterations_with"] >= 1 and kbs["iterations_without"] >= 1
+    assert data["keep_better_start"] is ta.TrackingConfig().keep_better_start
     ta.main(["--seeds", "1", "--out-of-view-cost", "7", "--result-name", "acc7"])
     assert json.loads((tmp_path / "acc7.json").read_text())["out_of_view_cost"] == 7.0
 
