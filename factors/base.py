@@ -443,7 +443,6 @@ class DenseResidual:
     def _reduce(self, variables: list, jacobians: bool, full: bool) -> Linearization:
         cfg, m, n = self.config, self.rows_per_point, self.num_dof
         state = self.prepare(variables, jacobians)
-        chunk = max(1, cfg.chunk_rows // m)
         fills = self.fills
         T = self.column_map(state) if fills and jacobians else None
         nr = n if T is None else T.shape[0]  # columns the chunks are reduced over
@@ -453,15 +452,8 @@ class DenseResidual:
         M = np.zeros((nr + 1, nr + 1)) if jacobians else None
         cost, valid, inliers, wrr = 0.0, 0, 0, 0.0
         full_rows, full_r = [], []
-        for s in range(0, self.num_points, chunk):
-            sl = slice(s, min(s + chunk, self.num_points))
-            if fills:
-                r, s_w, ctx = self.residuals(state, sl)
-            else:
-                rows = self.rows(state, sl, jacobians)
-                r, s_w = rows.r, rows.weight
+        for sl, r, s_w, extra in self._chunks(state, jacobians):
             k = len(s_w)
-            r = r.reshape(k, m)
             norm = np.sqrt(np.einsum("ij,ij->i", r, r)) / cfg.sigma
             rho, w = huber(norm, cfg.huber)
             cost += float(s_w @ rho)
@@ -472,10 +464,10 @@ class DenseResidual:
             if jacobians:
                 buf = self._buffer(k, m, nr + 1)
                 if fills:
-                    self.fill_jacobians(state, sl, ctx, scale,
+                    self.fill_jacobians(state, sl, extra, scale,
                                         buf.reshape(k * m, nr + 1)[:, :nr])
                 else:
-                    self._scaled_blocks(rows.blocks, scale, buf)
+                    self._scaled_blocks(extra.blocks, scale, buf)
                 np.multiply(r, scale[:, None], out=buf[:, :, nr])
                 buf = buf.reshape(k * m, nr + 1)
                 M += buf.T @ buf
@@ -633,22 +625,29 @@ class DenseResidual:
         """(robust cost s_i rho_i of each point (N), whether it takes part: s_i > 0) at
         ``variables``; the costs sum to E. For a caller that compares two estimates on the
         points both take part in (``TrackingConfig.keep_better_start``)."""
-        cfg, m = self.config, self.rows_per_point
+        cfg = self.config
         state = self.prepare(self.check_variables(variables), False)
         costs = np.zeros(self.num_points)
         weights = np.zeros(self.num_points)
-        chunk = max(1, cfg.chunk_rows // m)
-        for s in range(0, self.num_points, chunk):
-            sl = slice(s, min(s + chunk, self.num_points))
-            if self.fills:
-                r, s_w, _ = self.residuals(state, sl)
-            else:
-                rows = self.rows(state, sl, False)
-                r, s_w = rows.r, rows.weight
-            r = r.reshape(len(s_w), m)
+        for sl, r, s_w, _ in self._chunks(state, False):
             rho, _ = huber(np.sqrt(np.einsum("ij,ij->i", r, r)) / cfg.sigma, cfg.huber)
             costs[sl], weights[sl] = s_w * rho, s_w
         return costs, weights > 0
+
+    def _chunks(self, state, jacobians: bool):
+        """The points chunk by chunk, as the reduction and ``point_costs`` visit them: (slice,
+        residuals (k x rows per point), static weights (k), what the Jacobians need: the
+        ``residuals`` context where the factor fills them, else its ``Rows``)."""
+        m = self.rows_per_point
+        chunk = max(1, self.config.chunk_rows // m)
+        for s in range(0, self.num_points, chunk):
+            sl = slice(s, min(s + chunk, self.num_points))
+            if self.fills:
+                r, s_w, extra = self.residuals(state, sl)
+            else:
+                extra = self.rows(state, sl, jacobians)
+                r, s_w = extra.r, extra.weight
+            yield sl, r.reshape(len(s_w), m), s_w, extra
 
     def point_weights(self, variables: Sequence) -> np.ndarray:
         """Total per-point weights s_i w_i at ``variables`` (the rows' squared scale)."""

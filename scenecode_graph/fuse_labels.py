@@ -33,7 +33,7 @@ from .data.frame import Frame
 from .data.sources import LOADERS
 from .errors import DataError, finite_float, run_cli, show_defaults
 from .label_fusion import METHODS, FusionConfig, FusionView, fuse_all
-from .outputs import marker_name, partial_recording_path, summary_has
+from .outputs import partial_recording_path, summary_has
 
 
 def views_from_frames(model, frames: Sequence[Frame], levels: int = 3) -> List[FusionView]:
@@ -100,6 +100,11 @@ def _main(argv=None) -> int:
                 f"poses, and label fusion needs a pose and depth for every view: use "
                 f"{' | '.join(FUSION_DATASETS)}")
     cli_synthetic_options(args.dataset, args.path, {}, {}, FUSION_DATASETS)  # --path needs it
+    # the folder and the rerun target (inside it by default) are checked before any work
+    check_out_folder(args.out)
+    target = command_target(args.rerun, Path(args.out) / RECORDING)
+    if target is not None:
+        check_target(target, args.out, WRITTEN, "fuse_labels")
     model = load_model(args.model)
     options = {}
     if args.dataset == "synthetic":  # a held-out room, as run_sequence's default
@@ -112,11 +117,6 @@ def _main(argv=None) -> int:
                         f"{len(source)} frames (0..{len(source) - 1})", args.path or "synthetic")
     frames = [source[i].resized(model.config.width, model.config.height) for i in args.frames]
     views = views_from_frames(model, frames)  # refuses frames without depth or pose
-    # the folder and the rerun target (inside it by default) are checked before the work
-    check_out_folder(args.out)
-    target = command_target(args.rerun, Path(args.out) / RECORDING)
-    if target is not None:
-        check_target(target, args.out, NOT_THE_RECORDING)
     with output_folder_lock(args.out, "fuse_labels") as out:  # one run at a time per folder
         previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)  # someone else's: refused now
         # a save target's recording is moved into place complete when the run ends (kept as
@@ -160,11 +160,11 @@ def log_fusion(logger, frames: Sequence[Frame], views: Sequence[FusionView],
 # what a run writes into --out (and the next run into it removes first): exact names, so that
 # another command's files in the same folder (two_view's labels_a.png) are never taken for ours
 RECORDING = "fusion.rrd"
+# (WRITTEN: what a --rerun save file must not be, since the recording would replace it)
 WRITTEN = ("fusion.json",) + tuple(name for m in METHODS for name in (
     f"labels_{m}.png", f"labels_{m}_colour.png", f"entropy_{m}.png"))
 OUTPUTS = WRITTEN + (RECORDING, partial_recording_path(Path(RECORDING)).name)
-# what a --rerun save file must not be: the recording would replace it
-NOT_THE_RECORDING = WRITTEN + (marker_name("fuse_labels"),)
+
 # a run from before the markers is known by its summary
 MINE = dict(ours=lambda out: summary_has(out / "fusion.json",
                                           ("frames", "config", "methods")),

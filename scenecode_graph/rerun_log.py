@@ -43,7 +43,9 @@ and can be compared by eye (the benchmarks' ATE aligns them properly)::
   fusion/METHOD/entropy               over it, and its entropy (``log_fused_labels``)
 
 Timelines: ``frame`` (set by ``log_frame``/``set_frame``) and ``optimiser_iteration`` (set only
-for the factor errors, then disabled again so frame data does not carry a stale iteration).
+for the factor errors, then disabled again so frame data does not carry a stale iteration; one
+counter over the run where ``log_factor_errors`` gets no iteration, as ``log_stage_errors``
+logs, else the iteration given, as fuse_labels logs each solve's).
 
 The factor graph is drawn as a bipartite graph, the usual factor-graph picture: rerun's
 GraphEdges join exactly two nodes while a factor may join several variables, so each factor is
@@ -200,12 +202,13 @@ def _viewer_for(target: str) -> str:
 
 
 def check_target(target: str, out: Optional[Union[str, Path]] = None,
-                 outputs: Sequence[str] = ()) -> None:
+                 outputs: Sequence[str] = (), command: Optional[str] = None) -> None:
     """``parse_target``; for spawn a viewer to start; for save a folder that exists or can be
     made, and no folder in the way of the file: a DataError before the caller starts any work
-    or removes anything. ``outputs`` (fnmatch patterns relative to the command's ``out``
-    folder: its other outputs) are refused as the file too, with the folder's lock: the
-    recording is moved into place when the run ends, so it would replace one of them."""
+    or removes anything. ``outputs`` (fnmatch patterns relative to the ``command``'s ``out``
+    folder: its other outputs) are refused as the file too, and so are the folder's lock and
+    the command's marker: the recording is moved into place when the run ends, so it would
+    replace one of them."""
     kind, where = parse_target(target)
     if kind == "spawn":
         _viewer_for(target)
@@ -213,7 +216,7 @@ def check_target(target: str, out: Optional[Union[str, Path]] = None,
         return
     final = Path(where)
     if out is not None:
-        _check_not_an_output(target, final, Path(out), outputs)
+        _check_not_an_output(target, final, Path(out), outputs, command)
     if final.is_dir():
         raise DataError(f"rerun target {target!r}: {final} is a folder, not a file")
     if final.is_file() and final.stat().st_size and not is_recording(final):
@@ -225,14 +228,16 @@ def check_target(target: str, out: Optional[Union[str, Path]] = None,
                         f"({folder} is {'not a folder' if not folder.is_dir() else 'read-only'})")
 
 
-def _check_not_an_output(target: str, final: Path, out: Path, outputs: Sequence[str]) -> None:
+def _check_not_an_output(target: str, final: Path, out: Path, outputs: Sequence[str],
+                         command: Optional[str]) -> None:
     from fnmatch import fnmatchcase
-    from .outputs import LOCK_NAME
-    try:
-        inside = final.resolve().relative_to(out.resolve()).as_posix()
+    from .outputs import LOCK_NAME, marker_name
+    try:  # the file itself is what is replaced, not what a link there points to
+        inside = (final.parent.resolve() / final.name).relative_to(out.resolve()).as_posix()
     except ValueError:
         return  # not in the command's folder
-    for pattern in (*outputs, LOCK_NAME):
+    reserved = (*outputs, LOCK_NAME) + ((marker_name(command),) if command else ())
+    for pattern in reserved:
         if fnmatchcase(inside, pattern):
             raise DataError(f"rerun target {target!r}: {final} is one of this command's own "
                             f"outputs in {out} ({pattern}); the recording would replace it: "

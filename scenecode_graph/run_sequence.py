@@ -140,9 +140,10 @@ KEYFRAME_DIR = "keyframes"
 # written into --out before a run's first output: only a folder holding it has its files
 # removed by the next run (files of those names without it are someone else's, and refused)
 RUN_MARKER = marker_name("run_sequence")
-RUN_PATTERNS = RUN_FILES + (f"{KEYFRAME_DIR}/kf_[0-9]*_*.png",)
+KEYFRAME_PNGS = f"{KEYFRAME_DIR}/kf_[0-9]*_*.png"
+RUN_PATTERNS = RUN_FILES + (KEYFRAME_PNGS,)
 # what a --rerun save file must not be: the recording would replace it
-NOT_THE_RECORDING = (TRAJECTORY, KEYFRAMES, METRICS, RUN_MARKER, RUN_PATTERNS[-1])
+NOT_THE_RECORDING = (TRAJECTORY, KEYFRAMES, METRICS, KEYFRAME_PNGS)
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -265,7 +266,7 @@ def run(args) -> dict:
     target = rerun_target(args)
     if target is not None:
         # a bad target is refused before the old run is cleared
-        check_target(target, args.out, NOT_THE_RECORDING)
+        check_target(target, args.out, NOT_THE_RECORDING, "run_sequence")
     # one run at a time per folder: a second would interleave its files with this one's
     with output_folder_lock(Path(args.out), "run_sequence") as out:
         return run_into(out, args, model, decoder, config, source, indices, target)

@@ -67,9 +67,14 @@ class TrackingConfig:
     # most held-out sequences got slightly worse (benchmarks/README.md, the tracking section)
     out_of_view_cost: float = 0.0
     # at each level after the first, start LM from the coarser levels' result or from the
-    # initial pose, whichever costs less at this level (over the points both land): a coarse
-    # level with few textured points (a plain wall) can walk far, and the finer levels then
-    # stay in the wrong basin. The finest level's optimum is unchanged: only its start
+    # initial pose, whichever costs less at this level (summed over the points that land at
+    # both; out_of_view_cost does not enter): a coarse level with few textured points (a
+    # plain wall) can walk far, and the finer levels then stay in the wrong basin. The
+    # objective is unchanged, only where LM starts. From the true pose with the true depth
+    # (room 500114's plain-wall turn, benchmarks.tracking_plain_wall) 4.2 degrees off on
+    # average and up to 27 without it, 0.18 and 0.69 with it. Off by default: on 10 training
+    # rooms it mended RGB-D (SE3 ATE 4.61 -> 1.55 %, from one room) but made mono slightly
+    # worse (6.72 -> 6.81 %), and its rule failed (session 22, benchmarks/README.md)
     keep_better_start: bool = False
 
     def __post_init__(self):
@@ -81,6 +86,8 @@ class TrackingConfig:
         check_config("TrackingConfig", "out_of_view_cost", value,
                      isinstance(value, Real) and bool(np.isfinite(value) and value >= 0),
                      "finite and >= 0")
+        check_config("TrackingConfig", "keep_better_start", self.keep_better_start,
+                     isinstance(self.keep_better_start, bool), "True or False")
 
 
 @dataclass

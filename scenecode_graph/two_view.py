@@ -38,7 +38,7 @@ from .geometry import PinholeCamera, rotation_angle_deg
 from .graph_builder import overlap
 from .keyframes import KeyframeMap
 from .mapping import MappingConfig, StageCallback, StageReport, optimise_map
-from .outputs import marker_name, partial_recording_path, summary_has
+from .outputs import partial_recording_path, summary_has
 from .tracking import Tracker, TrackingConfig
 
 
@@ -167,7 +167,7 @@ def _main(argv=None) -> int:
     check_out_folder(args.out)
     target = command_target(args.rerun, Path(args.out) / RECORDING)
     if target is not None:
-        check_target(target, args.out, NOT_THE_RECORDING)
+        check_target(target, args.out, WRITTEN, "two_view")
     with output_folder_lock(args.out, "two_view") as out:
         previous_outputs(out, "two_view", OUTPUTS, **MINE)  # someone else's: refused now
         # a save target's recording is moved into place complete when the run ends (kept as
@@ -197,10 +197,9 @@ def log_two_view(logger, result: TwoViewResult) -> None:
 
 # what a run writes into --out (and the next run into it removes first)
 RECORDING = "two_view.rrd"
+# (WRITTEN: what a --rerun save file must not be, since the recording would replace it)
 WRITTEN = ("two_view.json", "depth_[ab].png", "labels_[ab].png", "labels_[ab]_colour.png")
 OUTPUTS = WRITTEN + (RECORDING, partial_recording_path(Path(RECORDING)).name)
-# what a --rerun save file must not be: the recording would replace it
-NOT_THE_RECORDING = WRITTEN + (marker_name("two_view"),)
 # a run from before the markers is known by its summary
 MINE = dict(ours=lambda out: summary_has(out / "two_view.json",
                                           ("T_ba_matrix", "codes", "stages")),

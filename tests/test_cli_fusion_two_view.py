@@ -72,6 +72,10 @@ def test_fuse_labels_records_its_run_to_rerun(tmp_path, untrained_model_path, ca
     assert fuse_labels.main(args + ["--rerun", f"save:{out / 'fusion.json'}"]) == 2
     assert "is one of this command's own outputs" in capsys.readouterr().err
     assert (out / "fusion.json").read_bytes() == first
+    # ... before any work: the model is not even loaded
+    missing = ["--frames", "0", "2", "--model", str(tmp_path / "none.pt"), "--out", str(out)]
+    assert fuse_labels.main(missing + ["--rerun", f"save:{out / 'labels_code.png'}"]) == 2
+    assert "is one of this command's own outputs" in capsys.readouterr().err
     off = tmp_path / "off"
     assert fuse_labels.main(args[:-1] + [str(off), "--rerun", "off"]) == 0
     assert not list(off.glob("*.rrd")) and (off / "fusion.json").is_file()

@@ -142,7 +142,8 @@ def test_disabled_and_bad_targets(tmp_path):
         RerunLogger("save:")
 
 
-def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_path):
+def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_path,
+                                                                          monkeypatch):
     from scenecode_graph.rerun_log import check_target
     (tmp_path / "afile").write_text("x")
     for target, named in ((f"save:{tmp_path / 'afile' / 'run.rrd'}", "not a folder"),
@@ -163,11 +164,23 @@ def test_a_save_target_that_cannot_be_written_is_refused_before_any_work(tmp_pat
     for name in ("summary.json", "keyframes/kf_003_rgb.png", ".scenecode_graph.lock"):
         with pytest.raises(DataError, match=f"one of this command's own outputs in {out}"):
             check_target(f"save:{out / name}", out, ("summary.json", "keyframes/kf_*.png"))
-    relative = f"save:{tmp_path / 'out' / '..' / 'out' / 'summary.json'}"
+    with pytest.raises(DataError, match=r"own outputs in .* \(\.cmd\)"):
+        check_target(f"save:{out / '.cmd'}", out, (), "cmd")  # the command's marker
+    detour = f"save:{tmp_path / 'out' / '..' / 'out' / 'summary.json'}"
     with pytest.raises(DataError, match="own outputs"):
-        check_target(relative, out, ("summary.json",))
+        check_target(detour, out, ("summary.json",))
+    monkeypatch.chdir(tmp_path)  # a relative target against an absolute folder
+    with pytest.raises(DataError, match="own outputs"):
+        check_target("save:out/summary.json", out, ("summary.json",))
     check_target(f"save:{out / 'run.rrd'}", out, ("summary.json", "keyframes/kf_*.png"))
     check_target(f"save:{tmp_path / 'summary.json'}", out, ("summary.json",))  # elsewhere
+    # a link named as an output is itself what the recording would replace
+    out.mkdir()
+    (out / "summary.json").symlink_to(tmp_path / "old.rrd")
+    with pytest.raises(DataError, match="own outputs"):
+        check_target(f"save:{out / 'summary.json'}", out, ("summary.json",))
+    (tmp_path / "link.rrd").symlink_to(out / "run.rrd")  # and a link into the folder is not
+    check_target(f"save:{tmp_path / 'link.rrd'}", out, ("run.rrd",))
 
 
 def test_an_unfinished_recording_is_kept_apart_and_the_last_one_stays(tmp_path):

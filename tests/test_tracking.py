@@ -183,6 +183,11 @@ def test_out_of_view_cost_must_be_finite_and_not_negative(value):
         TrackingConfig(out_of_view_cost=value)
 
 
+def test_keep_better_start_must_be_a_bool():
+    with pytest.raises(ConfigError, match="keep_better_start must be True or False"):
+        TrackingConfig(keep_better_start="no")
+
+
 def test_points_pushed_out_of_view_are_not_free():
     """A turn at a plain wall and floor (room 500114, frames 73 -> 74, true depth), started at
     the true pose: when a point that leaves the frame costs nothing, LM walks away from the
@@ -244,6 +249,15 @@ def test_point_costs_sum_to_the_cost_and_mark_the_points_that_take_part(scene):
     assert costs.sum() == pytest.approx(stats.cost, rel=1e-12)
     assert valid.sum() == stats.num_valid < stats.num_points  # some leave at this pose
     assert np.all(costs[~valid] == 0) and np.all(costs >= 0)
+    # a factor that gives Rows (not filled Jacobians), in small chunks: the same sums
+    from factors import CodePriorFactor, ResidualConfig
+    prior = CodePriorFactor(X(0), 5, 0.3).residual
+    prior.config = ResidualConfig(sigma=1.0, huber=1.0, chunk_rows=2)
+    code = np.array([0.1, -2.0, 0.4, 1.5, 0.0])
+    costs, valid = prior.point_costs([code])
+    stats = prior.linearization(prior.check_variables([code]), False).stats
+    assert not prior.fills and costs.sum() == pytest.approx(stats.cost, rel=1e-12)
+    assert valid.sum() == stats.num_valid
 
 
 def _plain_wall_pair(k):
@@ -257,7 +271,7 @@ def _plain_wall_pair(k):
 
 
 @pytest.mark.parametrize("k", [72, 75])
-def test_a_coarse_level_that_walks_off_a_plain_wall_is_not_followed(k):
+def test_a_coarse_level_that_walks_off_a_plain_wall_is_not_followed(k, monkeypatch):
     """Started at the true pose, the coarse levels (16x12, 32x24) see a few textured points
     and walk off (7.6 and 27 degrees at these pairs), and the finer levels stay in the wrong
     basin; with keep_better_start each finer level starts where it costs less, and the
@@ -271,15 +285,28 @@ def test_a_coarse_level_that_walks_off_a_plain_wall_is_not_followed(k):
         assert result.ok  # accepted either way: the tests cannot tell
         return rotation_angle_deg(truth.between(result.pose).rotation())
     assert error_deg() > 5.0
+    choices = []
+    real = Tracker._lower_common_cost
+    monkeypatch.setattr(Tracker, "_lower_common_cost", staticmethod(
+        lambda *args: choices.append(real(*args)) or choices[-1]))
     assert error_deg(keep_better_start=True) < 1.0
+    assert len(choices) == 3 and any(choices)  # a finer level started from the truth
     assert error_deg(levels=(1, 0)) < 2.0
 
 
-def test_keep_better_start_still_follows_a_coarse_level_that_finds_the_basin(scene):
+def test_keep_better_start_still_follows_a_coarse_level_that_finds_the_basin(scene,
+                                                                            monkeypatch):
     """From starts that need the coarse levels (a textured room, 6-8 degrees and 5-8 cm
-    off), the coarser result costs less at the finer levels, so it is kept: the track
-    reaches the truth as without the option."""
+    off), the coarser result costs less at the finer levels, so it is kept (the start is
+    never chosen): the track reaches the truth as without the option."""
     frames, levels, code = scene
+    choices = []
+    real = Tracker._lower_common_cost
+
+    def recorded(residual, pose, candidate):
+        choices.append(real(residual, pose, candidate))
+        return choices[-1]
+    monkeypatch.setattr(Tracker, "_lower_common_cost", staticmethod(recorded))
     rng = np.random.default_rng(3)
     for k in (1, 3):
         true = frames[k].pose
@@ -295,3 +322,4 @@ def test_keep_better_start_still_follows_a_coarse_level_that_finds_the_basin(sce
                 assert result.ok, (k, deg, keep, result.reason)
                 assert rotation_angle_deg(err.rotation()) < 0.5, (k, deg, keep)
                 assert np.linalg.norm(err.translation()) < 0.02, (k, deg, keep)
+    assert len(choices) == 4 * 3 and not any(choices)  # 3 finer levels for each of 4 tracks
