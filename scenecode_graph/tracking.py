@@ -74,7 +74,8 @@ class TrackingConfig:
     # (room 500114's plain-wall turn, benchmarks.tracking_plain_wall) 4.2 degrees off on
     # average and up to 27 without it, 0.18 and 0.69 with it. Off by default: on 10 training
     # rooms it mended RGB-D (SE3 ATE 4.61 -> 1.55 %, from one room) but made mono slightly
-    # worse (6.72 -> 6.81 %), and its rule failed (session 22, benchmarks/README.md)
+    # worse (6.72 -> 6.81 %), and on 10 fresh RGB-D rooms it mended one (6.8 -> 0.7 %) and
+    # made 6 slightly worse: both rules failed (session 22, benchmarks/README.md)
     keep_better_start: bool = False
 
     def __post_init__(self):
