@@ -105,8 +105,7 @@ def two_view_sfm(model, frame_a: Frame, frame_b: Frame,
 # here so that it stays so). Its start is the identity, and there the charge did worse: on 40
 # training-range pairs (500200+, benchmarks.two_view) rotation error median / mean 0.86 / 1.16
 # deg without it, 0.97 / 1.55 with it (session 21; session 19 saw the same on perturbed starts).
-# keep_better_start changed no figure on the same pairs (session 22: from the identity the
-# start never costs less than a coarse level's result), so it is off here too
+# keep_better_start changed no figure on the same pairs (session 22), so it is off here too
 ALIGNMENT = TrackingConfig(out_of_view_cost=0.0, keep_better_start=False)
 
 
