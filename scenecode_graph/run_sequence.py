@@ -84,6 +84,12 @@ def parse_args(argv=None):
                         "result as it stands after the last frame")
     p.add_argument("--rgbd", action="store_true",
                    help="add the depth-measurement factor where frames carry depth")
+    p.add_argument("--keep-better-start", action="store_true",
+                   help="tracking starts each finer pyramid level from the coarser result or "
+                        "the motion model's guess, whichever costs less there "
+                        "(TrackingConfig.keep_better_start): mends tracks that a coarse level "
+                        "walks off on a plain wall, but did not pass the project's rule for a "
+                        "default (benchmarks/README, session 22)")
     p.add_argument("--out", default="outputs/run_sequence")
     p.add_argument("--rerun", default=None, metavar="TARGET",
                    help="save:FILE.rrd | spawn | connect[:URL] | off "
@@ -243,8 +249,9 @@ def slam_config(args):
     base = SlamConfig()
     mapping = replace(base.mapping, graph=replace(base.mapping.graph, level=args.mapping_level),
                       solver=replace(base.mapping.solver, method=args.solver))
+    tracking = replace(base.tracking, keep_better_start=args.keep_better_start)
     return replace(base, window=args.window, link_neighbours=args.link_neighbours,
-                   rgbd=args.rgbd, mapping=mapping, backend=args.backend)
+                   rgbd=args.rgbd, mapping=mapping, backend=args.backend, tracking=tracking)
 
 
 def run(args) -> dict:

@@ -1,6 +1,7 @@
 """The run_sequence CLI end to end: outputs, the .rrd read back, and faults in the input."""
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -347,6 +348,10 @@ def test_options_change_only_what_they_name_in_the_library_config():
     assert default.backend == "window"
     assert cfg.mapping.graph.semantic == default.mapping.graph.semantic  # stride kept
     assert cfg.mapping.solver.max_iterations == default.mapping.solver.max_iterations
+    assert cfg.tracking == default.tracking  # the tracker only where an option names it
+    kbs = run_sequence.slam_config(run_sequence.parse_args(["--keep-better-start"]))
+    assert kbs.tracking.keep_better_start and not default.tracking.keep_better_start
+    assert kbs == replace(default, tracking=replace(default.tracking, keep_better_start=True))
 
 
 def test_the_default_run_records_to_rerun_beside_its_outputs():
