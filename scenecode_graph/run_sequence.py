@@ -139,8 +139,9 @@ def open_frames(args, model):
 # KEYFRAME_DIR and the temp files of both, nothing else
 TRAJECTORY, KEYFRAMES, METRICS, RECORDING = ("trajectory.txt", "keyframes.txt", "metrics.json",
                                              "run.rrd")
+RUN_RECORD = "run.json"  # what the run was: its options and the library config they made
 # and what an interrupted run leaves of its recording
-RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RECORDING,
+RUN_FILES = (TRAJECTORY, KEYFRAMES, METRICS, RUN_RECORD, RECORDING,
              partial_recording_path(Path(RECORDING)).name)
 KEYFRAME_DIR = "keyframes"
 # written into --out before a run's first output: only a folder holding it has its files
@@ -149,7 +150,7 @@ RUN_MARKER = marker_name("run_sequence")
 KEYFRAME_PNGS = f"{KEYFRAME_DIR}/kf_[0-9]*_*.png"
 RUN_PATTERNS = RUN_FILES + (KEYFRAME_PNGS,)
 # what a --rerun save file must not be: the recording would replace it
-NOT_THE_RECORDING = (TRAJECTORY, KEYFRAMES, METRICS, KEYFRAME_PNGS)
+NOT_THE_RECORDING = (TRAJECTORY, KEYFRAMES, METRICS, RUN_RECORD, KEYFRAME_PNGS)
 KEYFRAMES_HEADER = "# keyframe frame timestamp tx ty tz qx qy qz qw"
 
 
@@ -301,6 +302,7 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
     """run_into's work, logging to ``logger``."""
     from .evaluation import evaluate_run_explained
+    from .outputs import atomic_write_json
     from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
 
@@ -402,11 +404,27 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
                                               seconds, len(frames_by_index))
     if refine_seconds is not None:  # not in frames_per_second: that is the online loop's
         metrics["final_refinement_seconds"] = refine_seconds
-    write_outputs(out, slam, frames_by_index, metrics)
+    atomic_write_json(out / RUN_RECORD, run_record(args, config))
+    write_outputs(out, slam, frames_by_index, metrics)  # metrics.json last: the run is done
     logger.close()
     lost = len(frames_by_index) - len(slam.trajectory)  # read, but not tracked
     print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons, lost))
     return metrics
+
+
+def run_record(args, config) -> dict:
+    """``run.json``: every option as the run took it (defaults included) and the SlamConfig
+    they made, so that a run's figures can be traced to its settings."""
+    import dataclasses
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        package = version("scenecode-graph")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        package = None
+    return {"command": "python -m scenecode_graph.run_sequence",
+            "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+            "model": args.model or "shipped (scenecode_graph/models/default.pt)",
+            "config": dataclasses.asdict(config), "scenecode_graph_version": package}
 
 
 def keyframes_moved_by(stages) -> List[int]:

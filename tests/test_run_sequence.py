@@ -33,6 +33,15 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     assert metrics["miou_fused"] > metrics["miou_zero_code"]
     assert metrics["depth_abs_rel_optimised"] < metrics["depth_abs_rel_zero_code"]
     assert metrics["ate_rmse_m"] < 0.1
+    # what the run was: every option (defaults included) and the config they made
+    record = json.loads((out / "run.json").read_text())
+    assert record["options"]["frames"] == 14 and record["options"]["oracle"] is True
+    assert record["options"]["final_refinement"] is False
+    assert record["options"]["model"] == record["model"] == str(untrained_model_path)
+    from scenecode_graph.slam import SlamConfig
+    assert record["config"]["window"] == SlamConfig().window
+    assert record["config"]["tracking"]["keep_better_start"] is False
+    assert record["config"]["mapping"]["stages"] == list(SlamConfig().mapping.stages)
     kf_files = sorted(p.name for p in (out / "keyframes").iterdir())
     for suffix in ("depth", "labels", "labels_colour", "entropy", "depth_std"):
         assert f"kf_000000_{suffix}.png" in kf_files
@@ -429,7 +438,7 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
     assert "not a folder" in capsys.readouterr().err
     # ... and so is one of the run's own outputs, which the recording would replace when it
     # is moved into place at the end (a keyframes.txt that does not exist yet, too)
-    for own in ("metrics.json", "keyframes.txt", "keyframes/kf_000_depth.png"):
+    for own in ("metrics.json", "run.json", "keyframes.txt", "keyframes/kf_000_depth.png"):
         rc = run_sequence.main(["--oracle", "--frames", "6", "--model",
                                 str(untrained_model_path), "--out", str(out), "--rerun",
                                 f"save:{out / own}", "--quiet"])
