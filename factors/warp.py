@@ -362,8 +362,9 @@ class FrozenOccluder:
     an optional H x W depth map of B (metres, e.g. B's estimate when the graph is built) for the
     occlusion down-weighting (paper sec. 5). The map is fixed (it goes stale as the estimate
     moves; refresh it with :meth:`set_depth_b`); the weight is recomputed from it at each
-    evaluation, at the current warp, and not differentiated. Without it, or with
-    ``config.occlusion_threshold`` None, every weight is 1.
+    evaluation, at the current warp, and not differentiated. Without it every weight is 1; a
+    map given with ``config.occlusion_threshold`` None (the test off) is refused, since it
+    would do nothing.
 
     Needs ``self.camera``, ``self.config`` and ``check_array`` (a DenseResidual)."""
 
@@ -374,6 +375,10 @@ class FrozenOccluder:
         if depth_b is not None and getattr(self, "camera", None) is None:
             raise self.fail("set_depth_b needs self.camera (set it first: the depth map is "
                             "checked against the camera's image size)")
+        if depth_b is not None and self.config.occlusion_threshold is None:
+            # accepting it would be a silent no-op (occlusion_weight is 1 without a threshold)
+            raise self.fail("depth_b given, but config.occlusion_threshold is None (the "
+                            "occlusion test is off): set a threshold, or pass no depth_b")
         self.depth_b = (None if depth_b is None
                         else self.check_array("depth_b", depth_b, self.camera.shape))
         self._cache = None  # the weights change: a cached linearisation is stale

@@ -70,7 +70,8 @@ def test_staged_schedule_lowers_each_stage_and_recovers_truth(frames):
     # the error by factor type sums to the graph's (what run_sequence logs per iteration)
     for r in reports:
         parts = errors_by_kind(r.graph, kmap.values)
-        assert set(parts) == set(r.graph.kinds) and all(e >= 0 for e in parts.values())
+        # every kind the stage built contributes (a kind left out would sum to less)
+        assert set(parts) == set(r.graph.kinds) and all(e > 0 for e in parts.values())
         assert sum(parts.values()) == pytest.approx(r.graph.error(kmap.values), rel=1e-12)
     graph = reports[0].graph  # a factor pushed past KeyframeGraph.add still counts
     graph.push_back(gtsam.PriorFactorPose3(X(1), frames[1].pose,

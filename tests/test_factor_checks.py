@@ -151,6 +151,20 @@ def test_tracking_reports_the_held_variables_not_placeholder_keys(scene):
     with pytest.raises(FactorError, match=name + ": has no occlusion test"):
         tracking.set_depth_b(np.ones(kf_a.camera.shape))
     tracking.set_depth_b(None)  # off, as it is
+    # nor a depth map to a factor whose occlusion test is off (the default: no threshold)
+    for make, prefix in (
+            (lambda c, db: PhotometricFactor(kf_a, kf_b, X(0), X(1), D(0), c, depth_b=db),
+             r"photometric factor \(x0, x1, d0\)"),
+            (lambda c, db: SemanticFactor(kf_a, kf_b, X(0), X(1), D(0), S(0), S(1), c,
+                                          depth_b=db), r"semantic factor \(x0, x1, d0, s0, s1\)")):
+        kind = "photometric" if prefix.startswith("photometric") else "semantic"
+        off = ResidualConfig.default(kind)
+        assert off.occlusion_threshold is None
+        with pytest.raises(FactorError, match=prefix + ": depth_b given, but config."
+                                                       "occlusion_threshold is None"):
+            make(off, np.ones(kf_a.camera.shape))
+        make(off, None)
+        make(off.with_(occlusion_threshold=0.1), np.ones(kf_a.camera.shape))
 
 
 # -- intensities ---------------------------------------------------------------------------
@@ -345,7 +359,8 @@ def test_set_depth_b_before_the_camera_is_named(scene):
         kind = "photometric"
 
         def __init__(self, kf, depth_b, camera_first):
-            config = self.begin([D(0)], None)
+            config = self.begin([D(0)], ResidualConfig.default("photometric").with_(
+                occlusion_threshold=0.1))
             super().__init__([D(0)], [4], 10, 1, config)
             if camera_first:
                 self.camera = kf.camera

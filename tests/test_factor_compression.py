@@ -46,15 +46,21 @@ def test_identical_linear_systems_errors_and_lm_iterates():
     scene = two_views(4)
     (full, ffs), (comp, cfs) = build(False, scene), build(True, scene)
     v = initial(scene)
-    for ff, fc in zip(ffs, cfs):
+    # the error-only path first (LM's trial points), before any linearisation is cached: a
+    # factor's error after its linearize at the same values would be the cached one
+    errors = [(ff.error(v), fc.error(v)) for ff, fc in zip(ffs, cfs)]
+    assert all(fc.residual._cache[1].blocks is None for fc in cfs)  # no Jacobians computed yet
+    for (ff, fc), (eff, efc) in zip(zip(ffs, cfs), errors):
         assert fc.dim() == ff.residual.num_dof + 1 < ff.dim()
         Hf, gf, ef = normal_eq(ff, v)
         Hc, gc, ec = normal_eq(fc, v)
         scale = np.abs(Hf).max()
         np.testing.assert_allclose(Hc, Hf, rtol=0, atol=1e-10 * scale)
         np.testing.assert_allclose(gc, gf, rtol=0, atol=1e-10 * scale)
-        assert ec == pytest.approx(ef, rel=1e-12) and fc.error(v) == pytest.approx(ec, rel=1e-12)
-        assert ff.error(v) == pytest.approx(ef, rel=1e-12)
+        assert ec == pytest.approx(ef, rel=1e-12) and efc == pytest.approx(ec, rel=1e-12)
+        assert eff == pytest.approx(ef, rel=1e-12)
+    assert sum(efc for _, efc in errors) == pytest.approx(sum(eff for eff, _ in errors),
+                                                          rel=1e-12)
     assert comp.error(v) == pytest.approx(full.error(v), rel=1e-12)
     params = gtsam.LevenbergMarquardtParams()
     opt_f = gtsam.LevenbergMarquardtOptimizer(full, v, params)

@@ -137,3 +137,37 @@ def test_slant_weight_closed_form_matches_the_cross_product_of_neighbour_points(
     cos = np.abs((n * rays).sum(1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(rays, axis=1))
     np.testing.assert_allclose(got, np.minimum(cos / np.cos(np.deg2rad(30.0)), 1.0), atol=1e-12)
     assert 0.1 < (got < 1).mean() < 0.99
+
+
+def test_huber_matches_its_closed_form_and_is_continuous_at_the_threshold():
+    # written out here, not through factors.robust (robust_cost above uses huber itself)
+    k = 1.5
+    s = np.array([0.0, 0.3, 1.0, k, 2.0, 10.0])
+    rho, w = huber(s, k)
+    inside = s <= k
+    np.testing.assert_allclose(rho[inside], 0.5 * s[inside] ** 2, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(rho[~inside], k * s[~inside] - 0.5 * k * k, rtol=1e-15)
+    np.testing.assert_allclose(w, np.minimum(1.0, k / np.maximum(s, 1e-300)), rtol=1e-15)
+    eps = 1e-7  # rho and its slope meet at k: no jump for LM to step across
+    below, above = huber(np.array([k - eps, k + eps]), k)[0]
+    assert above - below == pytest.approx(2 * eps * k, rel=1e-6)
+    quadratic, ones = huber(s, None)
+    np.testing.assert_allclose(quadratic, 0.5 * s ** 2)
+    assert np.all(ones == 1.0)
+
+
+def test_points_closer_than_min_depth_in_front_of_b_are_invalid():
+    # the rule that keeps 1/z (and the Jacobians, which grow like f / z^2) bounded
+    from factors.warp import strided_pixels, warp
+    kf_a, kf_b, _, _ = two_views(15)
+    _, rays = strided_pixels(kf_a.camera, 1)
+    # B where A is: every point lands on its own pixel, at z = its depth; half of them
+    # 5 mm in front of the camera, half 5 cm
+    depth = np.where(np.arange(len(rays)) % 2 == 0, 0.005, 0.05)
+    loose = warp(kf_b.camera, rays, depth, gtsam.Pose3(), min_depth=0.001, jacobians=True)
+    near = depth < 0.01
+    assert loose.valid[near].mean() > 0.9  # in view, and beyond this min_depth: kept
+    np.testing.assert_allclose(loose.z[loose.valid], depth[loose.valid])
+    w = warp(kf_b.camera, rays, depth, gtsam.Pose3(), min_depth=0.01, jacobians=True)
+    assert np.array_equal(w.valid, loose.valid & ~near)
+    assert np.all(np.isfinite(w.uv)) and np.all(np.isfinite(w.z))  # placeholders, not 1/z

@@ -98,7 +98,7 @@ def test_a_relinearisation_window_bounds_what_is_relinearised(frames, window):
     assert result.getVariablesRelinearized() == (3 if window == 1 else 9)
     # ... and they still move, through the linear system
     d = before.atPose3(X(1)).localCoordinates(inc.isam.calculateEstimate().atPose3(X(1)))
-    assert np.abs(d).max() > 0
+    assert np.abs(d).max() > 1e-6  # a real step (~7e-5 here), not rounding
 
 
 def test_a_relinearisation_threshold_limits_what_is_relinearised(frames):
