@@ -47,7 +47,8 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
                 semantic_prior_sigma: Optional[float] = None,
                 stages: Optional[Sequence[str]] = None,
                 out_of_view_cost: Optional[float] = None,
-                keep_better_start: Optional[bool] = None) -> SlamConfig:
+                keep_better_start: Optional[bool] = None,
+                keyframe_min_zncc: Optional[float] = None) -> SlamConfig:
     """The default SLAM config; ``photometric_occlusion``: the mapping's photometric factors
     down-weight (by ResidualConfig's occlusion_weight, as the geometric factor does) points
     more than this relative depth behind the other keyframe's surface (paper sec. 5; off by
@@ -55,8 +56,11 @@ def slam_config(rgbd: bool, photometric_occlusion: Optional[float] = None,
     ``semantic_prior_sigma``: the mapping's zero-code prior on the semantic codes
     (GraphConfig.semantic_prior_sigma; None: the default); ``stages``: the mapping schedule
     (MappingConfig.stages; None: the paper's, geometry, semantics, joint);
-    ``out_of_view_cost``, ``keep_better_start``: TrackingConfig's (None: the default)."""
+    ``out_of_view_cost``, ``keep_better_start``: TrackingConfig's (None: the default);
+    ``keyframe_min_zncc``: SlamConfig's (None: the default)."""
     config = SlamConfig(rgbd=rgbd, backend=backend)
+    if keyframe_min_zncc is not None:
+        config = replace(config, keyframe_min_zncc=keyframe_min_zncc)
     for name, value in (("out_of_view_cost", out_of_view_cost),
                         ("keep_better_start", keep_better_start)):
         if value is not None:
@@ -78,14 +82,15 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                  semantic_prior_sigma: Optional[float] = None,
                  stages: Optional[Sequence[str]] = None,
                  out_of_view_cost: Optional[float] = None,
-                 keep_better_start: Optional[bool] = None):
+                 keep_better_start: Optional[bool] = None,
+                 keyframe_min_zncc: Optional[float] = None):
     seq = SyntheticSequence(seed=seed, num_frames=frames_n,
                             width=model.config.width, height=model.config.height,
                             baseline=baseline)
     frames = list(seq)
     slam = SemanticSlam(model, slam_config(rgbd, photometric_occlusion, backend,
                                            semantic_prior_sigma, stages, out_of_view_cost,
-                                           keep_better_start))
+                                           keep_better_start, keyframe_min_zncc))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -258,7 +263,8 @@ def plot(results, path: Path):
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
               "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
-              "out_of_view_cost": None, "keep_better_start": None, "model": "shipped"}
+              "out_of_view_cost": None, "keep_better_start": None, "keyframe_min_zncc": None,
+              "model": "shipped"}
 
 
 def read_part(path: Path) -> dict:
@@ -354,6 +360,9 @@ def _main(argv):
                    help="tracking starts each finer level from the coarser result or the "
                         "initial pose, whichever costs less there "
                         "(TrackingConfig.keep_better_start; default: the library's)")
+    p.add_argument("--keyframe-min-zncc", type=float, default=None, metavar="Z",
+                   help="a frame whose accepted tracking ZNCC falls below Z becomes a keyframe "
+                        "(SlamConfig.keyframe_min_zncc, 0: off; default: the library's)")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")
@@ -369,12 +378,13 @@ def _main(argv):
         for mode in args.modes:
             slam_config(mode == "rgbd", args.photometric_occlusion, args.backend,
                         args.semantic_prior_sigma, args.stages, args.out_of_view_cost,
-                        keep_better_start)
+                        keep_better_start, args.keyframe_min_zncc)
     except SceneCodeError as exc:
         given = [f"{flag} {value}" for flag, value in (
             ("--photometric-occlusion", args.photometric_occlusion),
             ("--semantic-prior-sigma", args.semantic_prior_sigma),
-            ("--out-of-view-cost", args.out_of_view_cost)) if value is not None]
+            ("--out-of-view-cost", args.out_of_view_cost),
+            ("--keyframe-min-zncc", args.keyframe_min_zncc)) if value is not None]
         p.error(f"{', '.join(given) or 'the default config'}: {exc}")
     from networks import load_model
     model = load_model(args.model)
@@ -389,7 +399,8 @@ def _main(argv):
                              backend=args.backend,
                              semantic_prior_sigma=args.semantic_prior_sigma,
                              stages=args.stages, out_of_view_cost=args.out_of_view_cost,
-                             keep_better_start=keep_better_start)
+                             keep_better_start=keep_better_start,
+                             keyframe_min_zncc=args.keyframe_min_zncc)
             per_seq.append(m)
             f = {k: ("n/a" if v is None else f"{v:.3f}") for k, v in m.items()
                  if not isinstance(v, (list, dict))}
@@ -407,6 +418,7 @@ def _main(argv):
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
            "semantic_prior_sigma": args.semantic_prior_sigma, "stages": args.stages,
            "out_of_view_cost": args.out_of_view_cost, "keep_better_start": keep_better_start,
+           "keyframe_min_zncc": args.keyframe_min_zncc,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

@@ -1,6 +1,8 @@
 """Error types that name what was wrong: the file (and line), the value, the factor."""
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 from typing import Optional, Union
 
@@ -63,21 +65,21 @@ def _terminate(signum, frame):
     raise Terminated
 
 
-def finite_float(minimum: float = 0.0, inclusive: bool = True):
-    """An argparse type: a finite float >= ``minimum`` (> it where not ``inclusive``);
-    argparse names the option on failure."""
+def finite_float(minimum: float = 0.0, inclusive: bool = True, maximum: float = math.inf):
+    """An argparse type: a finite float >= ``minimum`` (> it where not ``inclusive``) and
+    <= ``maximum``; argparse names the option on failure."""
     import argparse
-    import math
     relation = ">=" if inclusive else ">"
+    bound = f"{relation} {minimum:g}" + (f" and <= {maximum:g}" if maximum < math.inf else "")
 
     def parse(text: str) -> float:
         value = float(text)
-        ok = value >= minimum if inclusive else value > minimum
+        ok = (value >= minimum if inclusive else value > minimum) and value <= maximum
         if not (math.isfinite(value) and ok):
-            raise argparse.ArgumentTypeError(f"must be a finite value {relation} {minimum:g}, "
-                                             f"got {text}")
+            raise argparse.ArgumentTypeError(f"must be a finite value {bound}, got {text}")
         return value
-    parse.__name__ = f"float{relation}{minimum:g}"
+    parse.__name__ = f"float{relation}{minimum:g}" + (f"<={maximum:g}" if maximum < math.inf
+                                                      else "")
     return parse
 
 

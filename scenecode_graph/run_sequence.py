@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import List, Optional
 
 
-from .errors import DataError, int_at_least, run_cli, show_defaults
+from .errors import DataError, finite_float, int_at_least, run_cli, show_defaults
 from .outputs import marker_name, partial_recording_path
 
 _positive = int_at_least(1)
@@ -90,6 +90,11 @@ def parse_args(argv=None):
                         "(TrackingConfig.keep_better_start): mends tracks that a coarse level "
                         "walks off on a plain wall, but did not pass the project's rule for a "
                         "default (benchmarks/README, session 22)")
+    p.add_argument("--keyframe-min-zncc", type=finite_float(0.0, maximum=1.0), default=None,
+                   metavar="Z", help="a frame whose accepted tracking ZNCC falls below Z "
+                   "becomes a keyframe, before tracking's own test (ZNCC 0.6) refuses the "
+                   "frames after it (SlamConfig.keyframe_min_zncc; 0: off; default: the "
+                   "library's)")
     p.add_argument("--out", default="outputs/run_sequence")
     p.add_argument("--rerun", default=None, metavar="TARGET",
                    help="save:FILE.rrd | spawn | connect[:URL] | off "
@@ -251,8 +256,11 @@ def slam_config(args):
     mapping = replace(base.mapping, graph=replace(base.mapping.graph, level=args.mapping_level),
                       solver=replace(base.mapping.solver, method=args.solver))
     tracking = replace(base.tracking, keep_better_start=args.keep_better_start)
-    return replace(base, window=args.window, link_neighbours=args.link_neighbours,
-                   rgbd=args.rgbd, mapping=mapping, backend=args.backend, tracking=tracking)
+    config = replace(base, window=args.window, link_neighbours=args.link_neighbours,
+                     rgbd=args.rgbd, mapping=mapping, backend=args.backend, tracking=tracking)
+    if args.keyframe_min_zncc is not None:
+        config = replace(config, keyframe_min_zncc=args.keyframe_min_zncc)
+    return config
 
 
 def run(args) -> dict:

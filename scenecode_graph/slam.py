@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field, replace
+from numbers import Real
 from typing import Callable, List, Optional
 
 import gtsam
@@ -75,6 +76,9 @@ class SlamConfig:
     # a keyframe when the inlier ratio falls below this fraction of the ratio of the first frame
     # tracked against the current keyframe
     keyframe_inlier_drop: float = 0.8
+    # a keyframe when the frame's accepted ZNCC (TrackingResult.zncc) falls below this, before
+    # the tracker's own test (TrackingConfig.min_zncc) refuses the frames after it; 0: off
+    keyframe_min_zncc: float = 0.0
     rgbd: bool = False
     # "window": the sliding window, solved afresh per keyframe (mapping.solver); "isam2": one
     # incremental iSAM2 over the whole map (incremental.IncrementalMap), relinearising a
@@ -98,6 +102,10 @@ class SlamConfig:
         # 0 turns either keyframe rule off; an inlier drop above 1 makes every frame a keyframe
         check_config("SlamConfig", "keyframe_min_overlap", self.keyframe_min_overlap,
                      bool(0 <= self.keyframe_min_overlap <= 1), "in [0, 1]")
+        check_config("SlamConfig", "keyframe_min_zncc", self.keyframe_min_zncc,
+                     isinstance(self.keyframe_min_zncc, Real)
+                     and not isinstance(self.keyframe_min_zncc, bool)
+                     and bool(0 <= self.keyframe_min_zncc <= 1), "a number in [0, 1]")
         check_config("SlamConfig", "keyframe_inlier_drop", self.keyframe_inlier_drop,
                      bool(np.isfinite(self.keyframe_inlier_drop)
                           and self.keyframe_inlier_drop >= 0), "finite and >= 0")
@@ -273,6 +281,8 @@ class SemanticSlam:
         if self._reference_inliers is None:  # the first frame tracked against this keyframe
             self._reference_inliers = tracking.inlier_ratio
         if tracking.inlier_ratio < cfg.keyframe_inlier_drop * self._reference_inliers:
+            return True
+        if tracking.zncc < cfg.keyframe_min_zncc:  # NaN (not computed) never triggers it
             return True
         rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
         depth = self.kmap.depth(kf.index, level=2)

@@ -361,6 +361,9 @@ def test_options_change_only_what_they_name_in_the_library_config():
     kbs = run_sequence.slam_config(run_sequence.parse_args(["--keep-better-start"]))
     assert kbs.tracking.keep_better_start and not default.tracking.keep_better_start
     assert kbs == replace(default, tracking=replace(default.tracking, keep_better_start=True))
+    assert run_sequence.slam_config(run_sequence.parse_args([])) == default
+    zncc = run_sequence.slam_config(run_sequence.parse_args(["--keyframe-min-zncc", "0.75"]))
+    assert zncc == replace(default, keyframe_min_zncc=0.75)
 
 
 def test_the_default_run_records_to_rerun_beside_its_outputs():
@@ -379,6 +382,8 @@ def test_the_default_run_records_to_rerun_beside_its_outputs():
     ("--end", "0", "must be >= 1, got 0"),
     ("--frames", "1", "must be >= 2, got 1"),
     ("--window", "two", "invalid int>=1 value: 'two'"),
+    ("--keyframe-min-zncc", "1.5", "must be a finite value >= 0 and <= 1, got 1.5"),
+    ("--keyframe-min-zncc", "nan", "must be a finite value >= 0 and <= 1, got nan"),
 ])
 def test_out_of_range_options_are_refused_by_name(option, value, message, capsys):
     # before, --window 0 and --link-neighbours 0 ran silently without mapping, --stride 0 as 1

@@ -205,6 +205,23 @@ def test_weak_tracking_makes_a_keyframe(frames):
     assert counts == {0.0: 1, 1.01: 4}
 
 
+def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyframe(frames):
+    # only the ZNCC rule can add keyframes: with it off, frames 1-3 are all tracked against
+    # the first keyframe, correlating less as the camera moves away
+    never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
+                 keyframe_inlier_drop=0.0)
+    off = SemanticSlam(OracleDecoder(), SlamConfig(**never))
+    reports = [off.process(f) for f in frames[:5]]
+    assert [r.is_keyframe for r in reports] == [True] + [False] * 4
+    z = [r.tracking.zncc for r in reports[1:]]  # frames 1-4
+    threshold = (z[2] + z[3]) / 2
+    assert min(z[:3]) > threshold > z[3] > 0.6
+    # frames 1-3 stay frames, frame 4 (the first below the threshold) becomes a keyframe
+    on = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_zncc=threshold, **never))
+    assert [on.process(f).is_keyframe for f in frames[:5]] == [True, False, False, False, True]
+    assert on.kmap.indices == [0, 1] and on.keyframe_frames[1] == 4
+
+
 def test_uniformly_noisy_images_do_not_make_every_frame_a_keyframe(frames):
     # sensor noise lowers the inlier ratio of every frame (to ~0.6 here): the keyframe rule is
     # relative to the first frame tracked against the keyframe, so only a drop counts
