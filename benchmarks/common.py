@@ -76,7 +76,7 @@ def output_file(path, option: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise DataError(f"{option}: a folder, not a file", path)
-    output_folder(path.parent, option)
+    output_folder(path.parent, f"{option}'s folder")
     return path
 
 

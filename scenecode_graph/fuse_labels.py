@@ -121,7 +121,7 @@ def _main(argv=None) -> int:
         previous_outputs(out, "fuse_labels", OUTPUTS, **MINE)  # someone else's: refused now
         # a save target's recording is moved into place complete when the run ends (kept as
         # FILE.partial.rrd if it fails)
-        with RerunLogger(target, app_id="scenecode_graph.fuse_labels") as logger:
+        with RerunLogger(target, app_id="scenecode_graph_fuse_labels") as logger:
             fused = fuse_all(views, config)
             # the last run's files go only now, and all of them: its fusion.json beside this
             # run's PNGs would look complete if the writing stopped part way

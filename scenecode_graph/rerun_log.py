@@ -262,6 +262,21 @@ def viewer_reachable(url: Optional[str], timeout: float = 1.0) -> bool:
         return False
 
 
+SPAWN_WAIT_S = 5.0  # how long a spawned viewer may take to answer
+
+
+def _wait_for_viewer(seconds: float) -> bool:
+    """Whether the viewer at ``DEFAULT_VIEWER_URL`` answers within ``seconds``."""
+    import time
+    end = time.monotonic() + seconds
+    while True:
+        if viewer_reachable(None, timeout=0.5):
+            return True
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.2)
+
+
 class RerunLogger:
     """See the module docstring. All methods are no-ops when the target is None."""
 
@@ -300,10 +315,18 @@ class RerunLogger:
         elif kind == "spawn":
             viewer = _viewer_for(target)
             try:
-                rr.spawn(executable_path=viewer, recording=rec)
+                rr.spawn(executable_path=viewer, recording=rec, connect=False)
             except RuntimeError as exc:
                 raise DataError(f"rerun target {target!r}: could not start the viewer "
                                 f"{viewer} ({exc})") from None
+            # a viewer that starts and exits at once (no display) raises nothing: without
+            # this the run went on, and its recording was lost when it ended
+            if not _wait_for_viewer(SPAWN_WAIT_S):
+                raise DataError(f"rerun target {target!r}: the viewer {viewer} started but "
+                                f"does not answer at {DEFAULT_VIEWER_URL} after {SPAWN_WAIT_S:g} "
+                                f"s (it may have exited: a viewer needs a display); use "
+                                f"save:FILE.rrd and open it later")
+            rec.connect_grpc(DEFAULT_VIEWER_URL)
         else:
             if not viewer_reachable(where):
                 warnings.warn(f"rerun target {target!r}: no viewer answers at "

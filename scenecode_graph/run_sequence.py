@@ -7,13 +7,14 @@
 Shows progress (frame, keyframes, tracking quality, time per frame) and ends with a summary. Writes
 into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 ``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
-``metrics.json`` and the rerun recording ``run.rrd`` (``--rerun`` chooses another target, ``off``
-none). Every file is written atomically; the trajectory, keyframe list and PNGs are refreshed
-after each keyframe, ``metrics.json`` and the recording when the run ends, so an interrupted run
-leaves complete files. A run first removes an earlier run's files from --out (its own names
+``run.json`` (the options, the frames read and the SlamConfig), ``metrics.json`` and the rerun
+recording ``run.rrd`` (``--rerun`` chooses another target, ``off`` none). Every file is written
+atomically; the trajectory, keyframe list and PNGs are refreshed after each keyframe,
+``metrics.json`` and the recording when the run ends, so an interrupted run leaves complete
+files. A run first removes an earlier run's files from --out (its own names
 only, and only in a folder a run marked with ``.run_sequence``: elsewhere such files are
 refused); while it runs it holds ``.scenecode_graph.lock`` there, so that a second run into the
-same folder, of this command or of fuse_labels / two_view (which take the same lock), is
+same folder, of this command or of fuse_labels / two_view / train (which take the same lock), is
 refused. After the last frame all keyframes
 are refined together once (``--no-final-refinement`` skips that).
 """
@@ -27,7 +28,7 @@ import time
 import warnings
 from dataclasses import replace
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Sequence
 
 
 from .errors import DataError, finite_float, int_at_least, run_cli, show_defaults
@@ -134,8 +135,9 @@ def open_frames(args, model):
     end = len(source) if args.end is None else min(args.end, len(source))
     indices = list(range(args.start, end, args.stride))
     if len(indices) < 2:
+        # inclusive ranges, as the other messages write them
         raise DataError(f"sequence has {len(indices)} usable frame(s) (frames {args.start}.."
-                        f"{end}, stride {args.stride}); at least two are needed",
+                        f"{end - 1}, stride {args.stride}); at least two are needed",
                         args.path or "synthetic")
     return source, indices
 
@@ -412,7 +414,7 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
                                               seconds, len(frames_by_index))
     if refine_seconds is not None:  # not in frames_per_second: that is the online loop's
         metrics["final_refinement_seconds"] = refine_seconds
-    atomic_write_json(out / RUN_RECORD, run_record(args, config))
+    atomic_write_json(out / RUN_RECORD, run_record(args, config, indices))
     write_outputs(out, slam, frames_by_index, metrics)  # metrics.json last: the run is done
     logger.close()
     lost = len(frames_by_index) - len(slam.trajectory)  # read, but not tracked
@@ -420,18 +422,27 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     return metrics
 
 
-def run_record(args, config) -> dict:
-    """``run.json``: every option as the run took it (defaults included) and the SlamConfig
-    they made, so that a run's figures can be traced to its settings."""
+def run_record(args, config, indices: Sequence[int]) -> dict:
+    """``run.json``: every option as the run took it, an option left unset recorded as the
+    value it took (the synthetic room's seed, frames and baseline, the rerun target, the
+    library's keyframe_min_zncc), the frames read (``indices``), and the SlamConfig the
+    options made, so that a run's figures can be traced to its settings."""
     import dataclasses
     from importlib.metadata import PackageNotFoundError, version
     try:
         package = version("scenecode-graph")
     except PackageNotFoundError:  # run from a source tree that is not installed
         package = None
-    return {"command": "python -m scenecode_graph.run_sequence",
-            "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-            "model": args.model or "shipped (scenecode_graph/models/default.pt)",
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    if args.dataset == "synthetic":
+        for k, default in SYNTHETIC_DEFAULTS.items():
+            options[k] = default if options[k] is None else options[k]
+    options["rerun"] = rerun_target(args) or "off"
+    options["keyframe_min_zncc"] = config.keyframe_min_zncc
+    frames = {"first": indices[0], "last": indices[-1], "stride": args.stride,
+              "count": len(indices)} if len(indices) else None
+    return {"command": "python -m scenecode_graph.run_sequence", "options": options,
+            "frames": frames, "model": args.model or "shipped (scenecode_graph/models/default.pt)",
             "config": dataclasses.asdict(config), "scenecode_graph_version": package}
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from networks.checkpoint import DamagedCheckpoint, save_checkpoint
-from networks.config import NetworkConfig, TrainConfig
+from networks.config import BACKBONES, NetworkConfig, TrainConfig
 from networks.data import TensorData
 from networks.plot import plot_history
 from networks.training import Trainer
@@ -54,7 +54,7 @@ def parse_args(argv=None):
                         "sequences (its last frames if it has one sequence); 0 holds out "
                         "nothing (default 0.1)")
     d, t = NetworkConfig(), TrainConfig()
-    p.add_argument("--backbone", default=d.backbone)
+    p.add_argument("--backbone", default=d.backbone, choices=BACKBONES)
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
     p.add_argument("--code-size", type=int, default=d.code_size)

@@ -173,7 +173,7 @@ def _main(argv=None) -> int:
         previous_outputs(out, "two_view", OUTPUTS, **MINE)  # someone else's: refused now
         # a save target's recording is moved into place complete when the run ends (kept as
         # FILE.partial.rrd if it fails)
-        with RerunLogger(target, app_id="scenecode_graph.two_view") as logger:
+        with RerunLogger(target, app_id="scenecode_graph_two_view") as logger:
             logger.set_frame(0)
             result = two_view_sfm(model, frames[0], frames[1], config,
                                   callback=logger.log_stage_errors)

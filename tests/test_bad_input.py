@@ -195,6 +195,13 @@ def test_empty_folder_sequence(folder_seq):
         p.unlink()
     with raises_at(folder_seq, what="empty sequence"):
         FolderSource(folder_seq)
+    # frames of another format: the message names the expected names and what it found
+    for name in ("000000.jpg", "000001.jpg"):
+        (folder_seq / "rgb" / name).write_bytes(b"")
+    with raises_at(folder_seq, what=r"empty sequence: no frames in rgb/, which should hold "
+                                    r"000000\.png, 000001\.png, \.\.\. \(found 000000\.jpg, "
+                                    r"000001\.jpg\)"):
+        FolderSource(folder_seq)
 
 
 def test_empty_tum_sequence(tmp_path):

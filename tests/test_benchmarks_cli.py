@@ -111,6 +111,9 @@ def test_an_output_path_of_the_wrong_kind_is_refused_before_the_work(results_dir
         code_capacity.main, ["--runs", str(afile)], capsys)
     assert f"error: {tmp_path}: --out: a folder, not a file" in _refused(
         factor_speed.main, ["--out", str(tmp_path)], capsys)
+    # a file in the way of the file's folder is named as that, not as --out itself
+    assert f"error: {afile}: --out's folder is a file, not a folder for the outputs" in \
+        _refused(factor_speed.main, ["--out", str(afile / "speed.json")], capsys)
     assert afile.read_text() == "not a folder"
 
 

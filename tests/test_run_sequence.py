@@ -35,10 +35,15 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     assert metrics["ate_rmse_m"] < 0.1
     # what the run was: every option (defaults included) and the config they made
     record = json.loads((out / "run.json").read_text())
+    from scenecode_graph.slam import SlamConfig
     assert record["options"]["frames"] == 14 and record["options"]["oracle"] is True
+    # options left unset are recorded as what the run took, not as null
+    assert (record["options"]["seed"], record["options"]["baseline"]) == (0, "small")
+    assert record["options"]["rerun"] == f"save:{rrd}"
+    assert record["options"]["keyframe_min_zncc"] == SlamConfig().keyframe_min_zncc
+    assert record["frames"] == {"first": 0, "last": 13, "stride": 1, "count": 14}
     assert record["options"]["final_refinement"] is False
     assert record["options"]["model"] == record["model"] == str(untrained_model_path)
-    from scenecode_graph.slam import SlamConfig
     assert record["config"]["window"] == SlamConfig().window
     assert record["config"]["tracking"]["keep_better_start"] is False
     assert record["config"]["mapping"]["stages"] == list(SlamConfig().mapping.stages)
@@ -309,7 +314,8 @@ def test_too_short_a_sequence_is_refused_clearly(tmp_path, untrained_model_path,
     rc = run_sequence.main(["--dataset", "folder", "--path", str(seq), "--end", "1", "--model",
                             str(untrained_model_path), "--out", str(tmp_path / "out"), "--quiet"])
     assert rc == 2
-    assert "at least two are needed" in capsys.readouterr().err
+    assert "has 1 usable frame(s) (frames 0..0, stride 1); at least two are needed" in \
+        capsys.readouterr().err
 
 
 def test_unknown_format_and_missing_path_are_refused(tmp_path, untrained_model_path, capsys):
@@ -464,6 +470,13 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
     monkeypatch.setattr(rerun_log.rr, "spawn", cannot_start)
     assert run_sequence.main(spawn) == 2 and all(p.exists() for p in stale)
     assert "could not start the viewer /nowhere/rerun" in capsys.readouterr().err
+    # ... or one that starts and exits at once (no display): nothing ever answers. It used to
+    # run on, and lose its recording at the end
+    monkeypatch.setattr(rerun_log.rr, "spawn", lambda **kwargs: None)
+    monkeypatch.setattr(rerun_log, "viewer_reachable", lambda url, timeout=1.0: False)
+    monkeypatch.setattr(rerun_log, "SPAWN_WAIT_S", 0.3)
+    assert run_sequence.main(spawn) == 2 and all(p.exists() for p in stale)
+    assert "started but does not answer" in capsys.readouterr().err
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "off", "--quiet",
                             "--no-final-refinement"])

@@ -161,7 +161,11 @@ class FolderSource(FrameSource):
         rgb_dir = self.dir / "rgb"
         files = sorted(rgb_dir.glob("*.png")) if rgb_dir.is_dir() else []
         if not files:
-            raise DataError("empty sequence: no frames in rgb/", self.dir)
+            others = sorted(f.name for f in rgb_dir.iterdir())[:3] if rgb_dir.is_dir() else []
+            found = f" (found {', '.join(others)}{', ...' if len(others) == 3 else ''})" \
+                if others else ""
+            raise DataError(f"empty sequence: no frames in rgb/, which should hold "
+                            f"000000.png, 000001.png, ...{found}", self.dir)
         expected = [_frame_name(i) for i in range(len(files))]
         names = [f.name for f in files]
         if names != expected:
