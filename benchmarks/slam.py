@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import replace
 from pathlib import Path
 from typing import Optional, Sequence
@@ -92,11 +92,14 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                                            semantic_prior_sigma, stages, out_of_view_cost,
                                            keep_better_start, keyframe_min_zncc))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
+    reasons = Counter()  # which keyframe rule made each keyframe (FrameReport.keyframe_reason)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for f in frames:
             r = slam.process(f)
+            if r.is_keyframe:
+                reasons[r.keyframe_reason] += 1
             if r.tracking is not None:  # every frame but the first keyframe
                 if r.tracking.ok:
                     zncc.append(r.tracking.zncc)
@@ -130,6 +133,7 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
               "tracking_zncc_min": min(zncc) if zncc else None,
               "tracking_zncc_median": float(np.median(zncc)) if zncc else None,
               "tracking_rejections": rejected, "tracking_retries_accepted": retried,
+              "keyframe_reasons": dict(sorted(reasons.items())),
               "mapping": mapping})
     if refine:  # the same run, then one global refinement (SemanticSlam.refine)
         t1 = time.perf_counter()
@@ -229,6 +233,9 @@ def summarise(per_seq):
     counted = [s["tracking_retries_accepted"] for s in per_seq
                if "tracking_retries_accepted" in s]
     out["tracking_retries_accepted"] = sum(counted) if counted else None  # None: before s21
+    counted = [s["keyframe_reasons"] for s in per_seq if "keyframe_reasons" in s]
+    out["keyframe_reasons"] = (dict(sorted(sum(map(Counter, counted), Counter()).items()))
+                               if counted else None)  # None: runs before session 23
     by_window = defaultdict(list)
     for s in per_seq:
         for w, _, ms in s["mapping"]:
@@ -255,7 +262,8 @@ def plot(results, path: Path):
     ax.set_xlabel("keyframes in the map")
     ax.set_ylabel("mapping update (ms)")
     ax.set_title("mapping cost as the map grows", fontsize=9)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:  # a run too short to map has no points
+        ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -263,7 +271,9 @@ def plot(results, path: Path):
 # what runs must share to be merged, with the value of runs recorded before the key existed
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
               "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
-              "out_of_view_cost": None, "keep_better_start": None, "keyframe_min_zncc": None,
+              "out_of_view_cost": None, "keep_better_start": None,
+              # recorded as the value the run took (its default changed in session 23, 0 -> 0.7)
+              "keyframe_min_zncc": 0.0,
               "model": "shipped"}
 
 
@@ -418,7 +428,8 @@ def _main(argv):
            "photometric_occlusion": args.photometric_occlusion, "backend": args.backend,
            "semantic_prior_sigma": args.semantic_prior_sigma, "stages": args.stages,
            "out_of_view_cost": args.out_of_view_cost, "keep_better_start": keep_better_start,
-           "keyframe_min_zncc": args.keyframe_min_zncc,
+           "keyframe_min_zncc": slam_config(False, keyframe_min_zncc=args.keyframe_min_zncc)
+           .keyframe_min_zncc,
            "model": args.model or "shipped"}
     # the first mode (monocular by default) also at the top level: per sequence and summary
     out["sequences"] = results[args.modes[0]]["sequences"]

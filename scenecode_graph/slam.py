@@ -12,7 +12,9 @@ The map is a collection of keyframes, each with a pose and two codes. For every 
    overlap with the keyframe drops below a threshold, or when its photometric inlier ratio
    falls below a fraction of that of the first frame tracked against the keyframe (tracking is
    getting weak: a new keyframe before it is lost; relative, so that noisy real images with
-   lower ratios throughout do not make every frame a keyframe).
+   lower ratios throughout do not make every frame a keyframe), or when its ZNCC with the
+   keyframe falls below ``keyframe_min_zncc`` (before tracking's own ZNCC test refuses the
+   frames after it).
    Its codes start at zero.
 3. **Mapping** links every keyframe of the sliding window (the last ``window`` keyframes) to
    its ``link_neighbours`` predecessors where they overlap, in both directions, and optimises
@@ -77,8 +79,12 @@ class SlamConfig:
     # tracked against the current keyframe
     keyframe_inlier_drop: float = 0.8
     # a keyframe when the frame's accepted ZNCC (TrackingResult.zncc) falls below this, before
-    # the tracker's own test (TrackingConfig.min_zncc) refuses the frames after it; 0: off
-    keyframe_min_zncc: float = 0.0
+    # the tracker's own test (TrackingConfig.min_zncc, 0.6) refuses the frames after it; 0:
+    # off. 0.7 (min_zncc + 0.1, not tuned) by a rule on 30 training-room runs (session 23,
+    # benchmarks/README.md): it fired in one, RGB-D room 500112, which tracked 58 frames of 100
+    # without it (lost twice right after accepting frames at ZNCC 0.63-0.64) and 100 with it
+    # (SE3 ATE 1.56 -> 1.26 %); the other 29 runs were unchanged to the last digit
+    keyframe_min_zncc: float = 0.7
     rgbd: bool = False
     # "window": the sliding window, solved afresh per keyframe (mapping.solver); "isam2": one
     # incremental iSAM2 over the whole map (incremental.IncrementalMap), relinearising a
@@ -125,6 +131,10 @@ class SlamConfig:
                      f"pyramid levels in 0..{self.pyramid_levels - 1}")
 
 
+# the keyframe rules, in the order SemanticSlam checks them (FrameReport.keyframe_reason)
+KEYFRAME_REASONS = ("inlier_drop", "zncc", "translation", "rotation", "overlap")
+
+
 @dataclass
 class FrameReport:
     index: int
@@ -135,6 +145,9 @@ class FrameReport:
     mapping: List[StageReport] = field(default_factory=list)
     mapping_seconds: float = 0.0
     window_size: int = 0
+    # why the frame became a keyframe (None: it did not): "first", or the rule that made it,
+    # one of KEYFRAME_REASONS, checked in that order
+    keyframe_reason: Optional[str] = None
 
 
 MapCallback = Callable[["SemanticSlam", FrameReport], None]
@@ -215,7 +228,8 @@ class SemanticSlam:
         t0 = time.perf_counter()
         if len(self.kmap) == 0:
             self._add_keyframe(frame, gtsam.Pose3())
-            report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0)
+            report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0,
+                                 keyframe_reason="first")
             tracked = report.pose
         else:
             kf = self._last_keyframe()
@@ -236,8 +250,9 @@ class SemanticSlam:
             # the keyframe rule may take this frame's inlier ratio as its reference: undone too
             reference = self._reference_inliers
             try:
-                if self._needs_keyframe(kf, pose, result):
-                    report.is_keyframe = True
+                reason = self._keyframe_reason(kf, pose, result)
+                if reason is not None:
+                    report.is_keyframe, report.keyframe_reason = True, reason
                     tm = time.perf_counter()
                     report.mapping, report.window_size = self._add_keyframe(frame, pose)
                     report.mapping_seconds = time.perf_counter() - tm
@@ -276,26 +291,29 @@ class SemanticSlam:
     def _last_keyframe(self) -> Keyframe:
         return self.kmap[self.kmap.indices[-1]]
 
-    def _needs_keyframe(self, kf: Keyframe, pose: gtsam.Pose3, tracking: TrackingResult) -> bool:
+    def _keyframe_reason(self, kf: Keyframe, pose: gtsam.Pose3,
+                         tracking: TrackingResult) -> Optional[str]:
+        """The first keyframe rule (KEYFRAME_REASONS, in order) that the tracked frame meets,
+        or None: it stays a frame."""
         cfg = self.config
         if self._reference_inliers is None:  # the first frame tracked against this keyframe
             self._reference_inliers = tracking.inlier_ratio
         if tracking.inlier_ratio < cfg.keyframe_inlier_drop * self._reference_inliers:
-            return True
+            return "inlier_drop"
         if tracking.zncc < cfg.keyframe_min_zncc:  # NaN (not computed) never triggers it
-            return True
+            return "zncc"
         rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
         depth = self.kmap.depth(kf.index, level=2)
         median = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
         if np.linalg.norm(rel.translation()) > cfg.keyframe_translation * median:
-            return True
+            return "translation"
         angle = rotation_angle_deg(rel.rotation())
         if angle > cfg.keyframe_rotation_deg:
-            return True
+            return "rotation"
         cam = kf.level(2).camera
         _, _, valid = correspondences(cam, depth, relative_pose(self.kmap.pose(kf.index), pose),
                                       cam)
-        return float(valid.mean()) < cfg.keyframe_min_overlap
+        return "overlap" if float(valid.mean()) < cfg.keyframe_min_overlap else None
 
     def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
         """Add ``frame`` as a keyframe at ``pose`` and map it. If decoding or mapping raises

@@ -53,9 +53,14 @@ def test_tracking_counts_are_summed_over_the_sequences_that_record_them():
         seq["tracking_rejections"] = rejections
         if retries is not None:  # the third as recorded before the retry count existed
             seq["tracking_retries_accepted"] = retries
+    for seq, reasons in zip(seqs, ({"first": 1, "zncc": 2}, {"first": 1, "rotation": 3}, None)):
+        if reasons is not None:  # the third as recorded before the reasons existed
+            seq["keyframe_reasons"] = reasons
     out = slam.summarise(seqs)
     assert (out["tracking_rejections"], out["tracking_retries_accepted"]) == (3, 3)
+    assert out["keyframe_reasons"] == {"first": 2, "rotation": 3, "zncc": 2}
     assert slam.summarise(seqs[2:])["tracking_retries_accepted"] is None  # not a 0
+    assert slam.summarise(seqs[2:])["keyframe_reasons"] is None
 
 
 def test_merge_of_two_modes_keeps_both(results_dir):
@@ -77,6 +82,8 @@ def test_merge_of_two_modes_keeps_both(results_dir):
     (lambda b: b.update(stages=["geometry"]), "differ in stages"),
     (lambda b: b.update(out_of_view_cost=2.0), "differ in out_of_view_cost"),
     (lambda b: b.update(model="runs/x/model.pt"), "differ in model"),
+    # a: recorded before the key, when the rule was off; b: today's default, recorded as taken
+    (lambda b: b.update(keyframe_min_zncc=0.7), "differ in keyframe_min_zncc"),
     (lambda b: b["modes"]["mono"]["sequences"][0].pop("seed"), "do not all record their seed"),
 ])
 def test_merge_refuses_parts_that_do_not_belong_together(results_dir, change, message):

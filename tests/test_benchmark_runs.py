@@ -9,6 +9,7 @@ import pytest
 import benchmarks.common
 from benchmarks import slam, two_view
 from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
+from scenecode_graph.slam import KEYFRAME_REASONS as SLAM_KEYFRAME_REASONS
 
 
 def test_two_view_reports_the_pairs_true_motion(tmp_path, monkeypatch, untrained_model_path,
@@ -69,6 +70,10 @@ def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
     assert m["trajectory_length_m"] == pytest.approx(length)
     assert (m["seed"], m["tracked_frames"]) == (seed, 8) and m["keyframes"] >= 1
     assert m["tracking_rejections"] == 0 and m["tracking_retries_accepted"] == 0
+    # every keyframe is counted under the rule that made it, the first under "first"
+    assert sum(m["keyframe_reasons"].values()) == m["keyframes"]
+    assert m["keyframe_reasons"]["first"] == 1
+    assert set(m["keyframe_reasons"]) <= {"first", *SLAM_KEYFRAME_REASONS}
     assert 0.6 <= m["tracking_zncc_min"] <= m["tracking_zncc_median"] <= 1.0
     assert m["ate_percent_of_length"] == pytest.approx(100 * m["ate_rmse_m"] / length)
     assert m["ate_rmse_sim3_m"] <= m["ate_rmse_m"] + 1e-12  # Sim3 has one freedom more
@@ -77,6 +82,7 @@ def test_slam_benchmark_sequence_tracks_every_frame_and_measures_the_path():
     assert summary["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"])
     assert (summary["tracking_zncc_min"], summary["tracking_rejections"],
             summary["tracking_retries_accepted"]) == (m["tracking_zncc_min"], 0, 0)
+    assert summary["keyframe_reasons"] == m["keyframe_reasons"]
 
 
 def test_tracking_accept_counts_each_track_once_and_zncc_only_removes():

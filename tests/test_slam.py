@@ -197,12 +197,16 @@ def test_motion_is_extrapolated_over_skipped_frames():
 
 def test_weak_tracking_makes_a_keyframe(frames):
     # motion and overlap thresholds out of reach: only the inlier-ratio rule can add keyframes
-    never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0)
+    never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
+                 keyframe_min_zncc=0.0)
     counts = {}
     for ratio in (0.0, 1.01):
         slam = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_inlier_drop=ratio, **never))
-        counts[ratio] = sum(slam.process(f).is_keyframe for f in frames[:4])
+        reports = [slam.process(f) for f in frames[:4]]
+        counts[ratio] = sum(r.is_keyframe for r in reports)
+        assert all(r.is_keyframe == (r.keyframe_reason is not None) for r in reports)
     assert counts == {0.0: 1, 1.01: 4}
+    assert [r.keyframe_reason for r in reports] == ["first"] + ["inlier_drop"] * 3
 
 
 def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyframe(frames):
@@ -210,7 +214,7 @@ def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyfr
     # the first keyframe, correlating less as the camera moves away
     never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
                  keyframe_inlier_drop=0.0)
-    off = SemanticSlam(OracleDecoder(), SlamConfig(**never))
+    off = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_zncc=0.0, **never))
     reports = [off.process(f) for f in frames[:5]]
     assert [r.is_keyframe for r in reports] == [True] + [False] * 4
     z = [r.tracking.zncc for r in reports[1:]]  # frames 1-4
@@ -218,7 +222,8 @@ def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyfr
     assert min(z[:3]) > threshold > z[3] > 0.6
     # frames 1-3 stay frames, frame 4 (the first below the threshold) becomes a keyframe
     on = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_zncc=threshold, **never))
-    assert [on.process(f).is_keyframe for f in frames[:5]] == [True, False, False, False, True]
+    assert [on.process(f).keyframe_reason for f in frames[:5]] == ["first", None, None, None,
+                                                                    "zncc"]
     assert on.kmap.indices == [0, 1] and on.keyframe_frames[1] == 4
 
 
@@ -230,7 +235,7 @@ def test_uniformly_noisy_images_do_not_make_every_frame_a_keyframe(frames):
     noisy = [replace(f, rgb=np.clip(f.rgb + rng.normal(0, 0.15, f.rgb.shape), 0, 1
                                     ).astype(f.rgb.dtype)) for f in frames[:6]]
     never = {"keyframe_translation": 1e9, "keyframe_rotation_deg": 1e9,
-             "keyframe_min_overlap": 0.0}
+             "keyframe_min_overlap": 0.0, "keyframe_min_zncc": 0.0}
     slam = SemanticSlam(OracleDecoder(), SlamConfig(**never))
     reports = [slam.process(f) for f in noisy]
     assert all(r.tracking.ok and r.tracking.inlier_ratio < 0.75 for r in reports[1:])

@@ -19,7 +19,7 @@ from scenecode_graph.slam import SemanticSlam, SlamConfig
 
 # every keyframe rule off; a test turns one back on
 NO_RULE = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
-               keyframe_inlier_drop=0.0)
+               keyframe_inlier_drop=0.0, keyframe_min_zncc=0.0)
 
 
 def sequence(seed, motions):
