@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from scenecode_graph.data.synthetic import BASELINES, SyntheticSequence, held_out_seed
-from scenecode_graph.errors import DataError, SceneCodeError, int_at_least
+from scenecode_graph.errors import DataError, SceneCodeError, finite_float, int_at_least
 from scenecode_graph.evaluation import evaluate_run
 from scenecode_graph.graph_builder import STAGES, overlapping_pairs
 from scenecode_graph.label_fusion import elementwise_fusion, keyframe_views
@@ -228,14 +228,18 @@ def summarise(per_seq):
         out[k] = float(np.mean(vals)) if vals else None
     zncc = [s["tracking_zncc_min"] for s in per_seq if s.get("tracking_zncc_min") is not None]
     out["tracking_zncc_min"] = min(zncc) if zncc else None  # the lowest over all sequences
-    counted = [s["tracking_rejections"] for s in per_seq if "tracking_rejections" in s]
-    out["tracking_rejections"] = sum(counted) if counted else None  # None: runs before s19
-    counted = [s["tracking_retries_accepted"] for s in per_seq
-               if "tracking_retries_accepted" in s]
-    out["tracking_retries_accepted"] = sum(counted) if counted else None  # None: before s21
-    counted = [s["keyframe_reasons"] for s in per_seq if "keyframe_reasons" in s]
-    out["keyframe_reasons"] = (dict(sorted(sum(map(Counter, counted), Counter()).items()))
-                               if counted else None)  # None: runs before session 23
+    # counts that runs of older sessions did not record (rejections before session 19, retries
+    # before 21, keyframe reasons before 23): None unless every sequence has them, so that a
+    # merge of old and new runs does not show a total over some of its sequences as the whole
+    for k, empty in (("tracking_rejections", 0), ("tracking_retries_accepted", 0),
+                     ("keyframe_reasons", Counter())):
+        counted = [s[k] for s in per_seq if k in s]
+        if len(counted) < len(per_seq) or not counted:
+            out[k] = None
+        elif k == "keyframe_reasons":
+            out[k] = dict(sorted(sum(map(Counter, counted), empty).items()))
+        else:
+            out[k] = sum(counted, empty)
     by_window = defaultdict(list)
     for s in per_seq:
         for w, _, ms in s["mapping"]:
@@ -268,7 +272,8 @@ def plot(results, path: Path):
     save_figure(fig, path)
 
 
-# what runs must share to be merged, with the value of runs recorded before the key existed
+# what runs must share to be merged, with the value of runs that lack the key (recorded before
+# it existed) or recorded it as None (an unset option)
 MERGE_KEYS = {"frames": None, "baseline": None, "resolution": None, "backend": "window",
               "photometric_occlusion": None, "semantic_prior_sigma": None, "stages": None,
               "out_of_view_cost": None, "keep_better_start": None,
@@ -308,7 +313,8 @@ def merge(names, result_name="slam"):
             runs_of_mode.setdefault(mode, []).append(name)
         # what the run measured with: runs from before a key was recorded had its default
         for k, default in MERGE_KEYS.items():
-            value = p.get(k, default)
+            value = p.get(k)  # missing or recorded as None (unset): the default it took
+            value = default if value is None else value
             if out.setdefault(k, value) != value:
                 raise SystemExit(f"--merge: the runs differ in {k} ({out[k]} and {value})")
     for mode, res in out["modes"].items():
@@ -370,9 +376,10 @@ def _main(argv):
                    help="tracking starts each finer level from the coarser result or the "
                         "initial pose, whichever costs less there "
                         "(TrackingConfig.keep_better_start; default: the library's)")
-    p.add_argument("--keyframe-min-zncc", type=float, default=None, metavar="Z",
-                   help="a frame whose accepted tracking ZNCC falls below Z becomes a keyframe "
-                        "(SlamConfig.keyframe_min_zncc, 0: off; default: the library's)")
+    p.add_argument("--keyframe-min-zncc", type=finite_float(0.0, maximum=1.0), default=None,
+                   metavar="Z", help="a frame whose accepted tracking ZNCC falls below Z "
+                   "becomes a keyframe (SlamConfig.keyframe_min_zncc, 0: off; default: the "
+                   f"library's, {SlamConfig.keyframe_min_zncc:g})")
     p.add_argument("--merge", nargs="+", metavar="NAME", type=result_name,
                    help="combine results/<NAME>.json of single-mode runs (or of one mode on "
                         "other seeds) into results/<--result-name>.json")

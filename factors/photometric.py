@@ -27,8 +27,9 @@ class ImageView:
 class PhotometricResidual(FrozenOccluder, DenseResidual):
     """Numpy core of :class:`PhotometricFactor`.
 
-    ``depth_b`` (optional H x W metres, e.g. B's current depth estimate) enables the occlusion
-    down-weighting (:class:`~factors.warp.FrozenOccluder`).
+    ``depth_b`` (optional H x W metres, e.g. B's current depth estimate) is the surface that
+    the occlusion down-weighting tests against, where ``config.occlusion_threshold`` turns it
+    on (:class:`~factors.warp.FrozenOccluder`; a depth_b with it off is refused).
     """
 
     kind = "photometric"

@@ -71,7 +71,8 @@ class _SemanticBase(DenseResidual):
 
 class SemanticResidual(FrozenOccluder, _SemanticBase):
     """Numpy core of :class:`SemanticFactor`. ``depth_b`` (optional H x W metres, e.g. B's
-    current depth estimate) enables the occlusion down-weighting, as in the photometric factor
+    current depth estimate) is the surface the occlusion down-weighting tests against, where
+    ``config.occlusion_threshold`` turns it on, as in the photometric factor
     (:class:`~factors.warp.FrozenOccluder`)."""
 
     def __init__(self, kf_a, kf_b, key_pose_a, key_pose_b, key_depth_a, key_sem_a, key_sem_b,

@@ -315,7 +315,10 @@ class RerunLogger:
         elif kind == "spawn":
             viewer = _viewer_for(target)
             try:
-                rr.spawn(executable_path=viewer, recording=rec, connect=False)
+                # on DEFAULT_VIEWER_URL's port, where the wait below and the connect look
+                from urllib.parse import urlsplit
+                rr.spawn(executable_path=viewer, recording=rec, connect=False,
+                         port=urlsplit(DEFAULT_VIEWER_URL).port)
             except RuntimeError as exc:
                 raise DataError(f"rerun target {target!r}: could not start the viewer "
                                 f"{viewer} ({exc})") from None

@@ -7,7 +7,7 @@
 Shows progress (frame, keyframes, tracking quality, time per frame) and ends with a summary. Writes
 into --out: ``trajectory.txt`` (TUM format, T_world_cam of every tracked frame),
 ``keyframes.txt``, ``keyframes/kf_NNNNNN_{depth,labels,labels_colour,entropy,depth_std}.png``,
-``run.json`` (the options, the frames read and the SlamConfig), ``metrics.json`` and the rerun
+``run.json`` (the options, the frames selected and the SlamConfig), ``metrics.json`` and the rerun
 recording ``run.rrd`` (``--rerun`` chooses another target, ``off`` none). Every file is written
 atomically; the trajectory, keyframe list and PNGs are refreshed after each keyframe,
 ``metrics.json`` and the recording when the run ends, so an interrupted run leaves complete
@@ -95,7 +95,7 @@ def parse_args(argv=None):
                    metavar="Z", help="a frame whose accepted tracking ZNCC falls below Z "
                    "becomes a keyframe, before tracking's own test (ZNCC 0.6) refuses the "
                    "frames after it (SlamConfig.keyframe_min_zncc; 0: off; default: the "
-                   "library's)")
+                   f"library's, {SlamConfig.keyframe_min_zncc:g})")
     p.add_argument("--out", default="outputs/run_sequence")
     p.add_argument("--rerun", default=None, metavar="TARGET",
                    help="save:FILE.rrd | spawn | connect[:URL] | off "
@@ -425,7 +425,8 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
 def run_record(args, config, indices: Sequence[int]) -> dict:
     """``run.json``: every option as the run took it, an option left unset recorded as the
     value it took (the synthetic room's seed, frames and baseline, the rerun target, the
-    library's keyframe_min_zncc), the frames read (``indices``), and the SlamConfig the
+    library's keyframe_min_zncc), the frames selected (``indices``, those found unreadable
+    included), and the SlamConfig the
     options made, so that a run's figures can be traced to its settings."""
     import dataclasses
     from importlib.metadata import PackageNotFoundError, version

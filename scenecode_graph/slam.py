@@ -300,7 +300,9 @@ class SemanticSlam:
             self._reference_inliers = tracking.inlier_ratio
         if tracking.inlier_ratio < cfg.keyframe_inlier_drop * self._reference_inliers:
             return "inlier_drop"
-        if tracking.zncc < cfg.keyframe_min_zncc:  # NaN (not computed) never triggers it
+        # 0 is off even where tracking accepts a negative ZNCC (TrackingConfig.min_zncc < 0);
+        # NaN (not computed) never triggers it
+        if cfg.keyframe_min_zncc > 0 and tracking.zncc < cfg.keyframe_min_zncc:
             return "zncc"
         rel = relative_pose(pose, self.kmap.pose(kf.index))  # frame -> keyframe
         depth = self.kmap.depth(kf.index, level=2)

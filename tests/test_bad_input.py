@@ -202,6 +202,12 @@ def test_empty_folder_sequence(folder_seq):
                                     r"000000\.png, 000001\.png, \.\.\. \(found 000000\.jpg, "
                                     r"000001\.jpg\)"):
         FolderSource(folder_seq)
+    # three are all named, without a "..."; a fourth is left to the "..."
+    for count, shown in ((3, r"000002\.jpg\)"), (4, r"000002\.jpg, \.\.\.\)")):
+        (folder_seq / "rgb" / f"00000{count - 1}.jpg").write_bytes(b"")
+        with raises_at(folder_seq,
+                       what=r"empty sequence: .*\(found 000000\.jpg, 000001\.jpg, " + shown):
+            FolderSource(folder_seq)
 
 
 def test_empty_tum_sequence(tmp_path):
@@ -323,7 +329,7 @@ def test_every_cli_help_names_its_defaults(capsys):
         train.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     for shown in ("--epochs EPOCHS (default: 15)", "--seed SEED (default: 0)",
-                  "--backbone BACKBONE (default: resnet_tiny)"):
+                  "--backbone {resnet50,resnet34,resnet18,resnet_tiny} (default: resnet_tiny)"):
         assert shown in text
     with pytest.raises(SystemExit):
         run_sequence.parse_args(["--help"])

@@ -56,11 +56,14 @@ def test_tracking_counts_are_summed_over_the_sequences_that_record_them():
     for seq, reasons in zip(seqs, ({"first": 1, "zncc": 2}, {"first": 1, "rotation": 3}, None)):
         if reasons is not None:  # the third as recorded before the reasons existed
             seq["keyframe_reasons"] = reasons
-    out = slam.summarise(seqs)
-    assert (out["tracking_rejections"], out["tracking_retries_accepted"]) == (3, 3)
+    out = slam.summarise(seqs[:2])
+    assert (out["tracking_rejections"], out["tracking_retries_accepted"]) == (2, 3)
     assert out["keyframe_reasons"] == {"first": 2, "rotation": 3, "zncc": 2}
+    # a merge with a sequence that predates a count: not a total over some of the sequences
+    out = slam.summarise(seqs)
+    assert out["tracking_rejections"] == 3
+    assert out["tracking_retries_accepted"] is None and out["keyframe_reasons"] is None
     assert slam.summarise(seqs[2:])["tracking_retries_accepted"] is None  # not a 0
-    assert slam.summarise(seqs[2:])["keyframe_reasons"] is None
 
 
 def test_merge_of_two_modes_keeps_both(results_dir):
@@ -126,3 +129,43 @@ def test_backend_option_reaches_the_slam_config_and_is_the_window_by_default():
     assert slam.slam_config(False).backend == "window"
     config = slam.slam_config(False, None, "isam2")
     assert config.backend == "isam2" and config.mapping == slam.SlamConfig().mapping
+
+
+@pytest.mark.parametrize("given, recorded", [([], slam.SlamConfig().keyframe_min_zncc),
+                                              (["--keyframe-min-zncc", "0"], 0.0)])
+def test_a_run_records_the_keyframe_min_zncc_it_took(results_dir, monkeypatch, given, recorded):
+    # an unset option is recorded as the library's value, not None: the default changed in
+    # session 23 (0 -> 0.7), and a None would let a run merge with one from before the change
+    import types
+    import networks
+    seen = []
+
+    def fake_run(model, seed, *args, keyframe_min_zncc=None, **kwargs):
+        seen.append(keyframe_min_zncc)
+        seq = _part(seed, 0.4)["modes"]["mono"]["sequences"][0]
+        slam.add_percentages(seq)  # the figures the run's progress line prints
+        seq.update({f"miou_{m}{n}": 0.5 for m in slam.ELEMENTWISE for n in slam.NEIGHBOURS})
+        return seq
+    monkeypatch.setattr(slam, "run_sequence", fake_run)
+    monkeypatch.setattr(networks, "load_model", lambda path=None: types.SimpleNamespace(
+        config=types.SimpleNamespace(width=128, height=96)))
+    slam.main(["--sequences", "1", "--modes", "mono", "--result-name", "kz", *given])
+    out = json.loads((results_dir / "kz.json").read_text())
+    assert out["keyframe_min_zncc"] == recorded and seen == [float(given[1]) if given else None]
+    assert given or recorded == 0.7  # the documented default (README, SlamConfig)
+
+
+@pytest.mark.parametrize("value", ["1.5", "nan", "-0.1"])
+def test_a_keyframe_min_zncc_outside_0_1_is_refused(value, capsys):
+    with pytest.raises(SystemExit):
+        slam.main(["--modes", "mono", "--keyframe-min-zncc", value])
+    assert "--keyframe-min-zncc" in capsys.readouterr().err
+
+
+def test_a_run_recorded_with_the_option_unset_merges_as_the_default_it_took(results_dir):
+    # runs of session 23 before the value was recorded wrote None for an unset option (then 0)
+    a, b = _part(500110, 0.4), _part(500120, 0.8)
+    a["keyframe_min_zncc"], b["keyframe_min_zncc"] = None, 0.0
+    (results_dir / "a.json").write_text(json.dumps(a))
+    (results_dir / "b.json").write_text(json.dumps(b))
+    assert slam.merge(["a", "b"], "joined")["keyframe_min_zncc"] == 0.0

@@ -472,11 +472,14 @@ def test_a_rerun_into_the_same_folder_replaces_the_previous_run(tmp_path, untrai
     assert "could not start the viewer /nowhere/rerun" in capsys.readouterr().err
     # ... or one that starts and exits at once (no display): nothing ever answers. It used to
     # run on, and lose its recording at the end
-    monkeypatch.setattr(rerun_log.rr, "spawn", lambda **kwargs: None)
+    spawned = []
+    monkeypatch.setattr(rerun_log.rr, "spawn", lambda **kwargs: spawned.append(kwargs))
     monkeypatch.setattr(rerun_log, "viewer_reachable", lambda url, timeout=1.0: False)
     monkeypatch.setattr(rerun_log, "SPAWN_WAIT_S", 0.3)
     assert run_sequence.main(spawn) == 2 and all(p.exists() for p in stale)
     assert "started but does not answer" in capsys.readouterr().err
+    # started without connecting (the connect comes after the wait), on the port waited at
+    assert [(k["connect"], k["port"]) for k in spawned] == [(False, 9876)]
     rc = run_sequence.main(["--oracle", "--frames", "6", "--model", str(untrained_model_path),
                             "--out", str(out), "--rerun", "off", "--quiet",
                             "--no-final-refinement"])

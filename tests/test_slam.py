@@ -227,6 +227,24 @@ def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyfr
     assert on.kmap.indices == [0, 1] and on.keyframe_frames[1] == 4
 
 
+def test_keyframe_min_zncc_0_is_off_even_for_an_accepted_negative_correlation(frames):
+    # TrackingConfig.min_zncc may go down to -1, accepting frames that anticorrelate: 0 must
+    # still mean off, and the rule must still fire when on (the default, documented, is 0.7)
+    from dataclasses import replace
+    assert SlamConfig().keyframe_min_zncc == 0.7
+    never = dict(keyframe_translation=1e9, keyframe_rotation_deg=1e9, keyframe_min_overlap=0.0,
+                 keyframe_inlier_drop=0.0)
+    reasons = {}
+    for threshold in (0.0, 0.5):
+        slam = SemanticSlam(OracleDecoder(), SlamConfig(keyframe_min_zncc=threshold, **never))
+        report = [slam.process(f) for f in frames[:2]][1]
+        assert report.keyframe_reason is None and report.tracking.zncc > 0.5
+        anticorrelated = replace(report.tracking, zncc=-0.3)
+        reasons[threshold] = slam._keyframe_reason(slam._last_keyframe(), report.pose,
+                                                   anticorrelated)
+    assert reasons == {0.0: None, 0.5: "zncc"}
+
+
 def test_uniformly_noisy_images_do_not_make_every_frame_a_keyframe(frames):
     # sensor noise lowers the inlier ratio of every frame (to ~0.6 here): the keyframe rule is
     # relative to the first frame tracked against the keyframe, so only a drop counts

@@ -161,8 +161,8 @@ class FolderSource(FrameSource):
         rgb_dir = self.dir / "rgb"
         files = sorted(rgb_dir.glob("*.png")) if rgb_dir.is_dir() else []
         if not files:
-            others = sorted(f.name for f in rgb_dir.iterdir())[:3] if rgb_dir.is_dir() else []
-            found = f" (found {', '.join(others)}{', ...' if len(others) == 3 else ''})" \
+            others = sorted(f.name for f in rgb_dir.iterdir()) if rgb_dir.is_dir() else []
+            found = f" (found {', '.join(others[:3])}{', ...' if len(others) > 3 else ''})" \
                 if others else ""
             raise DataError(f"empty sequence: no frames in rgb/, which should hold "
                             f"000000.png, 000001.png, ...{found}", self.dir)
