@@ -9,7 +9,7 @@ from scenecode_graph.data.synthetic import SyntheticSequence, held_out_seed
 from scenecode_graph.evaluation import evaluate_run
 from scenecode_graph.metrics import trajectory_length
 from scenecode_graph.oracle import OracleDecoder
-from scenecode_graph.slam import SemanticSlam, SlamConfig
+from scenecode_graph.slam import KEYFRAME_REASONS, SemanticSlam, SlamConfig
 
 
 @pytest.fixture(scope="module")
@@ -225,6 +225,26 @@ def test_a_frame_whose_correlation_falls_below_keyframe_min_zncc_becomes_a_keyfr
     assert [on.process(f).keyframe_reason for f in frames[:5]] == ["first", None, None, None,
                                                                     "zncc"]
     assert on.kmap.indices == [0, 1] and on.keyframe_frames[1] == 4
+
+
+# each keyframe rule alone, the others out of reach: (the setting that makes it fire at once)
+RULE_ALONE = {"inlier_drop": ("keyframe_inlier_drop", 1.01), "zncc": ("keyframe_min_zncc", 1.0),
+              "translation": ("keyframe_translation", 1e-9),
+              "rotation": ("keyframe_rotation_deg", 1e-9),
+              "overlap": ("keyframe_min_overlap", 1.0)}
+UNREACHABLE = {"keyframe_inlier_drop": 0.0, "keyframe_min_zncc": 0.0, "keyframe_translation": 1e9,
+               "keyframe_rotation_deg": 1e9, "keyframe_min_overlap": 0.0}
+
+
+@pytest.mark.parametrize("reason", KEYFRAME_REASONS)
+def test_each_keyframe_rule_alone_makes_a_keyframe_and_names_itself(frames, reason):
+    # KEYFRAME_REASONS lists every rule SemanticSlam checks, by the name its reports give
+    assert set(RULE_ALONE) == set(KEYFRAME_REASONS)
+    name, value = RULE_ALONE[reason]
+    slam = SemanticSlam(OracleDecoder(), SlamConfig(**{**UNREACHABLE, name: value}))
+    assert [slam.process(f).keyframe_reason for f in frames[:3]] == ["first", reason, reason]
+    off = SemanticSlam(OracleDecoder(), SlamConfig(**UNREACHABLE))
+    assert [off.process(f).keyframe_reason for f in frames[:3]] == ["first", None, None]
 
 
 def test_keyframe_min_zncc_0_is_off_even_for_an_accepted_negative_correlation(frames):
