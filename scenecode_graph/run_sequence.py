@@ -317,8 +317,11 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     from .uncertainty import update_uncertainty
 
     frames_by_index = {}
+    made_by = {}  # keyframe rule -> keyframes it made (FrameReport.keyframe_reason)
 
     def on_frame(slam, report):
+        if report.is_keyframe:
+            made_by[report.keyframe_reason] = made_by.get(report.keyframe_reason, 0) + 1
         frame = frames_by_index[report.index]
         logger.log_frame(report.index, frame, report.pose)
         if report.tracking is not None:
@@ -418,7 +421,8 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     write_outputs(out, slam, frames_by_index, metrics)  # metrics.json last: the run is done
     logger.close()
     lost = len(frames_by_index) - len(slam.trajectory)  # read, but not tracked
-    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons, lost))
+    print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons, lost,
+                  made_by))
     return metrics
 
 
@@ -457,13 +461,17 @@ def keyframes_moved_by(stages) -> List[int]:
     return sorted(touched - {i for a in stages for i in a.graph.held})
 
 
-def summary(m, frames, keyframes, skipped, out, reasons=None, lost: int = 0) -> str:
+def summary(m, frames, keyframes, skipped, out, reasons=None, lost: int = 0,
+            made_by=None) -> str:
     """The closing lines; ``reasons`` (metric -> why it is None) adds one line per metric;
-    ``lost``: frames read but rejected by tracking (not in the trajectory)."""
+    ``lost``: frames read but rejected by tracking (not in the trajectory); ``made_by``
+    (keyframe rule -> count, slam.KEYFRAME_REASONS and "first") says why each keyframe is one."""
     def f(v, fmt, unit=""):
         return "n/a" if v is None else format(v, fmt) + unit
+    rules = (" (" + ", ".join(f"{rule} {n}" for rule, n in sorted(made_by.items())) + ")"
+             if made_by else "")
     lines = [f"frames {frames} ({skipped} skipped on reading, {lost} lost by tracking), "
-             f"keyframes {keyframes}, "
+             f"keyframes {keyframes}{rules}, "
              f"{f(m['frames_per_second'], '.1f')} frames/s"
              + (f", final refinement {m['final_refinement_seconds']:.1f} s"
                 if "final_refinement_seconds" in m else ""),

@@ -17,7 +17,8 @@ METRICS = {"ate_rmse_m", "ate_rmse_sim3_m", "depth_abs_rel_zero_code", "depth_ab
            "miou_zero_code", "miou_fused", "frames_per_second", "final_refinement_seconds"}
 
 
-def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_model_path):
+def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_model_path,
+                                                          capsys):
     out = tmp_path / "out"
     rrd = tmp_path / "run.rrd"
     rc = run_sequence.main(["--oracle", "--frames", "14", "--model", str(untrained_model_path),
@@ -27,6 +28,12 @@ def test_oracle_run_writes_every_output_and_a_readable_rrd(tmp_path, untrained_m
     traj = [line for line in (out / "trajectory.txt").read_text().splitlines()
             if not line.startswith("#")]
     assert len(traj) == 14
+    # the summary says which rule made each keyframe: one count per keyframe listed
+    import re
+    listed = len((out / "keyframes.txt").read_text().splitlines()) - 1
+    made = re.search(r"keyframes (\d+) \(first 1((?:, [a-z_]+ \d+)*)\)", capsys.readouterr().out)
+    assert made and int(made.group(1)) == listed > 1
+    assert 1 + sum(int(n) for n in re.findall(r"\d+", made.group(2))) == listed
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) == METRICS
     assert metrics["final_refinement_seconds"] is None  # turned off
@@ -595,6 +602,10 @@ def test_the_summary_counts_frames_lost_by_tracking():
                                            "tracking), keyframes 1")
     assert "ate_rmse_m n/a: one frame tracked" in text
     assert "ATE RMSE n/a (SE3), n/a (Sim3)" in text  # no unit on a missing value
+    # and says which keyframe rule made each keyframe
+    text = run_sequence.summary(metrics, 9, 3, 0, "out", made_by={"translation": 1, "first": 1,
+                                                                  "zncc": 1})
+    assert "keyframes 3 (first 1, translation 1, zncc 1), " in text.splitlines()[0]
     metrics.update(ate_rmse_m=0.1234, ate_rmse_sim3_m=0.1)
     assert "ATE RMSE 0.123 m (SE3), 0.100 m (Sim3)" in run_sequence.summary(metrics, 3, 1, 0,
                                                                            "out")
