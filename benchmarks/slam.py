@@ -92,14 +92,11 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
                                            semantic_prior_sigma, stages, out_of_view_cost,
                                            keep_better_start, keyframe_min_zncc))
     track_s, mapping, zncc, rejected, retried = [], [], [], 0, 0
-    reasons = Counter()  # which keyframe rule made each keyframe (FrameReport.keyframe_reason)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for f in frames:
             r = slam.process(f)
-            if r.is_keyframe:
-                reasons[r.keyframe_reason] += 1
             if r.tracking is not None:  # every frame but the first keyframe
                 if r.tracking.ok:
                     zncc.append(r.tracking.zncc)
@@ -133,7 +130,8 @@ def run_sequence(model, seed, frames_n, baseline, rgbd, refine=False,
               "tracking_zncc_min": min(zncc) if zncc else None,
               "tracking_zncc_median": float(np.median(zncc)) if zncc else None,
               "tracking_rejections": rejected, "tracking_retries_accepted": retried,
-              "keyframe_reasons": dict(sorted(reasons.items())),
+              # which keyframe rule made each keyframe (SemanticSlam.keyframe_reasons)
+              "keyframe_reasons": dict(sorted(Counter(slam.keyframe_reasons.values()).items())),
               "mapping": mapping})
     if refine:  # the same run, then one global refinement (SemanticSlam.refine)
         t1 = time.perf_counter()

@@ -311,17 +311,16 @@ def run_into(out: Path, args, model, decoder, config, source, indices, target) -
 
 def _run_logged(out: Path, args, model, decoder, config, source, indices, logger) -> dict:
     """run_into's work, logging to ``logger``."""
+    from collections import Counter
+
     from .evaluation import evaluate_run_explained
     from .outputs import atomic_write_json
     from .slam import SemanticSlam
     from .uncertainty import update_uncertainty
 
     frames_by_index = {}
-    made_by = {}  # keyframe rule -> keyframes it made (FrameReport.keyframe_reason)
 
     def on_frame(slam, report):
-        if report.is_keyframe:
-            made_by[report.keyframe_reason] = made_by.get(report.keyframe_reason, 0) + 1
         frame = frames_by_index[report.index]
         logger.log_frame(report.index, frame, report.pose)
         if report.tracking is not None:
@@ -421,6 +420,7 @@ def _run_logged(out: Path, args, model, decoder, config, source, indices, logger
     write_outputs(out, slam, frames_by_index, metrics)  # metrics.json last: the run is done
     logger.close()
     lost = len(frames_by_index) - len(slam.trajectory)  # read, but not tracked
+    made_by = Counter(slam.keyframe_reasons.values())  # keyframe rule -> keyframes it made
     print(summary(metrics, len(frames_by_index), len(slam.kmap), skipped, out, reasons, lost,
                   made_by))
     return metrics

@@ -38,7 +38,7 @@ import time
 import warnings
 from dataclasses import dataclass, field, replace
 from numbers import Real
-from typing import Callable, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import gtsam
 import numpy as np
@@ -183,6 +183,8 @@ class SemanticSlam:
         # tracked against or became, its pose relative to that keyframe); see ``trajectory``
         self._frames: List[tuple] = []
         self.keyframe_frames: dict = {}  # keyframe index -> frame index
+        # keyframe index -> the rule that made it ("first", or one of KEYFRAME_REASONS)
+        self.keyframe_reasons: Dict[int, str] = {}
         self.on_frame = on_frame
         self.stage_callback = stage_callback
         self._last_pose: Optional[gtsam.Pose3] = None
@@ -227,7 +229,7 @@ class SemanticSlam:
     def process(self, frame: Frame) -> FrameReport:
         t0 = time.perf_counter()
         if len(self.kmap) == 0:
-            self._add_keyframe(frame, gtsam.Pose3())
+            self._add_keyframe(frame, gtsam.Pose3(), "first")
             report = FrameReport(frame.index, gtsam.Pose3(), True, None, 0.0,
                                  keyframe_reason="first")
             tracked = report.pose
@@ -254,7 +256,8 @@ class SemanticSlam:
                 if reason is not None:
                     report.is_keyframe, report.keyframe_reason = True, reason
                     tm = time.perf_counter()
-                    report.mapping, report.window_size = self._add_keyframe(frame, pose)
+                    report.mapping, report.window_size = self._add_keyframe(frame, pose,
+                                                                            reason)
                     report.mapping_seconds = time.perf_counter() - tm
                     report.pose = self.kmap.pose(self._last_keyframe().index)
             except BaseException:
@@ -317,8 +320,9 @@ class SemanticSlam:
                                       cam)
         return "overlap" if float(valid.mean()) < cfg.keyframe_min_overlap else None
 
-    def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3):
-        """Add ``frame`` as a keyframe at ``pose`` and map it. If decoding or mapping raises
+    def _add_keyframe(self, frame: Frame, pose: gtsam.Pose3, reason: str):
+        """Add ``frame`` as a keyframe at ``pose`` (made by the keyframe rule ``reason``) and
+        map it. If decoding or mapping raises
         (a frame the decoder refuses, a raising stage callback, Ctrl-C), the map is put back
         as it was: the keyframe is removed and every estimate restored, and ``process`` leaves
         the motion model and the keyframe rule as they were, so that the caller may go on
@@ -332,12 +336,14 @@ class SemanticSlam:
         try:
             kf = self.kmap.add(frame, self.decoder(frame), pose)
             self.keyframe_frames[kf.index] = frame.index
+            self.keyframe_reasons[kf.index] = reason
             return self._map(kf.index)
         except BaseException:
             if kf is not None:
                 self.kmap.remove(kf.index)
                 self.kmap.update(before)
                 self.keyframe_frames.pop(kf.index, None)
+                self.keyframe_reasons.pop(kf.index, None)
                 if self.incremental is not None:
                     # it forgets a keyframe whose add() raised; rebuilt at the restored map
                     self.incremental.stale = True

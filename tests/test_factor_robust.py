@@ -170,4 +170,6 @@ def test_points_closer_than_min_depth_in_front_of_b_are_invalid():
     np.testing.assert_allclose(loose.z[loose.valid], depth[loose.valid])
     w = warp(kf_b.camera, rays, depth, gtsam.Pose3(), min_depth=0.01, jacobians=True)
     assert np.array_equal(w.valid, loose.valid & ~near)
-    assert np.all(np.isfinite(w.uv)) and np.all(np.isfinite(w.z))  # placeholders, not 1/z
+    # the points refused hold warp's fixed stand-ins (uv 0, z 1), never 1 / (tiny z)
+    assert np.all(w.uv[~w.valid] == 0.0) and np.all(w.z[~w.valid] == 1.0)
+    assert np.all(w.iz[~w.valid] == 0.0)  # and their Jacobians are zero

@@ -243,6 +243,7 @@ def test_each_keyframe_rule_alone_makes_a_keyframe_and_names_itself(frames, reas
     name, value = RULE_ALONE[reason]
     slam = SemanticSlam(OracleDecoder(), SlamConfig(**{**UNREACHABLE, name: value}))
     assert [slam.process(f).keyframe_reason for f in frames[:3]] == ["first", reason, reason]
+    assert slam.keyframe_reasons == {0: "first", 1: reason, 2: reason}  # kept, per keyframe
     off = SemanticSlam(OracleDecoder(), SlamConfig(**UNREACHABLE))
     assert [off.process(f).keyframe_reason for f in frames[:3]] == ["first", None, None]
 

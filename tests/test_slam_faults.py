@@ -224,6 +224,7 @@ def test_a_keyframe_step_that_raises_leaves_the_slam_state_as_it_was(where):
         assert a[0].equals(b[0], 1e-12) and a[1].equals(b[1], 1e-12), frame.index
         assert a[2:] == b[2:], frame.index
         assert failed.keyframe_frames == skipped.keyframe_frames, frame.index
+        assert failed.keyframe_reasons == skipped.keyframe_reasons, frame.index
         assert failed.kmap.values.equals(skipped.kmap.values, 1e-12), frame.index
     assert bad not in failed.keyframe_frames.values()
     assert len(failed.kmap) >= 3
